@@ -1,0 +1,4 @@
+"""The task suite: tasks, horizons and perturbation scenarios (installed as ``torchrl_ood.envs``)."""
+from torchrl_ood.envs.tasks import TASKS, Task, get_task, make_env
+
+__all__ = ["TASKS", "Task", "get_task", "make_env"]

@@ -1,0 +1,1 @@
+"""OOD detectors: PEDM and the baselines, all sharing the :class:`OODDetector` contract."""

@@ -1,0 +1,1 @@
+"""TorchRL transforms: OOD monitoring and perturbations."""
