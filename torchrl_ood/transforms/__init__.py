@@ -1,1 +1,34 @@
 """TorchRL transforms: OOD monitoring and perturbations."""
+from torchrl_ood.transforms.perturbations import (
+    ActionFactor,
+    ActionNoise,
+    ActionOffset,
+    BodyMassFactor,
+    ExternalForce,
+    InjectionSchedule,
+    PhysicsParameter,
+    ScheduledPerturbation,
+    SensorCalibration,
+    SensorDrift,
+    SensorNoise,
+    SensorShutdown,
+    action_perturbations,
+    mujoco_physics,
+)
+
+__all__ = [
+    "InjectionSchedule",
+    "ScheduledPerturbation",
+    "ActionOffset",
+    "ActionFactor",
+    "ActionNoise",
+    "action_perturbations",
+    "BodyMassFactor",
+    "ExternalForce",
+    "PhysicsParameter",
+    "SensorNoise",
+    "SensorShutdown",
+    "SensorCalibration",
+    "SensorDrift",
+    "mujoco_physics",
+]
