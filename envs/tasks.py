@@ -16,6 +16,8 @@ from dataclasses import dataclass, field
 
 from torchrl.envs import CatTensors, Compose, DoubleToFloat, EnvBase, StepCounter, TransformedEnv
 
+from torchrl_ood.transforms.perturbations import InjectionSchedule
+
 
 @dataclass(frozen=True)
 class Task:
@@ -75,33 +77,81 @@ def get_task(name: str) -> Task:
         raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(TASKS)}") from None
 
 
-def make_env(task: str | Task, seed: int | None = None, device: str = "cpu") -> EnvBase:
-    """Build the nominal TorchRL env of ``task`` with a float32 ``"observation"`` and the task's horizon.
+def make_env(
+    task: str | Task,
+    scenario: str | None = None,
+    severity: str = "severe",
+    seed: int | None = None,
+    injection: int | InjectionSchedule | None = None,
+    device: str = "cpu",
+) -> EnvBase:
+    """Build ``task`` as a TorchRL env: nominal, or perturbed by one scenario of the suite from its injection step.
 
-    Physics is reached through ``env.base_env`` (the GymEnv / DMControlEnv). Perturbations wrap the result.
+    The env exposes a float32 ``"observation"`` and runs at the task's horizon; physics is reached through
+    ``env.base_env`` (the GymEnv / DMControlEnv) of the nominal env, or :func:`torchrl_ood.transforms.mujoco_physics`.
+
+    With a ``scenario`` (see :func:`list_scenarios`), the perturbation wraps the nominal env in its own
+    ``TransformedEnv`` and the returned env is one more (empty) layer above it: whatever you append to it (an
+    ``OODTransform``) sees the policy's own action and the (possibly corrupted) observation, never the
+    perturbed action, and ``("next", "ood_label")`` holds the ground truth.
+
+    Args:
+        task: a task name (see ``TASKS``) or a :class:`Task`.
+        scenario: ``None`` (or ``"nominal"``) for the nominal env, else a scenario name (``"force"``, ...).
+        severity: ``"minor"`` or ``"severe"`` (sensor scenarios have the benchmark's single level, ``"severe"``).
+        seed: seeds the env, the injection draws and the perturbation's noise.
+        injection: ``None`` draws the onset uniformly in ``[2, horizon)`` per episode (the paper's protocol);
+            an int fixes it; an :class:`InjectionSchedule` is used as given (e.g. with a magnitude).
+        device: the env's device.
+
+    Example:
+        >>> env = make_env("halfcheetah", "force", "severe", seed=0, injection=100)
+        >>> td = env.rollout(200)
+        >>> td["next", "ood_label"].float().mean().item()
+        0.5
     """
+    if scenario is not None and not isinstance(scenario, str):
+        raise TypeError(f"scenario must be a scenario name, got {scenario!r}; pass the seed as `seed=`")
+    from torchrl_ood.envs.scenarios import get_scenario  # the scenario table imports this module
+
     task = get_task(task) if isinstance(task, str) else task
-    if task.backend == "gym":
-        from torchrl.envs import GymEnv
-
-        base = GymEnv(task.env_id, max_episode_steps=task.horizon, device=device)
-        env = TransformedEnv(base, DoubleToFloat(), auto_unwrap=False)
-    else:
-        from torchrl.envs import DMControlEnv
-
-        domain, name = task.env_id.split("/")
-        base = DMControlEnv(domain, name, device=device)
-        obs_keys = [k for k in base.observation_spec.keys() if k != "pixels"]
-        env = TransformedEnv(
-            base,
-            Compose(
-                CatTensors(in_keys=obs_keys, out_key="observation"),
-                DoubleToFloat(),
-                StepCounter(max_steps=task.horizon),
-            ),
-            auto_unwrap=False,
-        )
+    spec = None
+    if scenario not in (None, "nominal"):
+        spec = get_scenario(task.name, scenario, severity)  # bad names fail before any env is built
+    env = _make_nominal(task, device)
+    if spec is not None:
+        if isinstance(injection, InjectionSchedule):
+            schedule = injection
+        elif injection is None:
+            schedule = InjectionSchedule(low=2, horizon=task.horizon, seed=seed)
+        else:
+            schedule = InjectionSchedule(step=int(injection))
+        perturbed = TransformedEnv(env, spec.build(schedule, seed=seed), auto_unwrap=False)
+        env = TransformedEnv(perturbed, Compose(), auto_unwrap=False)
+    elif injection is not None:
+        raise ValueError("injection needs a scenario; the nominal env has nothing to inject")
     if seed is not None:
         env.set_seed(seed)
     return env
 
+
+def _make_nominal(task: Task, device: str) -> EnvBase:
+    if task.backend == "gym":
+        from torchrl.envs import GymEnv
+
+        base = GymEnv(task.env_id, max_episode_steps=task.horizon, device=device)
+        return TransformedEnv(base, DoubleToFloat(), auto_unwrap=False)
+    from torchrl.envs import DMControlEnv
+
+    domain, name = task.env_id.split("/")
+    base = DMControlEnv(domain, name, device=device)
+    obs_keys = [k for k in base.observation_spec.keys() if k != "pixels"]
+    return TransformedEnv(
+        base,
+        Compose(
+            CatTensors(in_keys=obs_keys, out_key="observation"),
+            DoubleToFloat(),
+            StepCounter(max_steps=task.horizon),
+        ),
+        auto_unwrap=False,
+    )

@@ -1,0 +1,121 @@
+"""Fast tests of the TD3 trainer (smoke training, checkpoints, resume) and of the policy loader."""
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from torchrl_ood.checkpoint import CheckpointError
+from torchrl_ood.envs import make_env
+from torchrl_ood.trainers import TD3Config, load_policy
+from torchrl_ood.trainers import td3 as td3_mod
+from torchrl_ood.trainers.networks import build_actor
+from torchrl_ood.trainers.td3 import export_actor, load_checkpoint, train
+
+
+def _tiny(tmp_path, **kw):
+    values = dict(total_frames=200, init_random_frames=50, frames_per_batch=50, batch_size=16, hidden_sizes=(8,),
+                  eval_every=100, eval_episodes=1, checkpoint_every=100, buffer_size=1000, logger="csv",
+                  progress=False, out_dir=str(tmp_path))
+    values.update(kw)
+    return TD3Config.for_task("cartpole", **values)
+
+
+def test_smoke_train_writes_checkpoint_and_resumes(tmp_path):
+    res = train(_tiny(tmp_path))
+    assert (res.frames, res.updates, res.stopped) == (200, 200, "total_frames")
+    assert (tmp_path / "config.json").is_file() and (tmp_path / "result.json").is_file()
+    assert json.loads((tmp_path / "config.json").read_text())["hidden_sizes"] == [8]
+    assert any((tmp_path / "logs").rglob("*.csv"))
+    state = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert state["frames"] == 200 and state["updates"] == 200
+    assert next(iter(state["buffer"].values())).shape[0] == 200
+
+    res2 = train(_tiny(tmp_path, total_frames=300), resume=True)
+    assert (res2.frames, res2.updates) == (300, 300)  # counters continue
+    state = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert next(iter(state["buffer"].values())).shape[0] == 300  # replay contents restored, then extended
+    assert [e["frames"] for e in res2.evals][:2] == [100, 200]  # eval history kept
+    policy = load_policy("cartpole", path=res2.actor_path)
+    assert make_env("cartpole", seed=0).rollout(5, policy, break_when_any_done=False)["action"].shape == (5, 1)
+
+
+def test_crashed_run_resumes_from_last_checkpoint(tmp_path, monkeypatch):
+    calls = {"n": 0}
+    real = td3_mod.evaluate
+
+    def crashing(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 5:  # eval at frame 250: die after checkpoints at 100 and 200
+            raise RuntimeError("simulated crash")
+        return real(*a, **k)
+
+    monkeypatch.setattr(td3_mod, "evaluate", crashing)
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        train(_tiny(tmp_path, total_frames=400, eval_every=50))
+    assert load_checkpoint(tmp_path / "checkpoint.pt")["frames"] == 200  # lost at most one interval
+    monkeypatch.setattr(td3_mod, "evaluate", real)
+    res = train(_tiny(tmp_path, total_frames=300, eval_every=50), resume=True)
+    assert res.frames == 300 and res.updates == 300
+
+
+def test_max_minutes_stops_cleanly(tmp_path):
+    res = train(_tiny(tmp_path, total_frames=10_000_000, max_minutes=0.05))
+    assert res.stopped == "max_minutes" and res.frames < 10_000_000
+    assert (tmp_path / "best_actor.safetensors").is_file()
+    assert load_checkpoint(tmp_path / "checkpoint.pt")["frames"] == res.frames
+
+
+def test_config_errors_and_task_defaults():
+    with pytest.raises(ValueError, match="unknown TD3Config fields"):
+        TD3Config.from_dict({"task": "cartpole", "lr": 1})
+    with pytest.raises(ValueError, match="valid tasks"):
+        TD3Config.for_task("nope")
+    assert TD3Config.for_task("cartpole").init_random_frames == 1000
+
+
+def test_corrupted_training_checkpoint(tmp_path):
+    p = tmp_path / "checkpoint.pt"
+    p.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError):
+        load_checkpoint(p)
+
+
+def _export_cartpole(tmp_path):
+    env = make_env("cartpole", seed=0)
+    spec = env.action_spec.space
+    actor = build_actor(4, 1, (16, 16), spec.low, spec.high)
+    path = tmp_path / "actor.safetensors"
+    export_actor(path, actor.state_dict(), TD3Config(task="cartpole", hidden_sizes=(16, 16)), 4, 1)
+    return actor, path, env
+
+
+def test_loader_round_trip(tmp_path):
+    actor, path, env = _export_cartpole(tmp_path)
+    loaded = load_policy(path=path, env=env)
+    assert loaded.in_keys == ["observation"] and loaded.out_keys == ["action"]
+    td = env.reset()
+    assert torch.equal(loaded(td.clone())["action"], actor(td.clone())["action"])
+    assert env.rollout(10, loaded, break_when_any_done=False)["action"].shape == (10, 1)
+
+
+def test_loader_refuses_wrong_shapes_unknown_task_and_truncation(tmp_path):
+    _, path, _ = _export_cartpole(tmp_path)
+    with pytest.raises(ValueError, match="observation size 4 / action size 1"):
+        load_policy("reacher", path=path)
+    with pytest.raises(ValueError, match="observation size"):
+        load_policy(path=path, env=make_env("pusher"))
+    with pytest.raises(ValueError, match="unknown task 'cheetah'.*valid tasks: cartpole"):
+        load_policy("cheetah")
+    truncated = tmp_path / "truncated.safetensors"
+    truncated.write_bytes(path.read_bytes()[:-100])
+    with pytest.raises(CheckpointError):
+        load_policy("cartpole", path=truncated)
+    flipped = bytearray(path.read_bytes())
+    flipped[-5] ^= 0xFF
+    (tmp_path / "flipped.safetensors").write_bytes(bytes(flipped))
+    with pytest.raises(CheckpointError, match="checksum"):
+        load_policy("cartpole", path=tmp_path / "flipped.safetensors")
+    with pytest.raises(ValueError, match="needs a task name or a path"):
+        load_policy()

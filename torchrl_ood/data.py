@@ -1,0 +1,130 @@
+"""Transitions (s, a, s') read from TorchRL tensordicts, validated, and split by episode.
+
+A detector is fitted on a TensorDict holding ``"observation"``, ``"action"`` and ``("next", "observation")``
+(names configurable) with batch shape [N] (e.g. a replay-buffer sample or a collector batch) or
+[episodes, T] (e.g. stacked ``env.rollout`` outputs). Episodes are found from the collector's
+``("collector", "traj_ids")`` when present, else from the rows and the ``("next", "done")`` flags.
+
+Example:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from torchrl_ood.data import TransitionKeys, read_transitions
+    >>> td = TensorDict({"observation": torch.zeros(4, 10, 3), "action": torch.zeros(4, 10, 1),
+    ...                  "next": {"observation": torch.ones(4, 10, 3)}}, batch_size=[4, 10])
+    >>> t = read_transitions(td, TransitionKeys())
+    >>> t.observation.shape, t.episode.unique().numel()
+    (torch.Size([40, 3]), 4)
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple, Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+
+
+def as_key(key: NestedKey | Sequence[str]) -> NestedKey:
+    """Normalise a key read back from JSON (lists) to TorchRL's form (str or tuple of str)."""
+    if isinstance(key, str):
+        return key
+    key = tuple(key)
+    return key[0] if len(key) == 1 else key
+
+
+@dataclass(frozen=True)
+class TransitionKeys:
+    """Where a tensordict holds s, a and s' (TorchRL's defaults)."""
+
+    observation: NestedKey = "observation"
+    action: NestedKey = "action"
+    next_observation: NestedKey = ("next", "observation")
+
+    def __post_init__(self):
+        for field in ("observation", "action", "next_observation"):
+            object.__setattr__(self, field, as_key(getattr(self, field)))
+
+    def as_dict(self) -> dict:
+        return {"observation": self.observation, "action": self.action, "next_observation": self.next_observation}
+
+
+class Transitions(NamedTuple):
+    """Flat float32 transitions: observation [N, Ds], action [N, Da], next_observation [N, Ds], episode [N]."""
+
+    observation: torch.Tensor
+    action: torch.Tensor
+    next_observation: torch.Tensor
+    episode: torch.Tensor
+
+    def __len__(self) -> int:
+        return self.observation.shape[0]
+
+    def select(self, index: torch.Tensor) -> "Transitions":
+        return Transitions(*(t[index] for t in self))
+
+    def finite_mask(self) -> torch.Tensor:
+        """True for transitions whose s, a and s' are all finite."""
+        return (
+            torch.isfinite(self.observation).all(-1)
+            & torch.isfinite(self.action).all(-1)
+            & torch.isfinite(self.next_observation).all(-1)
+        )
+
+
+def episode_ids(td: TensorDictBase) -> torch.Tensor:
+    """One integer per transition naming its episode, shape ``td.batch_size``."""
+    if ("collector", "traj_ids") in td.keys(True):
+        return td.get(("collector", "traj_ids")).long()
+    shape = td.batch_size
+    if len(shape) == 0 or shape.numel() == 0:
+        return torch.zeros(shape, dtype=torch.long)
+    done = td.get(("next", "done"), None)
+    length = shape[-1]
+    ends = torch.zeros(shape, dtype=torch.long) if done is None else done.reshape(shape).long()
+    ends = ends.reshape(-1, length)
+    segment = ends.cumsum(-1) - ends  # a done step still belongs to the episode it ends
+    row = torch.arange(ends.shape[0]).unsqueeze(-1) * (length + 1)
+    return torch.unique(row + segment, return_inverse=True)[1].reshape(shape)
+
+
+def _get(td: TensorDictBase, key: NestedKey, role: str) -> torch.Tensor:
+    value = td.get(key, None)
+    if value is None:
+        raise KeyError(f"transitions lack the {role} key {key!r}; present keys: "
+                       f"{sorted(map(str, td.keys(True, True)))}")
+    return value
+
+
+def read_transitions(td: TensorDictBase, keys: TransitionKeys) -> Transitions:
+    """Read and flatten (s, a, s') from ``td``; checks presence and shape agreement of the three entries."""
+    if not isinstance(td, TensorDictBase):
+        raise TypeError(f"expected a TensorDict of transitions, got {type(td).__name__}")
+    batch = td.batch_size
+    obs = _get(td, keys.observation, "observation")
+    act = _get(td, keys.action, "action")
+    nxt = _get(td, keys.next_observation, "next-observation")
+    for name, value in (("observation", obs), ("action", act), ("next observation", nxt)):
+        if value.dim() != len(batch) + 1:
+            raise ValueError(f"{name} must have shape [*batch, dim] with batch {list(batch)}, got {list(value.shape)}")
+    if obs.shape != nxt.shape:
+        raise ValueError(f"observation {list(obs.shape)} and next observation {list(nxt.shape)} shapes differ")
+    n = batch.numel()
+    return Transitions(
+        obs.reshape(n, -1).float(),
+        act.reshape(n, -1).float(),
+        nxt.reshape(n, -1).float(),
+        episode_ids(td).reshape(n),
+    )
+
+
+def split_by_episode(data: Transitions, fraction: float, generator: torch.Generator) -> tuple[Transitions, Transitions]:
+    """Hold out ``fraction`` of the episodes (at least one) from ``data``: returns (train, held_out)."""
+    episodes = data.episode.unique()
+    if episodes.numel() < 2:
+        raise ValueError("a validation split by episode needs at least 2 episodes, got 1; pass more episodes "
+                         "or an explicit validation set")
+    n_held = max(1, round(fraction * episodes.numel()))
+    held = episodes[torch.randperm(episodes.numel(), generator=generator)[:n_held]]
+    is_held = torch.isin(data.episode, held)
+    return data.select(~is_held), data.select(is_held)

@@ -1,0 +1,276 @@
+"""The contract every detector shares: fit, score, calibrate, predict, save / load, and online stepping.
+
+Detectors follow scikit-learn's conventions: constructor arguments are stored under their own names
+(``get_params``), fitted attributes end in ``_`` (``threshold_``, ``observation_dim_``). A subclass implements
+``_fit(train, validation)`` and ``_score(transitions)``; sequence models also override the online hooks
+``init_state`` / ``score_step`` / ``reset_state`` so that ``OODTransform`` can carry their per-sub-env state.
+
+Non-finite inputs never reach a subclass: their transitions get the score ``+inf`` (and so the flag True).
+
+Example:
+    >>> from torchrl_ood import PEDM
+    >>> PEDM.fit  # doctest: +ELLIPSIS
+    <function ...>
+"""
+from __future__ import annotations
+
+import functools
+import inspect
+import os
+from typing import Any, ClassVar
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from torchrl_ood.checkpoint import CheckpointError, load_tensors, save_tensors
+from torchrl_ood.data import TransitionKeys, Transitions, as_key, read_transitions
+from torchrl_ood.thresholds import compute_threshold
+
+
+class NotFittedError(RuntimeError):
+    """A detector used before ``fit`` (or before ``calibrate`` where a threshold is needed)."""
+
+
+def _init_param_names(cls) -> list[str]:
+    """Named constructor arguments of ``cls`` and of the detector bases its ``**kwargs`` are passed on to."""
+    names: list[str] = []
+    for klass in cls.__mro__:
+        if not (isinstance(klass, type) and issubclass(klass, OODDetector)):
+            continue
+        params = inspect.signature(klass.__init__).parameters
+        names += [p for p, v in params.items() if p != "self" and v.kind not in (v.VAR_POSITIONAL, v.VAR_KEYWORD)
+                  and p not in names]
+        if not any(v.kind == v.VAR_KEYWORD for v in params.values()):
+            break
+    return names
+
+
+class _FitMethod:
+    """``Detector.fit(data, **kw)`` builds a detector from the constructor's share of ``kw`` and fits it;
+    ``detector.fit(data, **kw)`` fits that instance. Both return the fitted detector."""
+
+    def __init__(self, func):
+        self.func = func
+        functools.update_wrapper(self, func)
+
+    def __get__(self, instance, owner):
+        if instance is not None:
+            return functools.partial(self.func, instance)
+
+        @functools.wraps(self.func)
+        def build_and_fit(transitions, **kwargs):
+            params = _init_param_names(owner)
+            init_kwargs = {k: kwargs.pop(k) for k in list(kwargs) if k in params}
+            return self.func(owner(**init_kwargs), transitions, **kwargs)
+
+        return build_and_fit
+
+
+class OODDetector(TensorDictModuleBase):
+    """Base class of all detectors (see the module docstring).
+
+    Args:
+        observation_key, action_key, next_observation_key: where transitions hold s, a, s'.
+        score_key: where ``forward`` writes the score (default ``("next", "ood_score")``).
+    """
+
+    _registry: ClassVar[dict[str, type["OODDetector"]]] = {}
+    #: True for detectors whose score depends on the episode's history (they need time-ordered episodes).
+    sequential: ClassVar[bool] = False
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        OODDetector._registry[cls.__name__] = cls
+
+    def __init__(
+        self,
+        observation_key="observation",
+        action_key="action",
+        next_observation_key=("next", "observation"),
+        score_key=("next", "ood_score"),
+    ):
+        super().__init__()
+        self.observation_key = as_key(observation_key)
+        self.action_key = as_key(action_key)
+        self.next_observation_key = as_key(next_observation_key)
+        self.score_key = as_key(score_key)
+        self.keys = TransitionKeys(self.observation_key, self.action_key, self.next_observation_key)
+        self.in_keys = [self.observation_key, self.action_key, self.next_observation_key]
+        self.out_keys = [self.score_key]
+        self.threshold_: float | None = None
+        self.calibration_: dict | None = None
+        self.observation_dim_: int | None = None
+        self.action_dim_: int | None = None
+
+    # ----------------------------------------------------------------------------------------- parameters
+    def get_params(self) -> dict[str, Any]:
+        """Constructor arguments of this detector (scikit-learn convention), JSON-friendly."""
+        return {name: getattr(self, name) for name in _init_param_names(type(self))}
+
+    @property
+    def is_fitted(self) -> bool:
+        return self.observation_dim_ is not None
+
+    def _require_fitted(self):
+        if not self.is_fitted:
+            raise NotFittedError(f"this {type(self).__name__} is not fitted yet: call fit(transitions) first")
+
+    # ----------------------------------------------------------------------------------------- fitting
+    @_FitMethod
+    def fit(self, transitions: TensorDictBase, validation: TensorDictBase | None = None):
+        """Fit on nominal ``transitions`` (optionally an explicit ``validation`` set for model selection).
+
+        Returns the fitted detector. Raises ``ValueError`` on empty or non-finite data.
+        """
+        train = self._read_for_fit(transitions, "transitions")
+        val = None if validation is None else self._read_for_fit(validation, "validation")
+        if val is not None and val.observation.shape[1:] != train.observation.shape[1:]:
+            raise ValueError("validation and training transitions have different observation dimensions")
+        self.observation_dim_ = train.observation.shape[-1]
+        self.action_dim_ = train.action.shape[-1]
+        try:
+            self._fit(train, val)
+        except BaseException:
+            self.observation_dim_ = self.action_dim_ = None
+            raise
+        return self
+
+    def _read_for_fit(self, td: TensorDictBase, name: str) -> Transitions:
+        data = read_transitions(td, self.keys)
+        if len(data) == 0:
+            raise ValueError(f"cannot fit on empty {name}")
+        bad = ~data.finite_mask()
+        if bad.any():
+            raise ValueError(f"{int(bad.sum())} of {len(data)} {name} contain NaN/Inf in s, a or s'; "
+                             "clean the data before fitting")
+        return data
+
+    def _fit(self, train: Transitions, validation: Transitions | None) -> None:
+        raise NotImplementedError
+
+    # ----------------------------------------------------------------------------------------- scoring
+    def _score(self, data: Transitions) -> torch.Tensor:
+        """Scores [N] of finite transitions; subclasses implement this."""
+        raise NotImplementedError
+
+    def _check_dims(self, data: Transitions):
+        got = (data.observation.shape[-1], data.action.shape[-1])
+        if got != (self.observation_dim_, self.action_dim_):
+            raise ValueError(f"{type(self).__name__} was fitted on observation dim {self.observation_dim_} and "
+                             f"action dim {self.action_dim_}, got observation dim {got[0]} and action dim {got[1]}")
+
+    def _safe_score(self, data: Transitions) -> torch.Tensor:
+        """``_score`` on the finite rows, ``+inf`` on the others and on any non-finite result."""
+        self._check_dims(data)
+        finite = data.finite_mask()
+        scores = torch.full((len(data),), float("inf"))
+        if finite.any():
+            device = self.device
+            clean = Transitions(*(t[finite].to(device) for t in data))
+            with torch.no_grad():
+                scores[finite] = self._score(clean).float().cpu()
+        return torch.where(torch.isnan(scores), torch.full_like(scores, float("inf")), scores)
+
+    @property
+    def device(self) -> torch.device:
+        buffers = list(self.buffers()) + list(self.parameters())
+        return buffers[0].device if buffers else torch.device("cpu")
+
+    def score(self, transitions: TensorDictBase) -> torch.Tensor:
+        """Anomaly score of every transition, shape ``transitions.batch_size`` (float32, higher = more OOD)."""
+        self._require_fitted()
+        data = read_transitions(transitions, self.keys)
+        return self._safe_score(data).reshape(transitions.batch_size)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Write ``score_key`` ([*batch, 1]) into ``tensordict``."""
+        tensordict.set(self.score_key, self.score(tensordict).unsqueeze(-1))
+        return tensordict
+
+    # ----------------------------------------------------------------------------------------- thresholds
+    def calibrate(self, validation: TensorDictBase, rule: str = "max", k: float = 1.5, q: float = 0.99):
+        """Set ``threshold_`` from in-distribution ``validation`` transitions by ``rule`` (see thresholds.py)."""
+        scores = self.score(validation)
+        self.threshold_ = compute_threshold(scores, rule, k=k, q=q)
+        self.calibration_ = {"rule": rule, "k": k, "q": q, "n": int(scores.numel()),
+                             "mean": float(scores.mean()), "max": float(scores.max())}
+        return self
+
+    def predict(self, transitions: TensorDictBase) -> torch.Tensor:
+        """Boolean OOD flags (score > ``threshold_``), shape ``transitions.batch_size``."""
+        if self.threshold_ is None:
+            raise NotFittedError("no threshold: call calibrate(validation, rule=...) first")
+        return self.score(transitions) > self.threshold_
+
+    # ----------------------------------------------------------------------------------------- online
+    def init_state(self, batch_shape: torch.Size) -> torch.Tensor | None:
+        """Per-sub-env state for online scoring (None for detectors without memory)."""
+        return None
+
+    def reset_state(self, state: torch.Tensor | None, mask: torch.Tensor | None) -> torch.Tensor | None:
+        """Reset the state of the sub-envs where ``mask`` [*batch] is True (all of them if ``mask`` is None)."""
+        return state
+
+    def score_step(self, observation, action, next_observation, state=None):
+        """Score one step of a (batched) env: tensors [*batch, dim]; returns (scores [*batch], new state)."""
+        batch = observation.shape[:-1]
+        n = batch.numel()
+        data = Transitions(observation.reshape(n, -1).float(), action.reshape(n, -1).float(),
+                           next_observation.reshape(n, -1).float(), torch.zeros(n, dtype=torch.long))
+        return self._safe_score(data).reshape(batch), state
+
+    # ----------------------------------------------------------------------------------------- compatibility
+    def check_compatible(self, observation_shape: torch.Size | None = None, action_shape: torch.Size | None = None):
+        """Raise ``ValueError`` naming expected and actual dims if an env's specs do not match this detector."""
+        self._require_fitted()
+        for name, shape, expected in (("observation", observation_shape, self.observation_dim_),
+                                      ("action", action_shape, self.action_dim_)):
+            if shape is not None and (len(shape) == 0 or shape[-1] != expected):
+                raise ValueError(f"{type(self).__name__} was fitted on {name} dim {expected}, but the env's "
+                                 f"{name} spec has shape {list(shape)}")
+
+    # ----------------------------------------------------------------------------------------- persistence
+    def _state_tensors(self) -> dict[str, torch.Tensor]:
+        """Tensors that, with ``get_params`` and the fitted dims, restore the detector (default: state_dict)."""
+        return dict(self.state_dict())
+
+    def _load_state_tensors(self, tensors: dict[str, torch.Tensor]) -> None:
+        self.load_state_dict(tensors)
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the fitted detector (weights, normalisation, threshold, keys, dims, version) to ``path``."""
+        self._require_fitted()
+        meta = {
+            "class": type(self).__name__,
+            "params": self.get_params(),
+            "observation_dim": self.observation_dim_,
+            "action_dim": self.action_dim_,
+            "threshold": self.threshold_,
+            "calibration": self.calibration_,
+        }
+        save_tensors(path, self._state_tensors(), kind="ood-detector", metadata=meta)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "OODDetector":
+        """Read a detector written by :meth:`save` (any detector class when called on ``OODDetector``)."""
+        tensors, meta = load_tensors(path, kind="ood-detector")
+        try:
+            name, params = meta["class"], meta["params"]
+            obs_dim, act_dim = int(meta["observation_dim"]), int(meta["action_dim"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise CheckpointError(f"{path}: incomplete detector metadata ({e})") from None
+        klass = OODDetector._registry.get(name)
+        if klass is None:
+            raise CheckpointError(f"{path}: unknown detector class {name!r}; known: {sorted(OODDetector._registry)}")
+        if not issubclass(klass, cls):
+            raise CheckpointError(f"{path}: holds a {name}, not a {cls.__name__}")
+        detector = klass(**params)
+        detector.observation_dim_, detector.action_dim_ = obs_dim, act_dim
+        try:
+            detector._load_state_tensors(tensors)
+        except (RuntimeError, KeyError, ValueError) as e:
+            raise CheckpointError(f"{path}: weights do not match a {name} with these parameters: {e}") from None
+        detector.threshold_ = meta.get("threshold")
+        detector.calibration_ = meta.get("calibration")
+        return detector

@@ -1,0 +1,81 @@
+"""A bootstrapped ensemble of Gaussian MLPs whose weights are held batched as [B, in, out].
+
+All members run in one ``baddbmm`` per layer: no Python loop over members. Each member outputs a mean and a
+log-variance per output dimension; the log-variance is soft-bounded between learnable per-member limits
+(two softplus steps), trained with a small penalty that keeps the bounds tight.
+
+Example:
+    >>> import torch
+    >>> from torchrl_ood.detectors.ensemble import GaussianEnsemble
+    >>> net = GaussianEnsemble(in_dim=4, out_dim=3, hidden=(32, 32), members=5)
+    >>> mean, logvar = net(torch.randn(5, 10, 4))
+    >>> mean.shape, logvar.shape
+    (torch.Size([5, 10, 3]), torch.Size([5, 10, 3]))
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+
+class EnsembleLinear(nn.Module):
+    """``B`` independent linear layers applied to inputs [B, N, in] in one batched matmul."""
+
+    def __init__(self, members: int, in_dim: int, out_dim: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(members, in_dim, out_dim))
+        self.bias = nn.Parameter(torch.zeros(members, 1, out_dim))
+        # Truncated normal with std 1 / (2 sqrt(in)), the PETS initialisation.
+        std = 1.0 / (2.0 * math.sqrt(in_dim))
+        nn.init.trunc_normal_(self.weight, std=std, a=-2 * std, b=2 * std)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class GaussianEnsemble(nn.Module):
+    """``members`` Gaussian MLPs (SiLU) mapping [B, N, in_dim] to (mean, log-variance) [B, N, out_dim] each.
+
+    With ``probabilistic=False`` the members are deterministic: the log-variance is the constant 0 and training
+    reduces to mean squared error (the ablation of the paper's Fig. 2).
+    """
+
+    def __init__(self, in_dim: int, out_dim: int, hidden: Sequence[int] = (200, 200, 200, 200), members: int = 5,
+                 probabilistic: bool = True):
+        super().__init__()
+        self.members, self.out_dim, self.probabilistic = members, out_dim, probabilistic
+        widths = [in_dim, *hidden]
+        self.hidden = nn.ModuleList(EnsembleLinear(members, a, b) for a, b in zip(widths[:-1], widths[1:]))
+        self.head = EnsembleLinear(members, widths[-1], 2 * out_dim if probabilistic else out_dim)
+        self.max_logvar = nn.Parameter(torch.full((members, 1, out_dim), 0.5))
+        self.min_logvar = nn.Parameter(torch.full((members, 1, out_dim), -10.0))
+
+    @property
+    def layers(self) -> list[EnsembleLinear]:
+        return [*self.hidden, self.head]
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        for layer in self.hidden:
+            x = F.silu(layer(x))
+        out = self.head(x)
+        if not self.probabilistic:
+            return out, torch.zeros_like(out)
+        mean, raw_logvar = out.split(self.out_dim, dim=-1)
+        logvar = self.max_logvar - F.softplus(self.max_logvar - raw_logvar)
+        logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
+        return mean, logvar
+
+    def loss(self, x: torch.Tensor, target: torch.Tensor, weight_decay: Sequence[float]) -> torch.Tensor:
+        """Gaussian NLL (eq. 2) summed over members + log-variance bound penalty + per-layer L2."""
+        mean, logvar = self(x)
+        if self.probabilistic:
+            nll = ((mean - target).square() * torch.exp(-logvar) + logvar).mean(dim=(1, 2)).sum()
+            nll = nll + 0.01 * (self.max_logvar.sum() - self.min_logvar.sum())
+        else:
+            nll = (mean - target).square().mean(dim=(1, 2)).sum()
+        l2 = sum(wd * layer.weight.square().sum() / 2 for wd, layer in zip(weight_decay, self.layers))
+        return nll + l2
