@@ -111,9 +111,9 @@ def read_transitions(td: TensorDictBase, keys: TransitionKeys) -> Transitions:
         raise ValueError(f"observation {list(obs.shape)} and next observation {list(nxt.shape)} shapes differ")
     n = batch.numel()
     return Transitions(
-        obs.reshape(n, -1).float(),
-        act.reshape(n, -1).float(),
-        nxt.reshape(n, -1).float(),
+        obs.reshape(n, obs.shape[-1]).float(),
+        act.reshape(n, act.shape[-1]).float(),
+        nxt.reshape(n, nxt.shape[-1]).float(),
         episode_ids(td).reshape(n),
     )
 
