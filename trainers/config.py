@@ -1,0 +1,165 @@
+"""The TD3 run configuration: one dataclass, per-task defaults in ``trainers/configs/<task>.json``.
+
+Example:
+    >>> from torchrl_ood.trainers.config import TD3Config
+    >>> cfg = TD3Config.for_task("cartpole", total_frames=500)
+    >>> cfg.task, cfg.total_frames, cfg.batch_size
+    ('cartpole', 500, 256)
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+
+
+@dataclass
+class TD3Config:
+    """Everything a TD3 run depends on. Saved as ``config.json`` in every run directory.
+
+    Defaults are the standard TD3 settings (Fujimoto et al. 2018, author code): 256x256 ReLU MLPs, Adam 3e-4,
+    batch 256, gamma 0.99, tau 0.005, policy delay 2, target noise 0.2 clipped at 0.5 and exploration noise
+    N(0, 0.1), both scaled by the action bound; one gradient step per collected frame.
+
+    Example:
+        >>> TD3Config(task="reacher", total_frames=1000).update_to_data
+        1.0
+    """
+
+    task: str = "cartpole"
+    """Task name of the suite (``torchrl_ood.envs.TASKS``)."""
+    seed: int = 0
+    """Seed of torch, the replay-buffer sampler and the envs (eval env uses ``seed + 10_000``)."""
+    total_frames: int = 100_000
+    """Environment frames to collect in total (the run may stop earlier on ``max_minutes``)."""
+    max_minutes: float | None = None
+    """Wall-clock budget of this process in minutes; the run stops cleanly, checkpoints and exports when reached."""
+    init_random_frames: int = 5_000
+    """Frames of uniformly random actions before the policy acts (and before any gradient step)."""
+    frames_per_batch: int = 100
+    """Frames the collector gathers between two rounds of gradient steps."""
+    update_to_data: float = 1.0
+    """Gradient steps per collected frame (``frames_per_batch * update_to_data`` steps per round)."""
+    batch_size: int = 256
+    """Replay minibatch size."""
+    buffer_size: int = 1_000_000
+    """Replay buffer capacity (``LazyTensorStorage``)."""
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    """Hidden layer widths of the actor and of each critic."""
+    actor_lr: float = 3e-4
+    """Adam learning rate of the actor."""
+    critic_lr: float = 3e-4
+    """Adam learning rate of the two critics."""
+    gamma: float = 0.99
+    """Discount factor."""
+    tau: float = 0.005
+    """Polyak factor of the target networks (``SoftUpdate``)."""
+    policy_delay: int = 2
+    """Critic steps per actor (and target) step."""
+    policy_noise: float = 0.2
+    """Target-policy smoothing noise std, as a fraction of the action bound."""
+    noise_clip: float = 0.5
+    """Clip of the target-policy noise, as a fraction of the action bound."""
+    exploration_noise: float = 0.1
+    """Std of the Gaussian exploration noise (``AdditiveGaussianModule``), as a fraction of the action bound."""
+    loss_function: str = "l2"
+    """Critic regression loss of ``TD3Loss`` (TD3 uses the squared error)."""
+    eval_every: int = 10_000
+    """Frames between two deterministic evaluations."""
+    eval_episodes: int = 5
+    """Episodes per periodic evaluation (the final model card uses 10)."""
+    checkpoint_every: int = 10_000
+    """Frames between two atomic resumable checkpoints (a killed run loses at most this many)."""
+    logger: str = "csv"
+    """``"csv"`` (default), ``"tensorboard"`` or ``"none"``."""
+    num_threads: int = 1
+    """``torch.set_num_threads`` of the run (1 on a shared 2-core machine)."""
+    progress: bool = True
+    """Show a tqdm progress bar (frames, last return, frames/s)."""
+    out_dir: str = "runs/td3"
+    """Run directory: ``config.json``, ``checkpoint.pt``, ``best_actor.safetensors``, logs."""
+    tags: dict[str, Any] = field(default_factory=dict)
+    """Free-form notes stored with the config."""
+
+    @classmethod
+    def for_task(cls, task: str, **overrides: Any) -> "TD3Config":
+        """Defaults, then ``configs/<task>.json`` (when present), then ``overrides``.
+
+        Example:
+            >>> TD3Config.for_task("halfcheetah").init_random_frames
+            10000
+        """
+        from torchrl_ood.envs import get_task
+
+        get_task(task)  # clear error for unknown tasks
+        values: dict[str, Any] = {}
+        path = CONFIG_DIR / f"{task}.json"
+        if path.is_file():
+            values.update(json.loads(path.read_text()))
+        values.update({k: v for k, v in overrides.items() if v is not None})
+        values["task"] = task
+        return cls.from_dict(values)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> "TD3Config":
+        """Build from a dict (e.g. a saved ``config.json``); unknown keys raise ``ValueError``.
+
+        Example:
+            >>> TD3Config.from_dict({"task": "reacher"}).task
+            'reacher'
+        """
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(values) - names
+        if unknown:
+            raise ValueError(f"unknown TD3Config fields {sorted(unknown)}; valid: {sorted(names)}")
+        values = dict(values)
+        if "hidden_sizes" in values:
+            values["hidden_sizes"] = tuple(int(h) for h in values["hidden_sizes"])
+        cfg = cls(**values)
+        cfg.validate()
+        return cfg
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` on inconsistent settings.
+
+        Example:
+            >>> TD3Config(batch_size=0).validate()
+            Traceback (most recent call last):
+            ...
+            ValueError: batch_size must be >= 1, got 0
+        """
+        for name in ("total_frames", "frames_per_batch", "batch_size", "buffer_size", "policy_delay",
+                     "eval_every", "checkpoint_every", "eval_episodes", "num_threads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.init_random_frames < 0:
+            raise ValueError(f"init_random_frames must be >= 0, got {self.init_random_frames}")
+        if self.logger not in ("csv", "tensorboard", "none"):
+            raise ValueError(f"logger must be 'csv', 'tensorboard' or 'none', got {self.logger!r}")
+        if self.max_minutes is not None and self.max_minutes <= 0:
+            raise ValueError(f"max_minutes must be > 0, got {self.max_minutes}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-serialisable dict of all fields.
+
+        Example:
+            >>> TD3Config().to_dict()["gamma"]
+            0.99
+        """
+        d = dataclasses.asdict(self)
+        d["hidden_sizes"] = list(self.hidden_sizes)
+        return d
+
+    def save(self, path: str | Path) -> None:
+        """Write the config as JSON to ``path``.
+
+        Example:
+            >>> import tempfile, os
+            >>> TD3Config().save(os.path.join(tempfile.mkdtemp(), "config.json"))
+        """
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")

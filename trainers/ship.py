@@ -1,0 +1,180 @@
+"""Turn a finished TD3 run into a shipped policy: evaluate, write weights + model card, rebuild docs/policies.md.
+
+The best-evaluation and the final actor of the run are both evaluated over 10 deterministic episodes on a fresh
+env (seed 20_000); the better one becomes ``trainers/policies/<task>.safetensors`` (actor weights only) with its
+model card ``trainers/policies/<task>.json``. ``docs/policies.md`` collects all cards.
+
+Example:
+    $ python -m torchrl_ood.trainers.ship --task cartpole --run runs/td3-cartpole-s0
+    $ python -m torchrl_ood.trainers.ship --docs-only
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+from pathlib import Path
+
+import torch
+
+from torchrl_ood.trainers.loader import ACTOR_KIND, POLICY_DIR, load_policy
+
+DOCS = Path(__file__).resolve().parent.parent / "docs" / "policies.md"
+EVAL_SEED = 20_000
+EVAL_EPISODES = 10
+
+#: Published TD3 returns we compare against, with their source and how comparable they are to our setting.
+REFERENCES: dict[str, dict] = {
+    "cartpole": {"return": 1000.0, "source": "Fujimoto et al. 2018 (TD3), InvertedPendulum-v1, 1000-step episodes",
+                 "comparable": 200.0,
+                 "note": "reward 1 per step while upright; our horizon is 200 steps, so the maximum (=solved) is 200."},
+    "halfcheetah": {"return": 9636.95, "source": "Fujimoto et al. 2018 (TD3), HalfCheetah-v1, 1M frames "
+                    "(9636.95 +- 859.07); gymnasium v4/v5 reference runs report similar ~9-10k at 1M",
+                    "comparable": 9636.95, "note": "same 1000-step horizon; we train for far fewer frames."},
+    "hopper": {"return": 3564.07, "source": "Fujimoto et al. 2018 (TD3), Hopper-v1, 1M frames (3564.07 +- 114.74)",
+               "comparable": 3564.07, "note": "same 1000-step horizon; we train for far fewer frames."},
+    "reacher": {"return": -3.60, "source": "Fujimoto et al. 2018 (TD3), Reacher-v1, 50-step episodes "
+                "(-3.60 +- 0.56)", "comparable": None,
+                "note": "our episodes are 150 steps (paper horizon), not 50: the 50-step cost is mostly incurred "
+                        "while moving to the target, so a solved 150-step episode should land around -4 to -7 "
+                        "(our estimate, not a published number)."},
+    "pusher": {"return": -58.0, "source": "PEDM paper Table 7 nominal TD3 policy, PETS Pusher variant, 150 steps "
+               "(different env version and reward scale: indicative only)", "comparable": None,
+               "note": "no published TD3 number for gymnasium Pusher-v5 that we know of; random actions score "
+                       "roughly -150 to -200 over 150 steps here, a policy that pushes the puck to the goal "
+                       "around -30 to -60 (our estimate)."},
+    "dm-cartpole": {"return": 1000.0, "source": "dm-control cartpole/balance maximum per 1000 steps; TD3/DDPG-style "
+                    "agents on states reach ~990-1000 (DMC benchmark tables, e.g. Tassa et al. 2018 D4PG/DDPG; "
+                    "approximate)", "comparable": 200.0,
+                    "note": "our horizon is 200 steps, so ~200 (reward <= 1 per step) is the solved score."},
+}
+
+
+def _evaluate(task: str, path: Path) -> tuple[float, float, list[float]]:
+    from torchrl_ood.envs import get_task, make_env
+    from torchrl_ood.trainers.td3 import evaluate
+
+    env = make_env(task, seed=EVAL_SEED)
+    policy = load_policy(task, path=path, env=env)
+    return evaluate(env, policy, EVAL_EPISODES, get_task(task).horizon)
+
+
+def ship(task: str, run_dir: str | Path, policy_dir: Path = POLICY_DIR) -> dict:
+    """Evaluate the run's actors, write ``<policy_dir>/<task>.safetensors`` + ``.json`` and return the card.
+
+    Example:
+        >>> card = ship("cartpole", "runs/td3-cartpole-s0")  # doctest: +SKIP
+    """
+    from torchrl_ood.checkpoint import load_tensors, save_tensors
+
+    torch.set_num_threads(1)
+    run_dir = Path(run_dir)
+    result = json.loads((run_dir / "result.json").read_text())
+    config = json.loads((run_dir / "config.json").read_text())
+    candidates = {}
+    for name in ("best_actor", "final_actor"):
+        p = run_dir / f"{name}.safetensors"
+        if p.is_file():
+            candidates[name] = (_evaluate(task, p), p)
+    choice = max(candidates, key=lambda k: candidates[k][0][0])
+    (mean, std, returns), path = candidates[choice]
+    tensors, meta = load_tensors(path, kind=ACTOR_KIND)
+    ref = REFERENCES.get(task, {})
+    comparable = ref.get("comparable")
+    card = {
+        "task": task, "env_id": meta.get("env_id"), "horizon": meta.get("horizon"),
+        "algorithm": "TD3 (torchrl_ood.trainers.td3: TorchRL Collector, TD3Loss, SoftUpdate, AdditiveGaussianModule)",
+        "actor": choice, "frames": int(meta.get("frames", 0)), "total_frames_trained": int(result["frames"]),
+        "gradient_steps": int(result["updates"]), "wall_time_s": round(float(result["wall_time_s"]), 1),
+        "wall_time_min": round(float(result["wall_time_s"]) / 60, 1),
+        "machine": f"2-core shared CPU ({platform.processor() or platform.machine()}), no GPU",
+        "threads": int(config.get("num_threads", 1)), "torch": torch.__version__,
+        "eval_episodes": EVAL_EPISODES, "eval_seed": EVAL_SEED, "eval_deterministic": True,
+        "eval_return_mean": round(mean, 3), "eval_return_std": round(std, 3),
+        "eval_returns": [round(r, 3) for r in returns],
+        "other_actor_eval": {k: round(v[0][0], 3) for k, v in candidates.items() if k != choice},
+        "stopped": result.get("stopped"), "seed": int(config.get("seed", 0)), "config": config,
+        "reference": ref,
+        "gap_to_reference": (None if comparable is None else round(mean - comparable, 3)),
+        "gap_to_reference_pct": (None if not comparable else round(100.0 * (mean - comparable) / abs(comparable), 1)),
+    }
+    meta = dict(meta)
+    meta.update({"eval_return_mean": mean, "eval_return_std": std, "eval_episodes": EVAL_EPISODES,
+                 "frames": card["frames"]})
+    policy_dir.mkdir(parents=True, exist_ok=True)
+    save_tensors(policy_dir / f"{task}.safetensors", tensors, kind=ACTOR_KIND, metadata=meta)
+    (policy_dir / f"{task}.json").write_text(json.dumps(card, indent=2) + "\n")
+    return card
+
+
+def write_docs(policy_dir: Path = POLICY_DIR, out: Path = DOCS) -> None:
+    """Rebuild ``docs/policies.md`` from all model cards in ``policy_dir``.
+
+    Example:
+        >>> write_docs()  # doctest: +SKIP
+    """
+    cards = [json.loads(p.read_text()) for p in sorted(policy_dir.glob("*.json"))]
+    lines = ["# Shipped TD3 policies (model cards)", "",
+             "Trained with `torchrl-ood train-policy` (`torchrl_ood.trainers.td3`), one torch thread, on a 2-core "
+             "shared CPU without GPU, under a wall-clock budget: far fewer frames than the 1M of the published "
+             "numbers. Returns are the mean ± std over 10 deterministic episodes (eval seed 20000) at the task's "
+             "horizon. Load one with `torchrl_ood.trainers.load_policy(task)`; the JSON card next to each "
+             "`.safetensors` file in `trainers/policies/` has the full config.", "",
+             "| task | env | horizon | frames | wall time | eval return (10 ep.) | published TD3 | gap |",
+             "|---|---|---|---|---|---|---|---|"]
+    for c in cards:
+        ref = c.get("reference") or {}
+        gap = "n/a (not comparable)" if c.get("gap_to_reference") is None else (
+            f"{c['gap_to_reference']:+.1f} ({c['gap_to_reference_pct']:+.1f} %) vs {ref.get('comparable')}")
+        lines.append(f"| {c['task']} | {c['env_id']} | {c['horizon']} | {c['frames']:,} | {c['wall_time_min']} min | "
+                     f"{c['eval_return_mean']:.1f} ± {c['eval_return_std']:.1f} | {ref.get('return', 'n/a')} | {gap} |")
+    lines.append("")
+    for c in cards:
+        ref = c.get("reference") or {}
+        cfg = c["config"]
+        lines += [f"## {c['task']} ({c['env_id']}, horizon {c['horizon']})", "",
+                  f"- Frames: {c['frames']:,} (the shipped actor is the `{c['actor']}` of a run of "
+                  f"{c['total_frames_trained']:,} frames, {c['gradient_steps']:,} gradient steps; stopped by "
+                  f"{c['stopped']})",
+                  f"- Wall time: {c['wall_time_min']} min on {c['machine']}, {c['threads']} torch thread(s), "
+                  f"torch {c['torch']}",
+                  f"- Eval return: {c['eval_return_mean']:.2f} ± {c['eval_return_std']:.2f} over 10 deterministic "
+                  f"episodes (other actor of the run: {c.get('other_actor_eval')})",
+                  f"- Seed: {c['seed']}; config: hidden {cfg['hidden_sizes']}, batch {cfg['batch_size']}, "
+                  f"lr {cfg['actor_lr']}/{cfg['critic_lr']}, γ {cfg['gamma']}, τ {cfg['tau']}, policy delay "
+                  f"{cfg['policy_delay']}, target noise {cfg['policy_noise']} (clip {cfg['noise_clip']}), exploration "
+                  f"N(0, {cfg['exploration_noise']}) (fractions of the action bound), {cfg['init_random_frames']} "
+                  f"random warm-up frames, {cfg['update_to_data']} update/frame",
+                  f"- Published reference: {ref.get('return')} — {ref.get('source')}",
+                  f"- Comparison: {ref.get('note')}"
+                  + ("" if c.get("gap_to_reference") is None else
+                     f" Gap to the comparable score {ref.get('comparable')}: {c['gap_to_reference']:+.1f} "
+                     f"({c['gap_to_reference_pct']:+.1f} %)."),
+                  ""]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(lines))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI: ``python -m torchrl_ood.trainers.ship --task T --run DIR`` (or ``--docs-only``).
+
+    Example:
+        $ python -m torchrl_ood.trainers.ship --task reacher --run runs/td3-reacher-s0
+    """
+    parser = argparse.ArgumentParser(prog="python -m torchrl_ood.trainers.ship", description=__doc__.splitlines()[0])
+    parser.add_argument("--task")
+    parser.add_argument("--run")
+    parser.add_argument("--docs-only", action="store_true")
+    args = parser.parse_args(argv)
+    if not args.docs_only:
+        if not (args.task and args.run):
+            parser.error("--task and --run are required (or --docs-only)")
+        card = ship(args.task, args.run)
+        print(json.dumps({k: card[k] for k in ("task", "frames", "wall_time_min", "eval_return_mean",
+                                                "eval_return_std", "gap_to_reference")}, indent=2))
+    write_docs()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
