@@ -98,8 +98,10 @@ def test_non_finite_transitions_score_inf(fitted_pedm, pendulum_data):
 def test_fit_bad_input(pendulum_data):
     with pytest.raises(ValueError, match="empty"):
         PEDM.fit(pendulum_data[:, :0], **TINY)
+    one_episode = pendulum_data[0].clone()
+    one_episode["next", "done"].zero_()
     with pytest.raises(ValueError, match="at least 2 episodes"):
-        PEDM.fit(pendulum_data[0], **TINY)
+        PEDM.fit(one_episode, **TINY)
     bad = pendulum_data.clone()
     bad["action"][0, 0] = float("nan")
     with pytest.raises(ValueError, match="NaN"):
