@@ -128,6 +128,9 @@ def test_action_noise_bad_std():
 def test_action_on_dummy_data_without_env():
     t = ActionOffset(1.0, schedule=InjectionSchedule(step=1))
     td = TensorDict({"action": torch.zeros(3, 2)}, batch_size=[3])
+    with pytest.raises(RuntimeError, match="has not seen a reset"):
+        t.inv(td)
+    t._reset(td, td.empty())
     assert torch.equal(t.inv(td)["action"], torch.zeros(3, 2))  # step 0 < onset: unchanged
     t._step(td, TensorDict({}, batch_size=[3]))
     assert torch.equal(t.inv(td)["action"], torch.ones(3, 2))  # no env, no spec: not clipped
@@ -141,3 +144,12 @@ def test_specs_and_nested_rollout_keeps_policy_action():
     actions = fixed_actions(5, 7)
     out = rollout(outer, actions)
     assert torch.equal(out["action"], actions)
+
+
+def test_action_in_replay_buffer_is_a_clear_error():
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+    rb = ReplayBuffer(storage=LazyTensorStorage(10))
+    rb.append_transform(ActionOffset(0.1))
+    with pytest.raises(RuntimeError, match="replay buffer"):
+        rb.extend(TensorDict({"action": torch.zeros(4, 2)}, batch_size=[4]))

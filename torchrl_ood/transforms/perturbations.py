@@ -170,14 +170,6 @@ class ScheduledPerturbation(Transform):
     def magnitude(self) -> float:
         return self.schedule.magnitude
 
-    def set_container(self, container) -> None:
-        if not isinstance(container, (EnvBase, Compose)):
-            raise TypeError(
-                f"{type(self).__name__} perturbs an environment step; it cannot be used in "
-                f"{type(container).__name__} (e.g. a replay buffer). Append it to a TransformedEnv."
-            )
-        super().set_container(container)
-
     # ---- per-sub-env state -------------------------------------------------------------------------------
     def _ensure_state(self, batch_size: torch.Size) -> None:
         if self._clock is not None and self._clock.shape == batch_size:
@@ -286,6 +278,11 @@ class _ActionPerturbation(ScheduledPerturbation):
             if self.missing_tolerance:
                 return tensordict
             raise KeyError(f"{type(self).__name__}: {self.action_key!r} not found in {tensordict}")
+        if self._clock is None:
+            raise RuntimeError(
+                f"{type(self).__name__} perturbs the actions of environment steps and has not seen a reset: append "
+                "it to a TransformedEnv (it does not apply to stored data, e.g. in a replay buffer)"
+            )
         active = self.active(tensordict.batch_size)
         mask = active.reshape(*active.shape, *([1] * (action.ndim - active.ndim))).to(action.device)
         perturbed = self._perturb_action(action)
