@@ -41,7 +41,7 @@ PHYSICS_CASES = {
     "mass_all": ("halfcheetah", lambda s: BodyMassFactor(1.5, schedule=s)),
     "mass_named": ("halfcheetah", lambda s: BodyMassFactor(2.0, bodies=["torso", "ffoot"], schedule=s)),
     "force": ("halfcheetah", lambda s: ExternalForce("ffoot", (-15, 0, 0, 0, 0, 0), schedule=s)),
-    "friction": ("halfcheetah", lambda s: PhysicsParameter("geom_friction", 0.1, index=("floor", 0),
+    "friction": ("halfcheetah", lambda s: PhysicsParameter("geom_friction", 0.1, index=(slice(None), 0),
                                                            operation="scale", schedule=s)),
     "gear": ("halfcheetah", lambda s: PhysicsParameter("actuator_gear", 2.0, index=(slice(None), 0),
                                                        operation="scale", schedule=s)),
@@ -125,6 +125,18 @@ def test_locked_axis_force_is_a_no_op():
                 actions)["next", "observation"]
     assert (z - ref).abs().max() < 1e-5
     assert (y - ref).abs().max() > 0.1
+
+
+def test_named_index():
+    env = TransformedEnv(make_env("halfcheetah"), PhysicsParameter("geom_friction", 0.25, index=("floor", 0)),
+                         auto_unwrap=False)
+    model, _ = mujoco_physics(env)
+    floor = model.geom("floor").id
+    nominal = model.geom_friction.copy()
+    env.rollout(2)
+    expected = nominal.copy()
+    expected[floor, 0] = 0.25
+    np.testing.assert_array_equal(model.geom_friction, expected)
 
 
 def test_physics_inside_compose_binds_at_reset():

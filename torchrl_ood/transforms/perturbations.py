@@ -657,7 +657,8 @@ class PhysicsParameter(_ModelFieldPerturbation):
     Any numeric field of ``MjModel`` (``"geom_friction"``, ``"actuator_gear"``, ``"dof_damping"``, ...) or of
     ``MjModel.opt`` (``"opt.gravity"``, ``"opt.wind"``, ``"opt.timestep"``), optionally at an index. The first index
     of a per-object field may be a name (``("floor", 0)`` for ``geom_friction``). Derived constants are
-    recomputed after the change (without disturbing the state), as for :class:`BodyMassFactor`.
+    recomputed after the change (without disturbing the state), as for :class:`BodyMassFactor`. MuJoCo combines
+    the frictions of two touching geoms with a max by default: to make a floor slippery, lower every geom's friction.
 
     Args:
         field: the model field.
@@ -668,7 +669,7 @@ class PhysicsParameter(_ModelFieldPerturbation):
 
     Example:
         >>> low_gravity = PhysicsParameter("opt.gravity", -4.9, index=2)
-        >>> slippery = PhysicsParameter("geom_friction", 0.2, index=("floor", 0), operation="scale")
+        >>> slippery = PhysicsParameter("geom_friction", 0.2, index=(slice(None), 0), operation="scale")
         >>> env = TransformedEnv(GymEnv("HalfCheetah-v5"), slippery)
     """
 
