@@ -1,0 +1,73 @@
+"""Run a policy for whole episodes, nominal or monitored under a perturbation, and measure detection.
+
+Example:
+    >>> from torchrl_ood.envs import make_env
+    >>> from torchrl_ood.evaluation import collect_episodes
+    >>> data = collect_episodes(make_env("cartpole", seed=0), None, episodes=2)
+    >>> data["collector", "traj_ids"].unique().tolist()
+    [0, 1]
+"""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase, TransformedEnv
+
+from torchrl_ood import metrics
+from torchrl_ood.detectors.base import OODDetector
+from torchrl_ood.envs import get_task, make_env
+from torchrl_ood.transforms.ood import OODTransform
+
+
+def run_episode(env: EnvBase, policy, max_steps: int | None = None) -> TensorDictBase:
+    """One episode from a fresh reset (until done or ``max_steps``, default the env's horizon); batch [T]."""
+    steps = max_steps or int(getattr(env, "_max_episode_steps", 0) or 10_000)
+    with torch.no_grad():
+        return env.rollout(steps, policy, break_when_any_done=True)
+
+
+def collect_episodes(env: EnvBase, policy, episodes: int, max_steps: int | None = None) -> TensorDictBase:
+    """``episodes`` consecutive episodes as one flat [N] TensorDict with ``("collector", "traj_ids")``."""
+    runs = []
+    for i in range(episodes):
+        ep = run_episode(env, policy, max_steps)
+        ep.set(("collector", "traj_ids"), torch.full(ep.batch_size, i, dtype=torch.long))
+        runs.append(ep)
+    return torch.cat(runs)
+
+
+def split_episodes(data: TensorDictBase, validation_episodes: int) -> tuple[TensorDictBase, TensorDictBase]:
+    """Split a :func:`collect_episodes` batch by episode: the last ``validation_episodes`` go to validation."""
+    ids = data["collector", "traj_ids"]
+    first_val = ids.max() + 1 - validation_episodes
+    if validation_episodes < 1 or first_val < 1:
+        raise ValueError(f"need at least {validation_episodes + 1} episodes to hold out {validation_episodes}")
+    return data[ids < first_val], data[ids >= first_val]
+
+
+def monitored_episodes(task: str, scenario: str | None, severity: str, detector: OODDetector, policy,
+                       episodes: int, seed: int = 0, injection=None) -> list[TensorDictBase]:
+    """Episodes of ``task`` under ``scenario`` with ``detector`` monitoring through :class:`OODTransform`."""
+    env = TransformedEnv(make_env(task, scenario, severity, seed=seed, injection=injection), OODTransform(detector),
+                         auto_unwrap=False)
+    horizon = get_task(task).horizon
+    return [run_episode(env, policy, horizon) for _ in range(episodes)]
+
+
+def detection_metrics(runs: list[TensorDictBase]) -> dict:
+    """Pooled AUROC / AP / FPR95 and per-episode alarm statistics of monitored, labelled episodes."""
+    scores = torch.cat([r["next", "ood_score"].flatten() for r in runs])
+    labels = torch.cat([r["next", "ood_label"].flatten() for r in runs])
+    flags = [r["next", "ood_flag"].flatten() for r in runs]
+    onsets = []
+    for r in runs:
+        hit = r["next", "ood_label"].flatten().nonzero()
+        onsets.append(int(hit[0]) if hit.numel() else None)
+    return {
+        "auroc": metrics.auroc(scores, labels),
+        "ap": metrics.average_precision(scores, labels),
+        "fpr95": metrics.fpr_at_tpr(scores, labels),
+        "f1": metrics.f1(torch.cat(flags), labels),
+        "return": float(torch.stack([r["next", "reward"].sum() for r in runs]).mean()),
+        **metrics.episode_alarm_stats(flags, onsets),
+    }
