@@ -9,8 +9,7 @@ from torchrl_ood.thresholds import compute_threshold
 
 def _brute_force_errors(mean, var, target, noise):
     particles = mean.unsqueeze(2) + var.sqrt().unsqueeze(2) * noise.unsqueeze(1)  # [B, N, K, D]
-    errors = (particles - target.unsqueeze(0).unsqueeze(2)).square().mean(-1)  # [B, N, K]
-    return errors.permute(1, 0, 2).reshape(target.shape[0], -1)
+    return (particles - target.unsqueeze(0).unsqueeze(2)).square().mean(-1)  # [B, N, K]
 
 
 def test_particle_errors_match_explicit_particles():
@@ -29,12 +28,12 @@ def test_particle_errors_never_negative_under_cancellation():
 
 @pytest.mark.parametrize("how,expected", [("min", 1.0), ("max", 4.0), ("mean", 2.5), ("median", 2.0)])
 def test_aggregations(how, expected):
-    errors = torch.tensor([[4.0, 1.0, 3.0, 2.0]])
+    errors = torch.tensor([[[4.0, 1.0]], [[3.0, 2.0]]])  # 2 members, 1 transition, 2 particles
     assert aggregate(errors, how).item() == pytest.approx(expected)
 
 
 def test_quantile_aggregation_and_unknown():
-    errors = torch.arange(101.0).unsqueeze(0)
+    errors = torch.arange(101.0).reshape(1, 1, 101)
     assert aggregate(errors, "quantile", q=0.9).item() == pytest.approx(90.0)
     with pytest.raises(ValueError, match="valid: min"):
         aggregate(errors, "mode")

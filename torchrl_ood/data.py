@@ -65,11 +65,7 @@ class Transitions(NamedTuple):
 
     def finite_mask(self) -> torch.Tensor:
         """True for transitions whose s, a and s' are all finite."""
-        return (
-            torch.isfinite(self.observation).all(-1)
-            & torch.isfinite(self.action).all(-1)
-            & torch.isfinite(self.next_observation).all(-1)
-        )
+        return torch.isfinite(torch.cat([self.observation, self.action, self.next_observation], -1)).all(-1)
 
 
 def episode_ids(td: TensorDictBase) -> torch.Tensor:

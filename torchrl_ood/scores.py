@@ -18,7 +18,7 @@ Example:
     >>> mean, var, target = torch.zeros(5, 3, 4), torch.ones(5, 3, 4), torch.zeros(3, 4)
     >>> errors = particle_errors(mean, var, target, torch.randn(5, 200, 4))
     >>> errors.shape, aggregate(errors, "min").shape
-    (torch.Size([3, 1000]), torch.Size([3]))
+    (torch.Size([5, 3, 200]), torch.Size([3]))
 """
 from __future__ import annotations
 
@@ -30,31 +30,34 @@ AGGREGATIONS = ("min", "mean", "median", "max", "quantile")
 SCORES = ("sampling", "pdf", "cdf", "variance")
 
 
-def particle_errors(mean: torch.Tensor, var: torch.Tensor, target: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
-    """Mean squared error of every particle ``mean + sqrt(var) * noise`` to ``target``: [N, B*K] (eq. 5)."""
+def particle_errors(mean: torch.Tensor, var: torch.Tensor, target: torch.Tensor, noise: torch.Tensor,
+                    noise_sq: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean squared error of every particle ``mean + sqrt(var) * noise`` to ``target``: [B, N, K] (eq. 5).
+
+    ``noise_sq`` (= ``noise ** 2``) may be passed precomputed.
+    """
     residual = target.unsqueeze(0) - mean  # [B, N, D]
-    std = var.sqrt()
-    dim = target.shape[-1]
+    noise_sq = noise.square() if noise_sq is None else noise_sq
     sq_norm = residual.square().sum(-1, keepdim=True)  # [B, N, 1]
-    cross = torch.bmm(residual * std, noise.transpose(1, 2))  # [B, N, K]
-    spread = torch.bmm(var, noise.square().transpose(1, 2))  # [B, N, K]
+    spread = torch.baddbmm(sq_norm, var, noise_sq.transpose(1, 2))  # |r|^2 + (s^2).e^2, [B, N, K]
+    errors = torch.baddbmm(spread, residual * var.sqrt(), noise.transpose(1, 2), alpha=-2.0)
     # Rounding can push a tiny true error below zero when |r|^2 dominates; errors are non-negative by definition.
-    errors = ((sq_norm - 2.0 * cross + spread) / dim).clamp_min_(0.0)
-    return errors.permute(1, 0, 2).reshape(target.shape[0], -1)
+    return errors.div_(target.shape[-1]).clamp_min_(0.0)
 
 
 def aggregate(errors: torch.Tensor, how: str = "min", q: float = 0.5) -> torch.Tensor:
-    """Aggregate per-particle errors [N, P] to one score per transition [N] (eq. 6)."""
+    """Aggregate per-particle errors [B, N, K] (members, transitions, particles) to one score each [N] (eq. 6)."""
     if how == "min":
-        return errors.amin(-1)
+        return errors.amin(dim=(0, 2))
     if how == "mean":
-        return errors.mean(-1)
-    if how == "median":
-        return errors.median(-1).values
+        return errors.mean(dim=(0, 2))
     if how == "max":
-        return errors.amax(-1)
+        return errors.amax(dim=(0, 2))
+    flat = errors.transpose(0, 1).reshape(errors.shape[1], -1)
+    if how == "median":
+        return flat.median(-1).values
     if how == "quantile":
-        return torch.quantile(errors, q, dim=-1)
+        return torch.quantile(flat, q, dim=-1)
     raise ValueError(f"unknown aggregation {how!r}; valid: {', '.join(AGGREGATIONS)}")
 
 

@@ -161,16 +161,26 @@ class OODDetector(TensorDictModuleBase):
                              f"action dim {self.action_dim_}, got observation dim {got[0]} and action dim {got[1]}")
 
     def _safe_score(self, data: Transitions) -> torch.Tensor:
-        """``_score`` on the finite rows, ``+inf`` on the others and on any non-finite result."""
+        """``_score`` of every transition, ``+inf`` where s, a or s' is non-finite or the score is NaN.
+
+        Non-finite rows are zeroed rather than indexed out, and only when there are any: a single online step
+        costs a handful of tensor ops beyond the model itself.
+        """
         self._check_dims(data)
+        device = self.device
+        if data.observation.device != device:
+            data = Transitions(*(t.to(device) for t in data[:3]), data.episode)
         finite = data.finite_mask()
-        scores = torch.full((len(data),), float("inf"))
-        if finite.any():
-            device = self.device
-            clean = Transitions(*(t[finite].to(device) for t in data))
-            with torch.no_grad():
-                scores[finite] = self._score(clean).float().cpu()
-        return torch.where(torch.isnan(scores), torch.full_like(scores, float("inf")), scores)
+        all_finite = bool(finite.all())
+        if not all_finite:
+            keep = finite.unsqueeze(-1)
+            data = Transitions(*(torch.nan_to_num(t * keep, nan=0.0, posinf=0.0, neginf=0.0) for t in data[:3]),
+                               data.episode)
+        with torch.no_grad():
+            scores = self._score(data).float()
+        if not all_finite or bool(torch.isnan(scores).any()):
+            scores = torch.where(finite & ~torch.isnan(scores), scores, float("inf"))
+        return scores.cpu()
 
     @property
     def device(self) -> torch.device:

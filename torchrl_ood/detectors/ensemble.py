@@ -59,9 +59,10 @@ class GaussianEnsemble(nn.Module):
         return [*self.hidden, self.head]
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        # Layers are applied through their tensors, not their modules' __call__: this runs once per env step.
         for layer in self.hidden:
-            x = F.silu(layer(x))
-        out = self.head(x)
+            x = F.silu(torch.baddbmm(layer.bias, x, layer.weight))
+        out = torch.baddbmm(self.head.bias, x, self.head.weight)
         if not self.probabilistic:
             return out, torch.zeros_like(out)
         mean, raw_logvar = out.split(self.out_dim, dim=-1)

@@ -124,6 +124,7 @@ class PEDM(OODDetector):
         self.register_buffer("delta_std", torch.ones(obs_dim))
         noise_gen = torch.Generator().manual_seed(self.seed + 1)
         self.register_buffer("noise", torch.randn(self.members, self.particles, obs_dim, generator=noise_gen))
+        self.register_buffer("noise_sq", self.noise.square(), persistent=False)
 
     def _inputs(self, data: Transitions) -> torch.Tensor:
         return (torch.cat([data.observation, data.action], -1) - self.input_mean) / self.input_std
@@ -206,9 +207,9 @@ class PEDM(OODDetector):
 
     # ----------------------------------------------------------------------------------------- scoring
     def particle_errors(self, data: Transitions) -> torch.Tensor:
-        """Per-particle squared errors [N, B*K] (eq. 5), e.g. to plot the paper's Fig. 1."""
+        """Per-particle squared errors [B, N, K] (eq. 5), e.g. to plot the paper's Fig. 1."""
         mean, var = self.predict_delta(data)
-        return particle_errors(mean, var, self._targets(data), self.noise)
+        return particle_errors(mean, var, self._targets(data), self.noise, self.noise_sq)
 
     def _score_chunk(self, data: Transitions) -> torch.Tensor:
         if self.scoring == "sampling":
@@ -230,4 +231,5 @@ class PEDM(OODDetector):
     def _load_state_tensors(self, tensors):
         self._build(self.observation_dim_, self.action_dim_)
         self.load_state_dict(tensors)
+        self.noise_sq.copy_(self.noise.square())
         self.net.eval()

@@ -500,6 +500,11 @@ class _PhysicsPerturbation(ScheduledPerturbation):
 
     def _bind(self) -> None:
         if self._model is None:
+            if self.parent is None:
+                raise RuntimeError(
+                    f"{type(self).__name__} edits the physics of the MuJoCo env it is appended to: use it in a "
+                    "TransformedEnv over a GymEnv / DMControlEnv"
+                )
             self._model, self._data = mujoco_physics(self.parent)
             self._validate()
 
@@ -511,6 +516,7 @@ class _PhysicsPerturbation(ScheduledPerturbation):
         return tensordict
 
     def _prepare(self, active: torch.Tensor) -> None:
+        self._bind()
         if bool(active.any()):
             if not self._applied:
                 self._engage()
