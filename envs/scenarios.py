@@ -179,19 +179,72 @@ def get_scenario(task: str, scenario: str, severity: str = "severe") -> Scenario
     return SCENARIOS[task, scenario, severity]
 
 
+def trajectory_deviation(scenario: Scenario, steps: int = 50, seed: int = 0) -> float:
+    """How much a scenario moves the trajectory: max |obs - nominal obs| over ``steps`` steps (or until either
+    episode ends), perturbed from the first step, same seed and same fixed actions (uniform in ±0.3, seeded).
+
+    Example:
+        >>> trajectory_deviation(get_scenario("halfcheetah", "force", "severe"))  # doctest: +SKIP
+        1.23...
+    """
+    import torch
+
+    from torchrl_ood.envs.tasks import make_env
+
+    def replay(actions):
+        step = iter(range(len(actions)))
+        return lambda td: td.set("action", actions[next(step)].clone())
+
+    nominal = make_env(scenario.task, seed=seed)
+    g = torch.Generator().manual_seed(seed + 1)
+    actions = (torch.rand(steps, nominal.action_spec.shape[-1], generator=g) * 2 - 1) * 0.3
+    ref = nominal.rollout(steps, replay(actions))["next", "observation"]
+    env = make_env(scenario.task, scenario.scenario, scenario.severity, seed=seed, injection=0)
+    obs = env.rollout(steps, replay(actions))["next", "observation"]
+    n = min(len(ref), len(obs))
+    return (obs[:n] - ref[:n]).abs().max().item()
+
+
+def scenarios_markdown() -> str:
+    """The scenario catalogue as a markdown table (one row per task and scenario, minor and severe side by side)."""
+    lines = ["| task | scenario | kind | minor | severe |", "|---|---|---|---|---|"]
+    for task in dict.fromkeys(s.task for s in SCENARIOS.values()):
+        for name in _ORDER:
+            levels = {s.severity: s for s in list_scenarios(task, name)}
+            if levels:
+                kind = next(iter(levels.values())).kind
+                cells = [_format_parameters(levels[v].parameters) if v in levels else "-" for v in SEVERITIES]
+                lines.append(f"| {task} | {name} | {kind} | {cells[0]} | {cells[1]} |")
+    return "\n".join(lines)
+
+
 # ---- CLI: `torchrl-ood scenarios` --------------------------------------------------------------------------
 def _format_parameters(parameters: dict) -> str:
     return ", ".join(f"{k}={v}" for k, v in parameters.items()) or "-"
 
 
 def _cli(args) -> int:
-    rows = list_scenarios(args.task, args.scenario, args.severity)
-    if args.json:
-        print(json.dumps([{"task": s.task, "scenario": s.scenario, "severity": s.severity, "kind": s.kind,
-                           "parameters": s.parameters} for s in rows], indent=2))
+    import torch
+
+    torch.set_num_threads(1)
+    if args.markdown:
+        print(scenarios_markdown())
         return 0
-    header = ("task", "scenario", "severity", "kind", "parameters")
-    table = [header] + [(s.task, s.scenario, s.severity, s.kind, _format_parameters(s.parameters)) for s in rows]
+    rows = list_scenarios(args.task, args.scenario, args.severity)
+    deviations = [f"{trajectory_deviation(s):.3g}" for s in rows] if args.deviation else None
+    if args.json:
+        records = [{"task": s.task, "scenario": s.scenario, "severity": s.severity, "kind": s.kind,
+                    "parameters": s.parameters} for s in rows]
+        for r, d in zip(records, deviations or []):
+            r["deviation"] = float(d)
+        print(json.dumps(records, indent=2))
+        return 0
+    header = ("task", "scenario", "severity", "kind") + (("deviation",) if deviations else ()) + ("parameters",)
+    table = [header] + [
+        (s.task, s.scenario, s.severity, s.kind) + ((deviations[i],) if deviations else ())
+        + (_format_parameters(s.parameters),)
+        for i, s in enumerate(rows)
+    ]
     widths = [max(len(r[i]) for r in table) for i in range(len(header) - 1)]
     for r in table:
         print("  ".join(c.ljust(w) for c, w in zip(r[:-1], widths)) + "  " + r[-1])
@@ -206,4 +259,8 @@ def register_cli(subparsers) -> None:
     p.add_argument("--scenario", help="only this scenario")
     p.add_argument("--severity", choices=SEVERITIES, help="only this severity")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.add_argument("--markdown", action="store_true", help="print the whole catalogue as a markdown table")
+    p.add_argument("--deviation", action="store_true",
+                   help="also run each scenario (perturbed from step 0, 50 fixed actions) and print the largest "
+                        "observation deviation from the nominal trajectory")
     p.set_defaults(func=_cli)

@@ -163,3 +163,12 @@ def test_cli_lists_every_scenario(capsys):
     args.func(args)
     out = capsys.readouterr().out
     assert "force" in out and "body1" in out and "(0.0, -5.0, 0.0, 0.0, 0.0, 0.0)" in out
+
+
+def test_docs_page_lists_the_catalogue():
+    from pathlib import Path
+
+    from torchrl_ood.envs.scenarios import scenarios_markdown
+
+    page = Path(__file__).resolve().parents[1] / "docs" / "perturbations.md"
+    assert scenarios_markdown() in page.read_text()

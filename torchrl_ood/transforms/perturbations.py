@@ -77,7 +77,7 @@ class InjectionSchedule:
     Example:
         >>> sched = InjectionSchedule(low=2, horizon=1000, seed=0)
         >>> sched.onsets(torch.tensor([0, 1]), torch.tensor([0, 0])).tolist()  # two sub-envs, first episode
-        [..., ...]
+        [850, 523]
         >>> InjectionSchedule(step=10).onsets(torch.tensor([0]), torch.tensor([3])).tolist()
         [10]
     """
@@ -142,7 +142,7 @@ def _scaled_factor(factor: float, magnitude: float) -> float:
 class ScheduledPerturbation(Transform):
     """Base of every perturbation: per-sub-env step clocks, onsets from an :class:`InjectionSchedule`, labels.
 
-    Subclasses act through three hooks, each given bool masks over the batch: ``_on_reset(mask)`` after the
+    Subclasses act through three hooks, given bool masks over the batch: ``_on_reset(mask)`` after the
     sub-envs in ``mask`` were reset, ``_perturb_next(next_tensordict, active)`` on the step output (sensor
     corruption), ``_prepare(active)`` before the next transition of the sub-envs in ``active`` (physics), and
     :meth:`active` tells whether the current transition is perturbed (actions).
