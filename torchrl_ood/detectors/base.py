@@ -160,27 +160,39 @@ class OODDetector(TensorDictModuleBase):
             raise ValueError(f"{type(self).__name__} was fitted on observation dim {self.observation_dim_} and "
                              f"action dim {self.action_dim_}, got observation dim {got[0]} and action dim {got[1]}")
 
-    def _safe_score(self, data: Transitions) -> torch.Tensor:
-        """``_score`` of every transition, ``+inf`` where s, a or s' is non-finite or the score is NaN.
-
-        Non-finite rows are zeroed rather than indexed out, and only when there are any: a single online step
-        costs a handful of tensor ops beyond the model itself.
-        """
+    def _finite_inputs(self, data: Transitions) -> tuple[Transitions, torch.Tensor | None]:
+        """``data`` on the detector's device with non-finite rows zeroed, and the mask of finite rows (None when
+        all rows are finite). Rows are zeroed rather than indexed out, so sequence models keep their time steps."""
         self._check_dims(data)
         device = self.device
         if data.observation.device != device:
             data = Transitions(*(t.to(device) for t in data[:3]), data.episode)
         finite = data.finite_mask()
-        all_finite = bool(finite.all())
-        if not all_finite:
-            keep = finite.unsqueeze(-1)
-            data = Transitions(*(torch.nan_to_num(t * keep, nan=0.0, posinf=0.0, neginf=0.0) for t in data[:3]),
-                               data.episode)
-        with torch.no_grad():
-            scores = self._score(data).float()
-        if not all_finite or bool(torch.isnan(scores).any()):
-            scores = torch.where(finite & ~torch.isnan(scores), scores, float("inf"))
+        if bool(finite.all()):
+            return data, None
+        keep = finite.unsqueeze(-1)
+        data = Transitions(*(torch.nan_to_num(t * keep, nan=0.0, posinf=0.0, neginf=0.0) for t in data[:3]),
+                           data.episode)
+        return data, finite
+
+    @staticmethod
+    def _guard_scores(scores: torch.Tensor, finite: torch.Tensor | None) -> torch.Tensor:
+        """``scores`` as float32 on CPU, ``+inf`` where the input was non-finite or the score is NaN."""
+        scores = scores.float()
+        if finite is not None or bool(torch.isnan(scores).any()):
+            ok = ~torch.isnan(scores) if finite is None else finite & ~torch.isnan(scores)
+            scores = torch.where(ok, scores, float("inf"))
         return scores.cpu()
+
+    def _safe_score(self, data: Transitions) -> torch.Tensor:
+        """``_score`` of every transition, ``+inf`` where s, a or s' is non-finite or the score is NaN.
+
+        Only when there are non-finite rows does this cost more than a handful of tensor ops beyond the model.
+        """
+        data, finite = self._finite_inputs(data)
+        with torch.no_grad():
+            scores = self._score(data)
+        return self._guard_scores(scores, finite)
 
     @property
     def device(self) -> torch.device:
@@ -227,8 +239,19 @@ class OODDetector(TensorDictModuleBase):
         batch = observation.shape[:-1]
         n = batch.numel()
         data = Transitions(observation.reshape(n, -1).float(), action.reshape(n, -1).float(),
-                           next_observation.reshape(n, -1).float(), torch.zeros(n, dtype=torch.long))
-        return self._safe_score(data).reshape(batch), state
+                           next_observation.reshape(n, -1).float(), torch.arange(n))
+        data, finite = self._finite_inputs(data)
+        with torch.no_grad():
+            scores, state = self._score_step(data, state)
+        return self._guard_scores(scores, finite).reshape(batch), state
+
+    def _score_step(self, data: Transitions, state):
+        """Scores [n] of one step of n sub-envs (finite rows, ``episode`` = sub-env index) and the new state.
+
+        Memoryless detectors score the step like any batch; sequence models advance ``state`` (as made by
+        ``init_state``: [*batch, ...]) by one step.
+        """
+        return self._score(data), state
 
     # ----------------------------------------------------------------------------------------- compatibility
     def check_compatible(self, observation_shape: torch.Size | None = None, action_shape: torch.Size | None = None):
