@@ -153,3 +153,10 @@ def test_action_in_replay_buffer_is_a_clear_error():
     rb.append_transform(ActionOffset(0.1))
     with pytest.raises(RuntimeError, match="replay buffer"):
         rb.extend(TensorDict({"action": torch.zeros(4, 2)}, batch_size=[4]))
+
+
+def test_action_parameter_shape_checked_when_appended():
+    with pytest.raises(ValueError, match=r"offset of shape \(3,\) does not fit the action of shape \(6,\)"):
+        TransformedEnv(make_env("halfcheetah"), ActionOffset([0.1, 0.2, 0.3]), auto_unwrap=False)
+    per_dim = TransformedEnv(make_env("halfcheetah"), ActionFactor([1.0] * 5 + [2.0]), auto_unwrap=False)
+    check_env_specs(per_dim)

@@ -172,3 +172,17 @@ def test_docs_page_lists_the_catalogue():
 
     page = Path(__file__).resolve().parents[1] / "docs" / "perturbations.md"
     assert scenarios_markdown() in page.read_text()
+
+
+def test_seeded_scenario_rollouts_replay_exactly():
+    def run(seed):
+        env = make_env("pusher", "action_noise", seed=seed)
+        torch.manual_seed(seed)
+        return env.rollout(300, break_when_any_done=False)  # two episodes, each with its own drawn onset
+
+    a, b, c = run(3), run(3), run(4)
+    for key in [("next", "observation"), ("next", "ood_label"), "action"]:
+        assert torch.equal(a[key], b[key])
+    assert not torch.equal(a["next", "ood_label"], c["next", "ood_label"])
+    first, second = a["next", "ood_label"][:150, 0], a["next", "ood_label"][150:, 0]
+    assert first.any() and second.any() and not torch.equal(first, second)

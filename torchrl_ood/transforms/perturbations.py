@@ -271,6 +271,7 @@ class _ActionPerturbation(ScheduledPerturbation):
         super().__init__(schedule=schedule, in_keys_inv=[action_key], out_keys_inv=[action_key])
         self.action_key = action_key
         self.clip = clip
+        self._bounds = None  # (low, high) of the action spec, () if unbounded; read at the first step
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get(self.action_key, None)
@@ -292,13 +293,31 @@ class _ActionPerturbation(ScheduledPerturbation):
         return tensordict
 
     def _clip(self, action: torch.Tensor) -> torch.Tensor:
-        parent = self.parent
-        if parent is None:
+        if self._bounds is None:
+            parent = self.parent
+            spec = parent.full_action_spec[self.action_key] if parent is not None else None
+            self._bounds = (spec.space.low, spec.space.high) if isinstance(spec, Bounded) else ()
+        if not self._bounds:
             return action
-        spec = parent.full_action_spec[self.action_key]
-        if isinstance(spec, Bounded):
-            return action.clamp(spec.space.low.to(action.device), spec.space.high.to(action.device))
-        return action
+        low, high = self._bounds
+        return action.clamp(low.to(action.device), high.to(action.device))
+
+    def set_container(self, container) -> None:
+        super().set_container(container)
+        parent = self.parent
+        if parent is not None:
+            shape = parent.full_action_spec[self.action_key].shape
+            for name, value in self._parameters_to_check():
+                try:
+                    torch.broadcast_shapes(value.shape, shape)
+                except RuntimeError:
+                    raise ValueError(
+                        f"{type(self).__name__}: {name} of shape {tuple(value.shape)} does not fit the action of "
+                        f"shape {tuple(shape)}"
+                    ) from None
+
+    def _parameters_to_check(self) -> list[tuple[str, torch.Tensor]]:
+        return []
 
     def _perturb_action(self, action: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
@@ -325,6 +344,9 @@ class ActionOffset(_ActionPerturbation):
     def _perturb_action(self, action):
         return action + self.magnitude * self.offset.to(action)
 
+    def _parameters_to_check(self):
+        return [("offset", self.offset)]
+
     def _describe(self):
         return f"offset={self.offset.tolist()}"
 
@@ -347,6 +369,9 @@ class ActionFactor(_ActionPerturbation):
 
     def _perturb_action(self, action):
         return action * (1.0 + self.magnitude * (self.factor.to(action) - 1.0))
+
+    def _parameters_to_check(self):
+        return [("factor", self.factor)]
 
     def _describe(self):
         return f"factor={self.factor.tolist()}"
@@ -377,6 +402,9 @@ class ActionNoise(_ActionPerturbation):
     def _perturb_action(self, action):
         eps = torch.randn(action.shape, generator=self.generator, dtype=action.dtype).to(action.device)
         return action + self.magnitude * (self.mean + self.std.to(action) * eps)
+
+    def _parameters_to_check(self):
+        return [("std", self.std)]
 
     def _describe(self):
         return f"mean={self.mean}, std={self.std.tolist()}"
