@@ -13,6 +13,7 @@ import importlib
 
 _COMMAND_MODULES = [
     "torchrl_ood.demo",
+    "torchrl_ood.benchmarks",
     "torchrl_ood.trainers.td3",
     "torchrl_ood.envs.scenarios",
 ]

@@ -59,9 +59,11 @@ class GaussianEnsemble(nn.Module):
         return [*self.hidden, self.head]
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        # Layers are applied through their tensors, not their modules' __call__: this runs once per env step.
+        # Layers are applied through their tensors, not their modules' __call__ (this runs once per env step),
+        # and activations in place when no gradient is needed.
+        inplace = not torch.is_grad_enabled()
         for layer in self.hidden:
-            x = F.silu(torch.baddbmm(layer.bias, x, layer.weight))
+            x = F.silu(torch.baddbmm(layer.bias, x, layer.weight), inplace=inplace)
         out = torch.baddbmm(self.head.bias, x, self.head.weight)
         if not self.probabilistic:
             return out, torch.zeros_like(out)
