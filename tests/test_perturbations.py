@@ -1,4 +1,4 @@
-"""Perturbation transforms: schedule, labels, action perturbations (bit-identity before the onset, policy action kept)."""
+"""Perturbation transforms: schedule, labels, action perturbations (bit-identical before the onset, policy action kept)."""
 import pytest
 import torch
 from tensordict import TensorDict

@@ -1,5 +1,4 @@
 """Physics perturbations: onset bit-identity, nominal physics restored at reset, clear errors on bad input."""
-import mujoco
 import numpy as np
 import pytest
 import torch
@@ -85,8 +84,8 @@ def test_physics_onset_and_restore(name):
 
 
 def test_mass_scales_inertia_and_keeps_state():
-    env = TransformedEnv(make_env("halfcheetah"), BodyMassFactor(1.5, bodies="torso", schedule=InjectionSchedule(step=3)),
-                         auto_unwrap=False)
+    mass_factor = BodyMassFactor(1.5, bodies="torso", schedule=InjectionSchedule(step=3))
+    env = TransformedEnv(make_env("halfcheetah"), mass_factor, auto_unwrap=False)
     model, data = mujoco_physics(env)
     mass, inertia, subtree = model.body_mass.copy(), model.body_inertia.copy(), model.body_subtreemass.copy()
     env.set_seed(0)
@@ -186,3 +185,16 @@ def test_env_without_mujoco_is_a_clear_error():
 def test_batched_env_is_a_clear_error():
     with pytest.raises(TypeError, match="inside each worker's env factory"):
         TransformedEnv(SerialEnv(2, lambda: make_env("cartpole")), ExternalForce("pole", (1, 0, 0, 0, 0, 0)))
+
+
+def test_clone_binds_to_its_new_env():
+    first = TransformedEnv(make_env("halfcheetah"), BodyMassFactor(2.0, schedule=InjectionSchedule(step=1)),
+                           auto_unwrap=False)
+    first.rollout(2)
+    second = TransformedEnv(make_env("halfcheetah"), first.transform.clone(), auto_unwrap=False)
+    nominal = mujoco_physics(make_env("halfcheetah"))[0].body_mass.copy()
+    second.rollout(2)
+    np.testing.assert_array_equal(mujoco_physics(second)[0].body_mass, nominal * 2.0)
+    first.reset()  # the first env restores its own model only (and perturbs it again after one step)
+    np.testing.assert_array_equal(mujoco_physics(first)[0].body_mass, nominal)
+    np.testing.assert_array_equal(mujoco_physics(second)[0].body_mass, nominal * 2.0)

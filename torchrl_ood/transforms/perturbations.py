@@ -142,8 +142,8 @@ def _scaled_factor(factor: float, magnitude: float) -> float:
 class ScheduledPerturbation(Transform):
     """Base of every perturbation: per-sub-env step clocks, onsets from an :class:`InjectionSchedule`, labels.
 
-    Subclasses act through three hooks, given bool masks over the batch: ``_on_reset(mask)`` after the
-    sub-envs in ``mask`` were reset, ``_perturb_next(next_tensordict, active)`` on the step output (sensor
+    Subclasses act through three hooks, given bool masks over the batch: ``_on_reset(mask, tensordict_reset)``
+    after the sub-envs in ``mask`` were reset, ``_perturb_next(next_tensordict, active)`` on the step output (sensor
     corruption), ``_prepare(active)`` before the next transition of the sub-envs in ``active`` (physics), and
     :meth:`active` tells whether the current transition is perturbed (actions).
 
@@ -162,9 +162,24 @@ class ScheduledPerturbation(Transform):
         if schedule is not None and not isinstance(schedule, InjectionSchedule):
             raise TypeError(f"schedule must be an InjectionSchedule, got {type(schedule).__name__}")
         self.schedule = schedule if schedule is not None else _always()
+        self._init_state()
+
+    def _init_state(self) -> None:
+        """Per-env state, fresh in a new transform and in a clone (subclasses extend it)."""
         self._clock: torch.Tensor | None = None  # steps since reset, per sub-env
         self._onset: torch.Tensor | None = None
         self._episode: torch.Tensor | None = None
+
+    def clone(self):
+        """A copy with the same parameters and schedule, detached from any env, with fresh state and RNG copies."""
+        copy = super().clone()
+        copy._init_state()
+        for name, value in vars(copy).items():
+            if isinstance(value, torch.Generator):
+                generator = torch.Generator()
+                generator.set_state(value.get_state())
+                setattr(copy, name, generator)
+        return copy
 
     @property
     def magnitude(self) -> float:
@@ -180,10 +195,13 @@ class ScheduledPerturbation(Transform):
         self._new_episodes(torch.ones(batch_size, dtype=torch.bool))
 
     def _new_episodes(self, mask: torch.Tensor) -> None:
-        self._clock[mask] = 0
-        self._episode[mask] += 1
+        # out of place: a clone never shares these tensors
+        self._clock = torch.where(mask, 0, self._clock)
+        self._episode = self._episode + mask.long()
         index = torch.arange(mask.numel()).reshape(mask.shape)[mask]
-        self._onset[mask] = self.schedule.onsets(index, self._episode[mask])
+        onset = self._onset.clone()
+        onset[mask] = self.schedule.onsets(index, self._episode[mask])
+        self._onset = onset
 
     def active(self, batch_size: torch.Size | None = None) -> torch.Tensor:
         """Bool mask over the batch: is the transition about to be taken perturbed?"""
@@ -218,9 +236,9 @@ class ScheduledPerturbation(Transform):
         self._write_label(next_tensordict, active)
         stepped = tensordict.get("_step", None)
         if stepped is None:
-            self._clock += 1
+            self._clock = self._clock + 1
         else:
-            self._clock += stepped.to("cpu").reshape(batch_size).long()
+            self._clock = self._clock + stepped.to("cpu").reshape(batch_size).long()
         self._prepare(self.active())
         return next_tensordict
 
@@ -271,6 +289,9 @@ class _ActionPerturbation(ScheduledPerturbation):
         super().__init__(schedule=schedule, in_keys_inv=[action_key], out_keys_inv=[action_key])
         self.action_key = action_key
         self.clip = clip
+
+    def _init_state(self) -> None:
+        super()._init_state()
         self._bounds = None  # (low, high) of the action spec, () if unbounded; read at the first step
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -368,7 +389,7 @@ class ActionFactor(_ActionPerturbation):
         self.factor = torch.as_tensor(factor, dtype=torch.float32)
 
     def _perturb_action(self, action):
-        return action * (1.0 + self.magnitude * (self.factor.to(action) - 1.0))
+        return action * _scaled_factor(self.factor.to(action), self.magnitude)
 
     def _parameters_to_check(self):
         return [("factor", self.factor)]
@@ -517,6 +538,9 @@ class _PhysicsPerturbation(ScheduledPerturbation):
 
     def __init__(self, *, schedule: InjectionSchedule | None = None):
         super().__init__(schedule=schedule)
+
+    def _init_state(self) -> None:
+        super()._init_state()
         self._model = None
         self._data = None
         self._applied = False
@@ -820,6 +844,9 @@ class _SensorPerturbation(ScheduledPerturbation):
         self.observation_key = observation_key
         self.generator = torch.Generator()
         self.generator.manual_seed(int(torch.randint(2**62, ()).item()) if seed is None else int(seed))
+
+    def _init_state(self) -> None:
+        super()._init_state()
         self._mask: torch.Tensor | None = None  # [*batch, D] dims affected in the current episode
 
     def _check_dims(self, size: int) -> None:
@@ -854,6 +881,7 @@ class _SensorPerturbation(ScheduledPerturbation):
         else:
             k = max(1, round(self.fraction * size))
             fresh.scatter_(1, torch.rand(n, size, generator=self.generator).argsort(-1)[:, :k], True)
+        self._mask = self._mask.clone()
         self._mask[reset] = fresh
 
     def _on_reset(self, mask, tensordict_reset):
