@@ -4,7 +4,7 @@ import json
 
 import pytest
 import torch
-from torchrl.envs import TransformedEnv, check_env_specs
+from torchrl.envs import Transform, TransformedEnv, check_env_specs
 
 from torchrl_ood.envs import TASKS, get_scenario, list_scenarios, make_env
 from torchrl_ood.envs.scenarios import SEMANTIC_SCENARIOS, SENSOR_SCENARIOS, register_cli
@@ -186,3 +186,38 @@ def test_seeded_scenario_rollouts_replay_exactly():
     assert not torch.equal(a["next", "ood_label"], c["next", "ood_label"])
     first, second = a["next", "ood_label"][:150, 0], a["next", "ood_label"][150:, 0]
     assert first.any() and second.any() and not torch.equal(first, second)
+
+
+class ActionRecorder(Transform):
+    """Records the action its _step sees: what an OODTransform in its place would score."""
+
+    def __init__(self):
+        super().__init__()
+        self.seen = []
+
+    def _step(self, tensordict, next_tensordict):
+        self.seen.append(tensordict["action"].clone())
+        return next_tensordict
+
+
+@pytest.mark.parametrize("scenario", ["action_offset", "action_factor", "action_noise"])
+def test_appended_monitor_sees_the_policy_action(scenario):
+    env = make_env("halfcheetah", scenario, seed=0, injection=0)
+    recorder = ActionRecorder()
+    env.append_transform(recorder)
+    actions = actions_for("halfcheetah", 10)
+    out = env.rollout(10, ReplayPolicy(actions))
+    assert torch.equal(torch.stack(recorder.seen), actions)
+    assert torch.equal(out["action"], actions)
+    assert out["next", "ood_label"].all()
+    assert (out["next", "observation"] != nominal_obs("halfcheetah")[:10]).any()  # the physics got another action
+
+
+def test_with_the_ood_transform(fitted_pedm):
+    from torchrl_ood import OODTransform
+
+    env = make_env("cartpole", "action_offset", seed=0, injection=3).append_transform(OODTransform(fitted_pedm))
+    check_env_specs(env)
+    out = env.rollout(10, ReplayPolicy(actions_for("cartpole", 10)))
+    assert {"ood_label", "ood_score", "ood_flag"} <= set(out["next"].keys())
+    assert out["next", "ood_label"][:3].sum() == 0 and out["next", "ood_label"][3:].all()
