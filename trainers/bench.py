@@ -37,7 +37,7 @@ def _mlp(inp: int, out: int, hidden: tuple[int, ...]) -> nn.Sequential:
 
 
 def plain_td3(task_name: str, frames: int, warmup: int, batch_size: int = 256, hidden=(256, 256),
-              seed: int = 0) -> dict:
+              seed: int = 0, return_actor: bool = False) -> dict:
     """A plain TD3 loop (gymnasium + torch only), 1 gradient step per frame. Returns timing figures.
 
     Example:
@@ -119,8 +119,11 @@ def plain_td3(task_name: str, frames: int, warmup: int, batch_size: int = 256, h
                             pt.lerp_(p, 0.005)
             t_update += time.monotonic() - tu
     wall = time.monotonic() - t0
-    return {"frames": n, "updates": updates, "wall_s": wall, "fps": n / wall,
-            "update_ms": 1000 * t_update / max(updates, 1), "collect_fps": n / t_collect}
+    out = {"frames": n, "updates": updates, "wall_s": wall, "fps": n / wall,
+           "update_ms": 1000 * t_update / max(updates, 1), "collect_fps": n / t_collect}
+    if return_actor:
+        out["actor"] = lambda o: pi(actor, o)
+    return out
 
 
 def ours_td3(task_name: str, frames: int, warmup: int, batch_size: int = 256, hidden=(256, 256),
