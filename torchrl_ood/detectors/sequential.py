@@ -1,0 +1,286 @@
+"""Sequential detection: accumulate any per-step detector's evidence over an episode (CUSUM, EWMA, window mean).
+
+A per-step detector judges each transition alone; a perturbation that raises the score only a little per step
+is then lost in the nominal spread. :class:`SequentialDetector` wraps a fitted per-step detector ("the base"),
+standardises its log-score on nominal data,
+
+    z_t = (log(score_t + eps) - mu) / sigma,
+
+and turns the stream z_1, z_2, ... of one episode into a statistic that grows under a sustained shift:
+
+- ``"cusum"`` (Page's one-sided CUSUM): S_t = max(0, S_{t-1} + z_t - drift), S_0 = 0. ``drift`` is the
+  per-step allowance: a shift of the mean of z larger than ``drift`` makes S grow linearly, so the delay is
+  about threshold / (shift - drift) steps; under nominal data S stays near 0.
+- ``"ewma"``: E_t = (1 - alpha) E_{t-1} + alpha z_t, E_0 = 0.
+- ``"window"``: the mean of the last ``window`` values of z (missing values before the episode's start count
+  as 0, the nominal mean). ``window=1`` is the per-step detector itself (its score, monotonically
+  re-expressed), which makes it easy to calibrate a per-step detector the same way for a fair comparison.
+
+The statistic is the detector's score, so it plugs into everything built on :class:`OODDetector`:
+``OODTransform`` keeps its state per sub-env and resets it with the episode (including partial resets of
+batched envs); offline, ``score(td)`` runs over each episode in time order and equals the online values.
+
+Time order offline: episodes are found as everywhere in the package (``("collector", "traj_ids")`` or rows of
+[E, T] split at ``("next", "done")``, see :func:`torchrl_ood.data.episode_ids`), and the transitions of one
+episode must appear in time order (as in ``env.rollout`` outputs and collector batches; not in a shuffled
+replay-buffer sample).
+
+Calibration to a false-alarm probability per episode. ``calibrate(nominal, rule="episode_false_alarm",
+target=0.05)`` takes the maximum of the statistic over each nominal episode and sets the threshold to the
+ceil((n + 1)(1 - target))-th smallest of the n maxima: for a new nominal episode exchangeable with the
+calibration episodes (same policy, same horizon), the probability that the statistic ever exceeds the
+threshold is then at most ``target`` (the finite-sample, "conformal" form of the (1 - target)-quantile).
+This needs n >= 1/target - 1 episodes (19 for 5 %); with fewer the threshold is the largest maximum and a
+warning says the target is not guaranteed. :meth:`SequentialDetector.false_alarm_rate` reports the achieved
+rate on held-out nominal episodes. The rate is per episode, so it depends on the episode length: calibrate on
+episodes as long as the ones you will monitor. Fit ``mu``/``sigma`` and calibrate on nominal episodes the base
+was *not* trained on (its training scores are optimistic).
+
+Safety: a non-finite per-step score (the base's ``+inf`` for a NaN/Inf input) makes the statistic ``+inf`` at
+that step, so the step is flagged; CUSUM and EWMA then stay ``+inf`` (latched) until the episode is reset, the
+window mean for ``window`` steps. No NaN is ever produced.
+
+Example:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from torchrl_ood import PEDM, SequentialDetector
+    >>> def episodes(n, seed):
+    ...     g = torch.Generator().manual_seed(seed)
+    ...     obs, act = torch.randn(n, 50, 3, generator=g), torch.randn(n, 50, 1, generator=g)
+    ...     return TensorDict({"observation": obs, "action": act, "next": {"observation": obs + 0.1 * act}}, [n, 50])
+    >>> pedm = PEDM.fit(episodes(4, 0), hidden=(16,), max_epochs=2, particles=20, progress=False)
+    >>> cusum = SequentialDetector(pedm, statistic="cusum", drift=0.5).fit(episodes(20, 1))
+    >>> cusum = cusum.calibrate(episodes(20, 2), rule="episode_false_alarm", target=0.05)
+    >>> cusum.score(episodes(2, 3)).shape, 0.0 <= cusum.false_alarm_rate(episodes(20, 4)) <= 1.0
+    (torch.Size([2, 50]), True)
+"""
+from __future__ import annotations
+
+import math
+import warnings
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+
+from torchrl_ood.data import Transitions, episode_ids
+from torchrl_ood.detectors.base import NotFittedError, OODDetector
+
+STATISTICS = ("cusum", "ewma", "window")
+EPISODE_RULE = "episode_false_alarm"
+
+
+class SequentialDetector(OODDetector):
+    """CUSUM / EWMA / sliding-window mean over a fitted per-step detector's standardised log-scores.
+
+    Args:
+        base: the fitted per-step detector (PEDM or a baseline). The dict form is what ``get_params`` returns
+            and checkpoints store (the base's class, parameters, dims and threshold); :meth:`OODDetector.load`
+            uses it, users pass the detector.
+        statistic: ``"cusum"``, ``"ewma"`` or ``"window"`` (see the module docstring).
+        drift: CUSUM's per-step allowance k, in nominal standard deviations of the log-score (>= 0).
+        alpha: EWMA's weight of the newest step, in (0, 1].
+        window: length of the sliding window (>= 1).
+        log_scores: standardise log(score + eps) (True; needs non-negative scores) or the raw score.
+        eps: added before the log, so that a zero score stays finite.
+
+    Fitted attributes: ``location_`` and ``scale_`` (mean and standard deviation of the nominal per-step
+    log-scores), ``threshold_`` and ``calibration_`` after :meth:`calibrate`.
+
+    Example:
+        >>> from torchrl_ood import SequentialDetector
+        >>> SequentialDetector.fit  # doctest: +ELLIPSIS
+        <function ...>
+    """
+
+    sequential = True
+
+    def __init__(self, base: OODDetector | dict, statistic: str = "cusum", drift: float = 0.5, alpha: float = 0.1,
+                 window: int = 10, log_scores: bool = True, eps: float = 1e-8):
+        pending_dims = None
+        if isinstance(base, dict):
+            base, pending_dims = _base_from_spec(base)
+        if not isinstance(base, OODDetector):
+            raise TypeError(f"base must be a per-step OODDetector (PEDM or a baseline), got {type(base).__name__}")
+        super().__init__(base.observation_key, base.action_key, base.next_observation_key, base.score_key)
+        if statistic not in STATISTICS:
+            raise ValueError(f"unknown statistic {statistic!r}; valid: {', '.join(STATISTICS)}")
+        if not drift >= 0:
+            raise ValueError(f"drift must be >= 0, got {drift}")
+        if not 0 < alpha <= 1:
+            raise ValueError(f"alpha must be in (0, 1], got {alpha}")
+        if int(window) < 1:
+            raise ValueError(f"window must be >= 1, got {window}")
+        if not eps >= 0:
+            raise ValueError(f"eps must be >= 0, got {eps}")
+        self.base = base
+        self.statistic, self.drift, self.alpha, self.window = statistic, float(drift), float(alpha), int(window)
+        self.log_scores, self.eps = bool(log_scores), float(eps)
+        self.location_: float | None = None
+        self.scale_: float | None = None
+        self._pending_base_dims = pending_dims
+
+    # ----------------------------------------------------------------------------------------- parameters
+    def get_params(self) -> dict[str, Any]:
+        """Constructor arguments, JSON-friendly: ``base`` is given as its spec (class, params, dims, threshold)."""
+        b = self.base
+        spec = {"class": type(b).__name__, "params": b.get_params(), "observation_dim": b.observation_dim_,
+                "action_dim": b.action_dim_, "threshold": b.threshold_, "calibration": b.calibration_}
+        return {"base": spec, "statistic": self.statistic, "drift": self.drift, "alpha": self.alpha,
+                "window": self.window, "log_scores": self.log_scores, "eps": self.eps}
+
+    # ----------------------------------------------------------------------------------------- fitting
+    def _fit(self, train: Transitions, validation: Transitions | None) -> None:
+        """``mu`` / ``sigma`` of the base's log-scores on nominal ``train`` (and ``validation``) transitions."""
+        if not self.base.is_fitted:
+            raise NotFittedError(f"the base {type(self.base).__name__} is not fitted: fit it on nominal data first, "
+                                 "then fit the SequentialDetector on other nominal episodes")
+        data = train if validation is None else Transitions(*(torch.cat(pair) for pair in zip(train, validation)))
+        scores = self.base._safe_score(data).double()
+        if not torch.isfinite(scores).all():
+            raise ValueError(f"{int((~torch.isfinite(scores)).sum())} nominal per-step scores are NaN/Inf")
+        if self.log_scores and bool((scores < 0).any()):
+            raise ValueError(f"log_scores=True needs non-negative per-step scores, but {type(self.base).__name__} "
+                             f"gave a minimum of {float(scores.min()):.4g}; use log_scores=False")
+        values = torch.log(scores + self.eps) if self.log_scores else scores
+        if values.numel() < 2:
+            raise ValueError("need at least 2 nominal transitions to standardise the scores")
+        self.location_ = float(values.mean())
+        self.scale_ = max(float(values.std()), 1e-12)
+
+    def _require_fitted(self):
+        super()._require_fitted()
+        if self.location_ is None:
+            raise NotFittedError("this SequentialDetector is not fitted yet: call fit(nominal transitions) first")
+
+    # ----------------------------------------------------------------------------------------- the statistic
+    def _standardise(self, scores: torch.Tensor) -> torch.Tensor:
+        """z of per-step scores (float32); NaN becomes +inf."""
+        values = torch.log(scores + self.eps) if self.log_scores else scores
+        z = (values - self.location_) / self.scale_
+        return torch.where(torch.isnan(z), math.inf, z)
+
+    def _initial_state(self, batch_shape) -> torch.Tensor:
+        width = self.window if self.statistic == "window" else 1
+        return torch.zeros(*batch_shape, width)
+
+    def _advance(self, state: torch.Tensor, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """One step of the statistic for every stream: ``state`` [*b, W], ``z`` [*b] -> (statistic [*b], state)."""
+        if self.statistic == "cusum":
+            state = (state + (z.unsqueeze(-1) - self.drift)).clamp_min(0.0)
+        elif self.statistic == "ewma":
+            state = (1.0 - self.alpha) * state + self.alpha * z.unsqueeze(-1)
+        else:
+            state = torch.cat([state[..., 1:], z.unsqueeze(-1)], -1)
+        state = torch.where(torch.isnan(state), math.inf, state)  # e.g. +inf - inf inside a window
+        return state.mean(-1), state
+
+    # ----------------------------------------------------------------------------------------- offline
+    def _safe_score(self, data: Transitions) -> torch.Tensor:
+        """The statistic of every transition, each episode (``data.episode``) run in its rows' order."""
+        z = self._standardise(self.base._safe_score(data))
+        _, episode = torch.unique(data.episode, return_inverse=True)
+        order = torch.argsort(episode, stable=True)
+        lengths = torch.bincount(episode)
+        starts = lengths.cumsum(0) - lengths
+        step = torch.empty_like(episode)
+        step[order] = torch.arange(len(order)) - starts[episode[order]]
+        padded = torch.zeros(lengths.numel(), int(lengths.max()) if len(order) else 0)
+        padded[episode, step] = z
+        out = torch.empty_like(padded)
+        state = self._initial_state(padded.shape[:1])
+        for t in range(padded.shape[1]):
+            out[:, t], state = self._advance(state, padded[:, t])
+        return self._guard_scores(out[episode, step], None)
+
+    def episode_maxima(self, transitions: TensorDictBase) -> torch.Tensor:
+        """The maximum of the statistic over each episode of ``transitions`` ([n_episodes], in episode-id order)."""
+        scores = self.score(transitions).flatten()
+        _, episode = torch.unique(episode_ids(transitions).flatten(), return_inverse=True)
+        maxima = torch.full((int(episode.max()) + 1 if episode.numel() else 0,), -math.inf)
+        return maxima.scatter_reduce(0, episode, scores, reduce="amax")
+
+    # ----------------------------------------------------------------------------------------- thresholds
+    def calibrate(self, validation: TensorDictBase, rule: str = EPISODE_RULE, target: float = 0.05,
+                  k: float = 1.5, q: float = 0.99):
+        """Set ``threshold_`` from nominal episodes ``validation``.
+
+        ``rule="episode_false_alarm"`` (default): at most a ``target`` share of nominal episodes ever exceed the
+        threshold (see the module docstring); ``calibration_`` records the episodes used and the rate they
+        give. Other rules (``"max"``, ``"quantile"``, ...) act on the per-step values of the statistic as for
+        any detector.
+        """
+        if rule != EPISODE_RULE:
+            return super().calibrate(validation, rule, k=k, q=q)
+        if not 0.0 < target < 1.0:
+            raise ValueError(f"target must be a false-alarm probability in (0, 1), got {target}")
+        maxima = self.episode_maxima(validation).double()
+        n = maxima.numel()
+        if n == 0:
+            raise ValueError("cannot calibrate on zero nominal episodes")
+        if not torch.isfinite(maxima).all():
+            raise ValueError(f"{int((~torch.isfinite(maxima)).sum())} of {n} nominal episodes reach a NaN/Inf "
+                             "statistic: the calibration data holds non-finite values or is not nominal")
+        rank = math.ceil((n + 1) * (1.0 - target))
+        if rank > n:
+            warnings.warn(f"{n} nominal episodes cannot guarantee a false-alarm rate of {target:g} per episode "
+                          f"(needs at least {math.ceil(1.0 / target) - 1}); using the largest episode maximum")
+        self.threshold_ = float(torch.sort(maxima).values[min(rank, n) - 1])
+        self.calibration_ = {"rule": rule, "target": target, "episodes": n,
+                             "false_alarm_rate": float((maxima > self.threshold_).double().mean())}
+        return self
+
+    def false_alarm_rate(self, nominal: TensorDictBase) -> float:
+        """Share of the nominal episodes in ``nominal`` whose statistic ever exceeds ``threshold_``."""
+        if self.threshold_ is None:
+            raise NotFittedError("no threshold: call calibrate(nominal, rule='episode_false_alarm') first")
+        return float((self.episode_maxima(nominal) > self.threshold_).double().mean())
+
+    # ----------------------------------------------------------------------------------------- online
+    def init_state(self, batch_shape: torch.Size):
+        """(base's state, statistic state [*batch, W]) for ``batch_shape`` sub-envs at the start of an episode."""
+        return self.base.init_state(batch_shape), self._initial_state(batch_shape)
+
+    def reset_state(self, state, mask: torch.Tensor | None):
+        base_state, own = state
+        base_state = self.base.reset_state(base_state, mask)
+        if mask is None:
+            return base_state, torch.zeros_like(own)
+        return base_state, own.masked_fill(mask.reshape(own.shape[:-1]).unsqueeze(-1).cpu(), 0.0)
+
+    def score_step(self, observation, action, next_observation, state=None):
+        """Advance every sub-env's statistic by one step: returns (statistic [*batch], new state)."""
+        self._require_fitted()
+        if state is None:
+            state = self.init_state(observation.shape[:-1])
+        base_state, own = state
+        scores, base_state = self.base.score_step(observation, action, next_observation, base_state)
+        statistic, own = self._advance(own, self._standardise(scores))
+        return self._guard_scores(statistic, None), (base_state, own)
+
+    # ----------------------------------------------------------------------------------------- persistence
+    def _state_tensors(self) -> dict[str, torch.Tensor]:
+        tensors = {f"base.{name}": t for name, t in self.base._state_tensors().items()}
+        tensors["location"] = torch.tensor(self.location_, dtype=torch.float64)
+        tensors["scale"] = torch.tensor(self.scale_, dtype=torch.float64)
+        return tensors
+
+    def _load_state_tensors(self, tensors: dict[str, torch.Tensor]) -> None:
+        if self._pending_base_dims is not None:
+            self.base.observation_dim_, self.base.action_dim_ = self._pending_base_dims
+        self.base._load_state_tensors({k[len("base."):]: v for k, v in tensors.items() if k.startswith("base.")})
+        self.location_, self.scale_ = float(tensors["location"]), float(tensors["scale"])
+        self._pending_base_dims = None
+
+
+def _base_from_spec(spec: dict) -> tuple[OODDetector, tuple[int, int] | None]:
+    """The (unweighted) base detector described by ``spec`` and its fitted dims, restored by ``_load_state_tensors``."""
+    try:
+        klass = OODDetector._registry[spec["class"]]
+        base = klass(**spec["params"])
+    except KeyError as e:
+        raise ValueError(f"base spec lacks {e} or names an unknown detector class; known: "
+                         f"{sorted(OODDetector._registry)}") from None
+    base.threshold_, base.calibration_ = spec.get("threshold"), spec.get("calibration")
+    dims = spec.get("observation_dim"), spec.get("action_dim")
+    return base, (None if None in dims else (int(dims[0]), int(dims[1])))
