@@ -5,7 +5,11 @@ Example:
 """
 from torchrl_ood._version import __version__
 from torchrl_ood.checkpoint import CheckpointError
+from torchrl_ood.detectors import BASELINES, GaussianDetector, GMMDetector, IsolationForestDetector, KNNDetector, \
+    LSTMDetector, RIQNDetector
 from torchrl_ood.detectors import NotFittedError, OODDetector, PEDM, SequentialDetector
 from torchrl_ood.transforms.ood import OODTransform
 
-__all__ = ["__version__", "CheckpointError", "NotFittedError", "OODDetector", "OODTransform", "PEDM", "SequentialDetector"]
+__all__ = ["__version__", "BASELINES", "CheckpointError", "GaussianDetector", "GMMDetector", "IsolationForestDetector",
+           "KNNDetector", "LSTMDetector", "NotFittedError", "OODDetector", "OODTransform", "PEDM", "RIQNDetector",
+           "SequentialDetector"]

@@ -1,6 +1,10 @@
 """OOD detectors: PEDM and the baselines, all sharing the :class:`OODDetector` contract."""
 from torchrl_ood.detectors.base import NotFittedError, OODDetector
+from torchrl_ood.detectors.baselines import BASELINES
+from torchrl_ood.detectors.classical import GaussianDetector, GMMDetector, IsolationForestDetector, KNNDetector
 from torchrl_ood.detectors.pedm import PEDM
+from torchrl_ood.detectors.sequence import LSTMDetector, RIQNDetector
 from torchrl_ood.detectors.sequential import SequentialDetector
 
-__all__ = ["NotFittedError", "OODDetector", "PEDM", "SequentialDetector"]
+__all__ = ["BASELINES", "GaussianDetector", "GMMDetector", "IsolationForestDetector", "KNNDetector", "LSTMDetector",
+           "NotFittedError", "OODDetector", "PEDM", "RIQNDetector", "SequentialDetector"]
