@@ -261,15 +261,14 @@ class SequentialDetector(OODDetector):
     # ----------------------------------------------------------------------------------------- persistence
     def _state_tensors(self) -> dict[str, torch.Tensor]:
         tensors = {f"base.{name}": t for name, t in self.base._state_tensors().items()}
-        tensors["location"] = torch.tensor(self.location_, dtype=torch.float64)
-        tensors["scale"] = torch.tensor(self.scale_, dtype=torch.float64)
+        tensors["standardisation"] = torch.tensor([self.location_, self.scale_], dtype=torch.float64)
         return tensors
 
     def _load_state_tensors(self, tensors: dict[str, torch.Tensor]) -> None:
         if self._pending_base_dims is not None:
             self.base.observation_dim_, self.base.action_dim_ = self._pending_base_dims
         self.base._load_state_tensors({k[len("base."):]: v for k, v in tensors.items() if k.startswith("base.")})
-        self.location_, self.scale_ = float(tensors["location"]), float(tensors["scale"])
+        self.location_, self.scale_ = tensors["standardisation"].tolist()
         self._pending_base_dims = None
 
 
