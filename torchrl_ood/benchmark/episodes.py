@@ -1,0 +1,80 @@
+"""Collect the protocol's episodes once and store them, so every detector is scored on the same transitions.
+
+Per task: ``nominal_episodes`` nominal episodes to fit on (``"nominal-fit"``), ``episodes`` fully nominal test
+episodes (``"nominal"``: false alarms, nominal return) and ``episodes`` episodes of every scenario cell, each
+with its own env seed (:meth:`BenchmarkConfig.episode_seed`) and, in perturbed cells, the suite's random
+injection step in ``[2, horizon)`` drawn from that seed. Episodes run with the monitored policy alone; detectors
+score the stored transitions afterwards.
+
+Example:
+    >>> import tempfile
+    >>> from torchrl_ood.benchmark.config import BenchmarkConfig
+    >>> from torchrl_ood.benchmark.store import RunStore
+    >>> cfg = BenchmarkConfig(tasks=["cartpole"], scenarios=["force"], severities=["severe"], episodes=2,
+    ...                       nominal_episodes=3, policy="random")
+    >>> store = RunStore(tempfile.mkdtemp())
+    >>> collect_condition(cfg, store, "cartpole", "force-severe")
+    'force-severe'
+    >>> data, seeds = store.read_episodes("cartpole", "force-severe")
+    >>> data["collector", "traj_ids"].unique().tolist(), len(seeds)
+    ([0, 1], 2)
+"""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+
+from torchrl_ood.benchmark.config import BenchmarkConfig
+from torchrl_ood.benchmark.store import RunStore
+from torchrl_ood.demo import resolve_policy
+from torchrl_ood.envs import get_task, make_env
+from torchrl_ood.evaluation import run_episode
+from torchrl_ood.transforms.perturbations import InjectionSchedule
+
+NOMINAL_FIT, NOMINAL_TEST = "nominal-fit", "nominal"
+_KEEP = ("observation", "action", ("next", "observation"), ("next", "reward"), ("next", "done"),
+         ("next", "ood_label"), ("collector", "traj_ids"))
+
+
+def conditions(config: BenchmarkConfig, task: str) -> list[str]:
+    """Every condition of ``task`` whose episodes the run needs, nominal ones first."""
+    return [NOMINAL_FIT, NOMINAL_TEST] + [cell.key for cell in config.scenario_cells(task)]
+
+
+def _env_for(config: BenchmarkConfig, task: str, condition: str, seed: int):
+    if condition in (NOMINAL_FIT, NOMINAL_TEST):
+        return make_env(task, seed=seed)
+    cell = {c.key: c for c in config.scenario_cells(task)}[condition]
+    injection = None
+    if cell.magnitude is not None:
+        injection = InjectionSchedule(low=2, horizon=get_task(task).horizon, magnitude=cell.magnitude, seed=seed)
+    return make_env(task, cell.scenario, cell.severity, seed=seed, injection=injection)
+
+
+def collect_episodes_for(config: BenchmarkConfig, task: str, condition: str, policy) -> tuple[TensorDictBase, list]:
+    """The episodes of one condition as a flat batch with ``("collector", "traj_ids")``, and their env seeds.
+
+    Nominal episodes get an all-False ``("next", "ood_label")``, so every stored batch has the same keys.
+    """
+    count = config.nominal_episodes if condition == NOMINAL_FIT else config.episodes
+    horizon = get_task(task).horizon
+    runs, seeds = [], []
+    for index in range(count):
+        seed = config.episode_seed(task, condition, index)
+        torch.manual_seed(seed)  # random actions (policy None) draw from torch's global generator
+        episode = run_episode(_env_for(config, task, condition, seed), policy, horizon)
+        if ("next", "ood_label") not in episode.keys(True):
+            episode.set(("next", "ood_label"), torch.zeros(*episode.batch_size, 1, dtype=torch.bool))
+        episode.set(("collector", "traj_ids"), torch.full(episode.batch_size, index, dtype=torch.long))
+        runs.append(episode.select(*_KEEP))
+        seeds.append(seed)
+    return torch.cat(runs), seeds
+
+
+def collect_condition(config: BenchmarkConfig, store: RunStore, task: str, condition: str) -> str:
+    """Collect and store one condition's episodes unless the store has them; returns the condition."""
+    if not store.episodes_path(task, condition).exists():
+        policy, _ = resolve_policy(task, config.policy)
+        data, seeds = collect_episodes_for(config, task, condition, policy)
+        store.write_episodes(task, condition, data, seeds)
+    return condition

@@ -1,0 +1,128 @@
+"""The benchmark's detector registry: a name, how to build the detector for a task, and which fit it shares.
+
+Variants that differ only in how a fitted model turns predictions into a score (PEDM's ``scoring`` and
+``aggregation``) share one fit: entries with the same ``fit_key`` are fitted once per task and scored with their
+own ``score_params`` set on a copy. Any detector with the :class:`~torchrl_ood.detectors.base.OODDetector`
+contract joins with :func:`register_detector`; the baselines' ``BASELINES`` dict is picked up when present.
+
+Example:
+    >>> from torchrl_ood.benchmark.registry import get_detector_spec
+    >>> spec = get_detector_spec("PEDM-pdf")
+    >>> spec.fit_key, spec.score_params
+    ('PEDM', {'scoring': 'pdf'})
+"""
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+from typing import Callable
+
+from torchrl_ood.detectors.base import OODDetector
+from torchrl_ood.detectors.pedm import PEDM
+from torchrl_ood.envs import get_task
+
+#: factory(task name, seed, overrides) -> an unfitted detector
+Factory = Callable[[str, int, dict], OODDetector]
+
+
+@dataclass(frozen=True)
+class DetectorSpec:
+    """A registered detector.
+
+    Attributes:
+        name: the name used on the command line and in the tables.
+        factory: ``factory(task, seed, overrides)`` builds the unfitted detector (``overrides``: the config's
+            ``pedm`` dict, which non-PEDM factories may ignore).
+        fit_key: entries with the same key share one fitted model per task.
+        score_params: attributes set on a copy of the fitted model before scoring.
+
+    Example:
+        >>> DetectorSpec("MINE", lambda task, seed, overrides: PEDM(seed=seed)).fit_key
+        'MINE'
+    """
+
+    name: str
+    factory: Factory
+    fit_key: str = ""
+    score_params: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if not self.fit_key:
+            object.__setattr__(self, "fit_key", self.name)
+
+    def scorer(self, fitted: OODDetector) -> OODDetector:
+        """The detector that scores for this entry: ``fitted`` itself, or a copy with ``score_params`` set."""
+        if not self.score_params:
+            return fitted
+        unknown = set(self.score_params) - set(fitted.get_params())
+        if unknown:
+            raise ValueError(f"{self.name}: {type(fitted).__name__} has no parameters {sorted(unknown)}")
+        scorer = copy.deepcopy(fitted)
+        for name, value in self.score_params.items():
+            setattr(scorer, name, value)
+        return scorer
+
+
+_REGISTRY: dict[str, DetectorSpec] = {}
+
+
+def register_detector(name: str, factory: Factory, fit_key: str | None = None,
+                      score_params: dict | None = None) -> DetectorSpec:
+    """Add (or replace) a registry entry and return it.
+
+    Example:
+        >>> from torchrl_ood.detectors.classical import KNNDetector
+        >>> register_detector("KNN-transition", lambda task, seed, overrides: KNNDetector(features="transition")).name
+        'KNN-transition'
+    """
+    spec = DetectorSpec(name, factory, fit_key or name, dict(score_params or {}))
+    _REGISTRY[name] = spec
+    return spec
+
+
+def _pedm_factory(**variant) -> Factory:
+    def build(task: str, seed: int, overrides: dict) -> PEDM:
+        kwargs = {**get_task(task).pedm_kwargs(), "seed": seed, "progress": False, **overrides, **variant}
+        return PEDM(**kwargs)
+
+    return build
+
+
+def _register_pedm() -> None:
+    register_detector("PEDM", _pedm_factory())
+    for scoring, name in (("pdf", "PEDM-pdf"), ("cdf", "PEDM-cdf"), ("variance", "PEDM-var")):
+        register_detector(name, _pedm_factory(), fit_key="PEDM", score_params={"scoring": scoring})
+    for aggregation in ("mean", "median", "max"):
+        register_detector(f"PEDM-{aggregation}", _pedm_factory(), fit_key="PEDM",
+                          score_params={"aggregation": aggregation})
+    # Fig. 2's dynamics-model ablation: single deterministic / single probabilistic / deterministic ensemble.
+    register_detector("PEDM-1det", _pedm_factory(members=1, probabilistic=False))
+    register_detector("PEDM-1prob", _pedm_factory(members=1, probabilistic=True))
+    register_detector("PEDM-ensdet", _pedm_factory(probabilistic=False))
+
+
+def _register_baselines() -> None:
+    """Entries for the baselines' ``BASELINES`` dict (name -> factory taking no arguments), once it exists."""
+    try:
+        from torchrl_ood.detectors import BASELINES
+    except ImportError:
+        return
+    for name, make in BASELINES.items():
+        register_detector(name, lambda task, seed, overrides, make=make: make())
+
+
+def get_detector_spec(name: str) -> DetectorSpec:
+    """The registry entry called ``name``; an unknown name raises ``ValueError`` listing the known ones."""
+    try:
+        return _REGISTRY[name]
+    except KeyError:
+        raise ValueError(f"unknown detector {name!r}; registered: {', '.join(_REGISTRY)}") from None
+
+
+def registered_detectors() -> list[str]:
+    """Names of every registered detector."""
+    return list(_REGISTRY)
+
+
+_register_pedm()
+_register_baselines()
