@@ -400,3 +400,57 @@ class FallbackPolicy(TensorDictModuleBase):
         if self.on_switch is not None and switched.any():
             self.on_switch(tensordict)
         return tensordict
+
+
+FALLBACKS = ("neutral", "hold", "damping")
+
+
+def make_fallback(name: str, env: EnvBase, **kwargs) -> TensorDictModuleBase:
+    """A stock fallback by name for ``env``: ``"neutral"``, ``"hold"`` or ``"damping"`` (kwargs go to its class).
+
+    Example:
+        >>> from torchrl_ood.envs import make_env
+        >>> type(make_fallback("damping", make_env("cartpole"), gain=2.0)).__name__
+        'DampingFallback'
+    """
+    if name == "damping":
+        return DampingFallback(env, **kwargs)
+    if name in ("neutral", "hold"):
+        cls = NeutralAction if name == "neutral" else HoldLastAction
+        return cls(_action_spec_of(env, kwargs.pop("action_key", "action")), **kwargs)
+    raise ValueError(f"unknown fallback {name!r}; stock fallbacks: {', '.join(FALLBACKS)} (or pass a policy module)")
+
+
+def protect(env: EnvBase, detector, policy, fallback=None, mode: str = "latch", **kwargs):
+    """Monitor ``env`` with ``detector`` and guard ``policy``: returns ``(monitored_env, FallbackPolicy)``.
+
+    Appends ``OODTransform(detector)`` and ``InitTracker()`` to ``env`` (outermost, so put perturbations below:
+    :func:`torchrl_ood.envs.make_env` does). ``fallback`` is a stock name (:func:`make_fallback`), a policy
+    module, a callable ``env -> module``, or None for *shadow mode*: the fallback is the policy itself, so actions
+    are unchanged and ``fallback_active`` says when a fallback would have acted. ``kwargs`` go to
+    :class:`FallbackPolicy` (``n``, ``m``, ``on_switch``, ...).
+
+    Example:
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl_ood import PEDM
+        >>> from torchrl_ood.envs import make_env
+        >>> policy = TensorDictModule(lambda o: -o[..., 1:2].clamp(-3, 3), in_keys=["observation"], out_keys=["action"])
+        >>> data = make_env("cartpole", seed=0).rollout(100, policy, break_when_any_done=False)
+        >>> data = data.unsqueeze(0).expand(2, -1).clone()
+        >>> detector = PEDM.fit(data, hidden=(16,), max_epochs=2, progress=False).calibrate(data)
+        >>> env, guarded = protect(make_env("cartpole", "force", seed=1), detector, policy, "damping")
+        >>> env.rollout(50, guarded, break_when_any_done=False)["fallback_active"].shape
+        torch.Size([50, 1])
+    """
+    from torchrl.envs import InitTracker
+
+    from torchrl_ood.transforms.ood import OODTransform
+
+    env = env.append_transform(OODTransform(detector)).append_transform(InitTracker())
+    if fallback is None:
+        fallback = policy
+    elif isinstance(fallback, str):
+        fallback = make_fallback(fallback, env)
+    elif not isinstance(fallback, TensorDictModuleBase) and callable(fallback):
+        fallback = fallback(env)
+    return env, FallbackPolicy(policy, fallback, mode=mode, env=env, **kwargs)
