@@ -536,9 +536,6 @@ def _set_const_keep_state(model: mujoco.MjModel, data: mujoco.MjData) -> None:
 class _PhysicsPerturbation(ScheduledPerturbation):
     """Binds to one MuJoCo env when appended; restores the nominal values before every reset."""
 
-    def __init__(self, *, schedule: InjectionSchedule | None = None):
-        super().__init__(schedule=schedule)
-
     def _init_state(self) -> None:
         super()._init_state()
         self._model = None
