@@ -16,6 +16,7 @@ _COMMAND_MODULES = [
     "torchrl_ood.benchmarks",
     "torchrl_ood.trainers.td3",
     "torchrl_ood.envs.scenarios",
+    "torchrl_ood.fallback_eval",
 ]
 
 
