@@ -14,9 +14,11 @@ import importlib
 _COMMAND_MODULES = [
     "torchrl_ood.demo",
     "torchrl_ood.benchmarks",
+    "torchrl_ood.benchmark.cli",
     "torchrl_ood.trainers.td3",
     "torchrl_ood.envs.scenarios",
     "torchrl_ood.fallback_eval",
+    "torchrl_ood.sequential_eval",
 ]
 
 
