@@ -1,0 +1,88 @@
+"""The benchmark end to end: collect every condition's episodes, fit and score every detector, write the reports.
+
+Phase 1 runs one job per (task, condition) and phase 2 one job per (task, fit key) (see
+:mod:`torchrl_ood.benchmark.jobs`), both through :func:`~torchrl_ood.benchmark.runner.run_jobs`; then the
+tables and plots are rebuilt from all cells in the run directory. A rerun with the same directory recomputes
+nothing that is stored; it may add tasks, scenarios, detectors or magnitudes, but not change what the stored
+episodes and fits depend on.
+
+Example:
+    >>> import tempfile
+    >>> from torchrl_ood.benchmark.config import BenchmarkConfig
+    >>> cfg = BenchmarkConfig(tasks=["cartpole"], scenarios=["force"], severities=["severe"], episodes=2,
+    ...                       nominal_episodes=3, policy="random", detectors=["PEDM"],
+    ...                       pedm={"hidden": [16], "max_epochs": 1, "particles": 8})
+    >>> summary = run_benchmark(cfg, tempfile.mkdtemp(), progress=False)
+    >>> summary["cells_computed"], sorted(summary["tables"])[:2]
+    (2, ['alarms', 'table2_severe'])
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+from torchrl_ood.benchmark.config import BenchmarkConfig
+from torchrl_ood.benchmark.episodes import conditions
+from torchrl_ood.benchmark.jobs import collect_job, fit_score_job
+from torchrl_ood.benchmark.plots import all_plots
+from torchrl_ood.benchmark.registry import get_detector_spec
+from torchrl_ood.benchmark.runner import run_jobs
+from torchrl_ood.benchmark.store import RunStore
+from torchrl_ood.benchmark.tables import all_tables
+
+#: config fields the stored episodes, fits and thresholds depend on: a rerun in the same directory must keep them
+PINNED_FIELDS = ("episodes", "nominal_episodes", "validation_fraction", "policy", "seed", "pedm", "k")
+
+
+def check_compatible(store: RunStore, config: BenchmarkConfig) -> None:
+    """Raise ``ValueError`` if ``store`` holds a run whose pinned fields differ from ``config``'s."""
+    previous = store.read_json("config.json")
+    if previous is None:
+        return
+    now = json.loads(config.to_json())
+    changed = [f for f in PINNED_FIELDS if previous.get(f) != now[f]]
+    if changed:
+        raise ValueError(f"{store.root} holds a run with different {', '.join(changed)} "
+                         f"({', '.join(f'{f}={previous.get(f)!r}' for f in changed)}); use another --out")
+
+
+def write_reports(root: str | Path) -> dict:
+    """Rebuild ``tables/*.csv``, ``tables/*.md``, ``tables.md`` and ``plots/*.png`` from the stored cells."""
+    store = RunStore(root)
+    cells = store.cells()
+    tables = all_tables(cells)
+    for stem, table in tables.items():
+        (store.root / "tables").mkdir(parents=True, exist_ok=True)
+        (store.root / "tables" / f"{stem}.csv").write_text(table.csv())
+        (store.root / "tables" / f"{stem}.md").write_text(table.markdown() + "\n")
+    (store.root / "tables.md").write_text("\n\n".join(t.markdown() for t in tables.values()) + "\n")
+    artifacts = {p.stem: json.loads(p.read_text()) for p in sorted((store.root / "artifacts").glob("fig1-*.json"))}
+    plots = all_plots(cells, artifacts, store.root / "plots")
+    return {"tables": tables, "plots": plots}
+
+
+def run_benchmark(config: BenchmarkConfig, out: str | Path, workers: int = 1, ray_address: str | None = None,
+                  progress: bool = True) -> dict:
+    """Run (or resume) the benchmark into ``out``; returns cells computed, wall times and the report paths."""
+    store = RunStore(out)
+    check_compatible(store, config)
+    store.write_json("config.json", json.loads(config.to_json()))
+    config_json = config.to_json()
+    started = time.perf_counter()
+    collect = [(config_json, str(store.root), task, condition) for task in config.tasks
+               for condition in conditions(config, task) if not store.episodes_path(task, condition).exists()]
+    run_jobs(collect_job, collect, workers, ray_address, desc="collect episodes", progress=progress)
+    collected = time.perf_counter()
+    fit_keys = list(dict.fromkeys(get_detector_spec(name).fit_key for name in config.detectors))
+    fits = [(config_json, str(store.root), task, key) for key in fit_keys for task in config.tasks]
+    results = run_jobs(fit_score_job, fits, workers, ray_address, desc="fit + score", progress=progress)
+    scored = time.perf_counter()
+    reports = write_reports(store.root)
+    timing = {"collect_s": collected - started, "fit_score_s": scored - collected,
+              "report_s": time.perf_counter() - scored, "total_s": time.perf_counter() - started,
+              "collect_jobs": len(collect), "fit_jobs": len(fits), "workers": workers, "ray_address": ray_address}
+    computed = sum(r["computed"] for r in results)
+    with open(store.root / "timing.jsonl", "a") as f:
+        f.write(json.dumps({**timing, "cells_computed": computed}) + "\n")
+    return {"cells_computed": computed, "timing": timing, **reports}

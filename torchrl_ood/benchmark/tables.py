@@ -1,0 +1,200 @@
+"""Tables shaped like the paper's (1, 2: AUROC per severity; 3: sensor noise; 4: scoring; 5: F1 per threshold
+rule; 7: per disturbance), with the paper's values beside ours, plus an alarm table; CSV and Markdown.
+
+Averages are means over the run's scenarios (the paper averages its five disturbances, action offset included);
+``—`` marks a value the paper (or the run) does not have.
+
+Example:
+    >>> from torchrl_ood.benchmark.tables import Table
+    >>> print(Table("T", ["a", "b"], [["x", 0.5]]).markdown())
+    **T**
+    <BLANKLINE>
+    | a | b |
+    | --- | --- |
+    | x | 0.50 |
+"""
+from __future__ import annotations
+
+import csv
+import io
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from torchrl_ood.benchmark import paper
+from torchrl_ood.envs.scenarios import SEMANTIC_SCENARIOS, SENSOR_SCENARIOS
+
+SCORING_ROWS = (("PEDM-var", "PEDM-var"), ("PEDM-pdf", "PEDM-pdf"), ("PEDM-cdf", "PEDM-cdf"), ("PEDM", "PEDM-samp."))
+RULE_ROWS = (("max", "agg-max"), ("k_max", "agg-max·1.5"), ("mean", "agg-mean"))
+
+
+@dataclass
+class Table:
+    """A titled table: ``header`` names, ``rows`` of values (str, float, None)."""
+
+    title: str
+    header: list
+    rows: list
+
+    def csv(self) -> str:
+        out = io.StringIO()
+        writer = csv.writer(out)
+        writer.writerow(self.header)
+        writer.writerows([["" if v is None else v for v in row] for row in self.rows])
+        return out.getvalue()
+
+    def markdown(self) -> str:
+        lines = [f"**{self.title}**", "", "| " + " | ".join(self.header) + " |",
+                 "| " + " | ".join("---" for _ in self.header) + " |"]
+        lines += ["| " + " | ".join(_fmt(v) for v in row) + " |" for row in self.rows]
+        return "\n".join(lines)
+
+
+def _fmt(value) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "—"
+    if isinstance(value, float):
+        return f"{value:.2f}"
+    return str(value)
+
+
+def _mean(values) -> float | None:
+    values = [v for v in values if v is not None and not math.isnan(v)]
+    return float(np.mean(values)) if values else None
+
+
+def _select(cells, task=None, detector=None, severity=None, scenarios=None):
+    return [c for c in cells if (task is None or c["task"] == task) and (detector is None or c["detector"] == detector)
+            and (severity is None or c["severity"] == severity) and c.get("magnitude") is None
+            and (scenarios is None or c["scenario"] in scenarios)]
+
+
+def _tasks(cells, scenarios) -> list[str]:
+    return list(dict.fromkeys(c["task"] for c in cells if c["scenario"] in scenarios))
+
+
+def _pct(value):
+    return None if value is None else f"{100 * value:+.0f}%"
+
+
+def auroc_table(cells: list[dict], severity: str) -> Table:
+    """Table 1 (``"minor"``) or 2 (``"severe"``): mean AUROC over the semantic scenarios per detector and task."""
+    tasks = _tasks(_select(cells, severity=severity), SEMANTIC_SCENARIOS)
+    detectors = list(dict.fromkeys(c["detector"] for c in cells if not c["detector"].startswith("PEDM-")))
+    header = ["AUROC"] + [h for t in tasks for h in (t, f"{t} (paper)")]
+    reward = ["reward"]
+    for t in tasks:
+        own = _select(cells, t, None, severity, SEMANTIC_SCENARIOS)
+        first = own[0]["detector"] if own else None
+        reward += [_pct(_mean([c["return_change"] for c in own if c["detector"] == first])),
+                   _pct(paper.REWARD_CHANGE[severity].get(paper.SEMANTIC_ENV.get(t)))]
+    rows = [reward]
+    for d in detectors:
+        row = [d]
+        for t in tasks:
+            row += [_mean([c["auroc"] for c in _select(cells, t, d, severity, SEMANTIC_SCENARIOS)]),
+                    paper.paper_auroc(t, d, severity)]
+        rows.append(row)
+    number = 1 if severity == "minor" else 2
+    return Table(f"Table {number} — {severity} disturbances: AUROC (mean over scenarios) and reward change",
+                 header, rows)
+
+
+def sensor_table(cells: list[dict], detector: str = "PEDM") -> Table:
+    """Table 3: AUROC and return per sensor scenario on the sensor-suite tasks, the paper's PEDM beside."""
+    tasks = _tasks(cells, SENSOR_SCENARIOS)
+    header = ["scenario"] + [h for t in tasks for h in (f"{t} AUROC", "(paper)", f"{t} return", "(paper)")]
+    rows = []
+    for scenario in ("nominal",) + SENSOR_SCENARIOS + ("average",):
+        row = [scenario]
+        for t in tasks:
+            theirs = paper.TABLE3.get(paper.SENSOR_ENV.get(t), {}).get(scenario, (None, None))
+            pick = SENSOR_SCENARIOS if scenario == "average" else (scenario,)
+            own = _select(cells, t, detector, None, pick)
+            auroc = None if scenario == "nominal" else _mean([c["auroc"] for c in own])
+            row += [auroc, theirs[0], _mean([c["return"] for c in own]), theirs[1]]
+        rows.append(row)
+    return Table(f"Table 3 — sensor scenarios: {detector} AUROC and mean episode return", header, rows)
+
+
+def scoring_table(cells: list[dict]) -> Table:
+    """Table 4: severe-average AUROC of PEDM's scoring techniques."""
+    tasks = _tasks(_select(cells, severity="severe"), SEMANTIC_SCENARIOS)
+    header = ["AUROC"] + [h for t in tasks for h in (t, f"{t} (paper)")]
+    rows = []
+    for name, label in SCORING_ROWS:
+        row = [label]
+        for t in tasks:
+            row += [_mean([c["auroc"] for c in _select(cells, t, name, "severe", SEMANTIC_SCENARIOS)]),
+                    paper.TABLE4[name].get(paper.SEMANTIC_ENV.get(t))]
+        rows.append(row)
+    return Table("Table 4 — scoring techniques: AUROC (mean over severe scenarios)", header, rows)
+
+
+def f1_table(cells: list[dict], detector: str = "PEDM") -> Table:
+    """Table 5: severe-average F1 at each threshold rule."""
+    tasks = _tasks(_select(cells, severity="severe"), SEMANTIC_SCENARIOS)
+    header = ["F1"] + [h for t in tasks for h in (t, f"{t} (paper)")]
+    rows = []
+    for rule, label in RULE_ROWS:
+        row = [label]
+        for t in tasks:
+            own = _select(cells, t, detector, "severe", SEMANTIC_SCENARIOS)
+            row += [_mean([c["alarms"][rule]["f1"] for c in own]), paper.TABLE5[rule].get(paper.SEMANTIC_ENV.get(t))]
+        rows.append(row)
+    return Table(f"Table 5 — {detector} F1 per threshold rule (mean over severe scenarios)", header, rows)
+
+
+def alarm_table(cells: list[dict], rule: str = "max") -> Table:
+    """Alarm behaviour at one threshold rule, severe semantic scenarios averaged, per task and detector."""
+    header = ["task", "detector", "AUROC", "AP", "FPR95", "F1", "detected", "median delay", "flags after onset",
+              "false alarms / ep. before onset", "false alarms / nominal ep.", "nominal ep. with alarm"]
+    rows = []
+    for t in _tasks(cells, SEMANTIC_SCENARIOS):
+        for d in dict.fromkeys(c["detector"] for c in cells if c["task"] == t):
+            own = _select(cells, t, d, "severe", SEMANTIC_SCENARIOS)
+            nominal = _select(cells, t, d, None, ("nominal",))
+            if not own:
+                continue
+            a = [c["alarms"][rule] for c in own]
+            n = nominal[0]["alarms"][rule] if nominal else {}
+            rows.append([t, d, _mean([c["auroc"] for c in own]), _mean([c["ap"] for c in own]),
+                         _mean([c["fpr95"] for c in own]), _mean([x["f1"] for x in a]),
+                         _mean([x["detected_share"] for x in a]), _mean([x["median_delay"] for x in a]),
+                         _mean([x["flag_rate_after"] for x in a]), _mean([x["false_alarms_per_episode"] for x in a]),
+                         n.get("false_alarms_per_episode"), n.get("false_alarm_episodes")])
+    return Table(f"Alarms at the '{rule}' threshold (severe scenarios averaged; delay in steps)", header, rows)
+
+
+def disturbance_table(cells: list[dict]) -> Table:
+    """Table 7 shape: every (task, scenario, severity, detector) with AUROC / AP / FPR95, the paper's beside."""
+    header = ["task", "scenario", "severity", "magnitude", "detector", "AUROC", "AUROC (paper)", "AP", "AP (paper)",
+              "FPR95", "FPR95 (paper)", "F1 max", "detected", "median delay", "return", "return change"]
+    rows = []
+    for c in cells:
+        if c["scenario"] == "nominal":
+            continue
+        theirs = (paper.paper_row(c["task"], c["detector"], c["severity"], c["scenario"])
+                  if c.get("magnitude") is None else None) or {}
+        a = c["alarms"]["max"]
+        rows.append([c["task"], c["scenario"], c["severity"], c.get("magnitude"), c["detector"], c["auroc"],
+                     theirs.get("auroc"), c["ap"], theirs.get("ap"), c["fpr95"], theirs.get("fpr95"), a["f1"],
+                     a["detected_share"], a["median_delay"], c["return"], c["return_change"]])
+    return Table("Table 7 shape — per disturbance", header, rows)
+
+
+def all_tables(cells: list[dict]) -> dict[str, Table]:
+    """Every table the run's cells support, by file stem."""
+    tables = {}
+    for severity, stem in (("minor", "table1_minor"), ("severe", "table2_severe")):
+        if _select(cells, severity=severity, scenarios=SEMANTIC_SCENARIOS):
+            tables[stem] = auroc_table(cells, severity)
+    if _select(cells, scenarios=SENSOR_SCENARIOS):
+        tables["table3_sensor"] = sensor_table(cells)
+    if _select(cells, detector="PEDM", severity="severe", scenarios=SEMANTIC_SCENARIOS):
+        tables["table4_scoring"] = scoring_table(cells)
+        tables["table5_f1"] = f1_table(cells)
+    tables["alarms"] = alarm_table(cells)
+    tables["table7_per_disturbance"] = disturbance_table(cells)
+    return tables
