@@ -148,11 +148,14 @@ class ScheduledPerturbation(Transform):
     :meth:`active` tells whether the current transition is perturbed (actions).
 
     Example:
+        >>> from torchrl.envs import GymEnv, TransformedEnv
         >>> class Silence(ScheduledPerturbation):  # zero the reward once perturbed
         ...     def _perturb_next(self, next_td, active):
         ...         next_td["reward"] = torch.where(active.unsqueeze(-1), 0.0, next_td["reward"])
         ...         return next_td
         >>> env = TransformedEnv(GymEnv("Pendulum-v1"), Silence(schedule=InjectionSchedule(step=3)))
+        >>> env.rollout(5)["next", "reward"][3:].abs().sum().item()
+        0.0
     """
 
     def __init__(self, *, schedule: InjectionSchedule | None = None, in_keys=None, out_keys=None,
@@ -353,8 +356,11 @@ class ActionOffset(_ActionPerturbation):
         schedule: the :class:`InjectionSchedule` (default: from the first step).
 
     Example:
+        >>> from torchrl.envs import GymEnv, TransformedEnv
         >>> env = TransformedEnv(GymEnv("HalfCheetah-v5"), ActionOffset(0.2, schedule=InjectionSchedule(step=5)))
-        >>> env.rollout(10)["action"]  # the policy's action; the physics received action + 0.2
+        >>> td = env.rollout(10)
+        >>> td["next", "ood_label"].sum().item()  # steps 5..9 perturbed; td["action"] is the policy's own
+        5
     """
 
     def __init__(self, offset: float | Sequence[float], *, action_key="action", clip: bool = True,
@@ -380,6 +386,7 @@ class ActionFactor(_ActionPerturbation):
         action_key, clip, schedule: as :class:`ActionOffset`.
 
     Example:
+        >>> from torchrl.envs import GymEnv, TransformedEnv
         >>> env = TransformedEnv(GymEnv("HalfCheetah-v5"), ActionFactor(1.5, schedule=InjectionSchedule(step=5)))
     """
 
@@ -407,6 +414,7 @@ class ActionNoise(_ActionPerturbation):
         action_key, clip, schedule: as :class:`ActionOffset`.
 
     Example:
+        >>> from torchrl.envs import GymEnv, TransformedEnv
         >>> env = TransformedEnv(GymEnv("HalfCheetah-v5"), ActionNoise(0.2, seed=0))
     """
 
@@ -445,6 +453,7 @@ def action_perturbations(
     result is clipped, as the simulator's control range does.
 
     Example:
+        >>> from torchrl.envs import GymEnv, TransformedEnv
         >>> t = action_perturbations(offset=0.2, factor=1.5, std=0.2, schedule=InjectionSchedule(step=3), seed=0)
         >>> env = TransformedEnv(GymEnv("HalfCheetah-v5"), t)
     """
@@ -473,6 +482,8 @@ def mujoco_physics(env: EnvBase) -> tuple[mujoco.MjModel, mujoco.MjData]:
     without MuJoCo physics.
 
     Example:
+        >>> from torchrl.envs import GymEnv, TransformedEnv
+        >>> from torchrl.envs import StepCounter
         >>> model, data = mujoco_physics(TransformedEnv(GymEnv("HalfCheetah-v5"), StepCounter()))
         >>> model.nbody
         8
@@ -613,7 +624,13 @@ class BodyMassFactor(_ModelFieldPerturbation):
         schedule: the :class:`InjectionSchedule` (default: from the first step).
 
     Example:
-        >>> env = TransformedEnv(GymEnv("HalfCheetah-v5"), BodyMassFactor(1.5, schedule=InjectionSchedule(step=20)))
+        >>> from torchrl.envs import GymEnv, TransformedEnv
+        >>> env = TransformedEnv(GymEnv("HalfCheetah-v5"), BodyMassFactor(1.5, schedule=InjectionSchedule(step=2)))
+        >>> model, _ = mujoco_physics(env)
+        >>> nominal = model.body_mass.sum()
+        >>> _ = env.rollout(3)
+        >>> round(float(model.body_mass.sum() / nominal), 6)
+        1.5
     """
 
     def __init__(self, factor: float, bodies: Sequence[str] | None = None, *,
@@ -650,7 +667,12 @@ class ExternalForce(_PhysicsPerturbation):
         schedule: the :class:`InjectionSchedule` (default: from the first step).
 
     Example:
+        >>> from torchrl.envs import GymEnv, TransformedEnv
         >>> env = TransformedEnv(GymEnv("HalfCheetah-v5"), ExternalForce("ffoot", (-15, 0, 0, 0, 0, 0)))
+        >>> _ = env.rollout(2)
+        >>> model, data = mujoco_physics(env)
+        >>> data.xfrc_applied[model.body("ffoot").id].tolist()
+        [-15.0, 0.0, 0.0, 0.0, 0.0, 0.0]
     """
 
     def __init__(self, body: str, force: Sequence[float], *, schedule: InjectionSchedule | None = None):
@@ -723,9 +745,13 @@ class PhysicsParameter(_ModelFieldPerturbation):
         schedule: the :class:`InjectionSchedule` (default: from the first step).
 
     Example:
+        >>> from torchrl.envs import GymEnv, TransformedEnv
         >>> low_gravity = PhysicsParameter("opt.gravity", -4.9, index=2)
         >>> slippery = PhysicsParameter("geom_friction", 0.2, index=(slice(None), 0), operation="scale")
         >>> env = TransformedEnv(GymEnv("HalfCheetah-v5"), slippery)
+        >>> _ = env.rollout(2)
+        >>> round(mujoco_physics(env)[0].geom_friction[:, 0].max().item(), 6)  # 0.4 nominal
+        0.08
     """
 
     _OPERATIONS = ("set", "scale", "add")
@@ -914,7 +940,11 @@ class SensorNoise(_SensorPerturbation):
         seed: seeds the noise and the drawn dims. observation_key, schedule: as usual.
 
     Example:
+        >>> from torchrl.envs import GymEnv, TransformedEnv
         >>> env = TransformedEnv(GymEnv("HalfCheetah-v5"), SensorNoise(0.0, 0.12, seed=0))
+        >>> _ = env.rollout(2)
+        >>> env.transform.affected_dims.sum().item()  # a third of 17 dims
+        6
     """
 
     def __init__(self, mean: float = 0.0, std: float = 1.0, **kwargs):
@@ -937,7 +967,10 @@ class SensorShutdown(_SensorPerturbation):
     With a schedule magnitude ``m`` the reading is ``(1 - m) x``.
 
     Example:
+        >>> from torchrl.envs import GymEnv, TransformedEnv
         >>> env = TransformedEnv(GymEnv("HalfCheetah-v5"), SensorShutdown(dims=[0, 1]))
+        >>> env.rollout(3)["next", "observation"][:, :2].abs().sum().item()
+        0.0
     """
 
     def _corrupt(self, obs, active):
@@ -948,7 +981,10 @@ class SensorCalibration(_SensorPerturbation):
     """Multiplies the chosen observation dimensions by a calibration factor once injected.
 
     Example:
+        >>> from torchrl.envs import GymEnv, TransformedEnv
         >>> env = TransformedEnv(GymEnv("HalfCheetah-v5"), SensorCalibration(1.25, seed=0))
+        >>> env.rollout(3)["next", "ood_label"].all().item()
+        True
     """
 
     def __init__(self, factor: float, **kwargs):
@@ -971,7 +1007,10 @@ class SensorDrift(_SensorPerturbation):
         c: the drift time constant (> 0): after ``c`` perturbed steps the offset reaches 1.
 
     Example:
+        >>> from torchrl.envs import GymEnv, TransformedEnv
         >>> env = TransformedEnv(GymEnv("HalfCheetah-v5"), SensorDrift(50000, seed=0))
+        >>> env.rollout(3)["next", "ood_label"].all().item()
+        True
     """
 
     def __init__(self, c: float, **kwargs):
