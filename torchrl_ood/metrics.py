@@ -91,5 +91,5 @@ def episode_alarm_stats(flags: list, onsets: list) -> dict:
         "flag_rate_after": float(post.float().mean()) if post.numel() else float("nan"),
         "false_alarm_episodes": false_alarm_eps / max(len(flags), 1),
         "detected_share": len(detected) / n_pert if n_pert else float("nan"),
-        "median_delay": float(torch.tensor(detected, dtype=torch.float).median()) if detected else float("nan"),
+        "median_delay": float(torch.tensor(detected, dtype=torch.float).quantile(0.5)) if detected else float("nan"),
     }
