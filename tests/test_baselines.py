@@ -191,3 +191,14 @@ def test_custom_keys(pendulum_data):
                      "next": {"s": pendulum_data["next", "observation"]}}, pendulum_data.batch_size)
     det = KNNDetector.fit(td, features="transition", observation_key="s", action_key="a", next_observation_key=("next", "s"))
     assert det.score(td).shape == td.batch_size
+
+
+def test_bench_baselines_smoke():
+    from torchrl_ood.detectors.bench_baselines import bench_baselines
+
+    rows = bench_baselines(["GAUSSIAN", "KNN"], episodes=2, validation_episodes=1, test_episodes=1, steps=20,
+                           online_steps=5, verbose=False)
+    assert [r["detector"] for r in rows] == ["GAUSSIAN", "KNN"]
+    assert all(r["fit_s"] > 0 and r["score_transitions_per_s"] > 0 and r["online_ms_per_step"] > 0 for r in rows)
+    with pytest.raises(ValueError, match="unknown baselines"):
+        bench_baselines(["PEDM"])

@@ -301,7 +301,10 @@ class RIQNDetector(_SequenceDetector):
         n_train_quantiles, n_score_quantiles: τ per step in the loss and in the score (score: paper 8).
         scheduled_sampling: the final probability of feeding back the prediction.
         use_actions: also feed a_t (not in the paper's RIQN, which reads states only).
-        learning_rate: Adam step (paper: 1e-3); the remaining arguments as :class:`LSTMDetector`'s.
+        learning_rate: Adam step (paper: 1e-3).
+        max_epochs: training length (default 50: its step-by-step recurrence costs ~2× an LSTM epoch here).
+        **kwargs: ``batch_episodes``, ``patience``, ``grad_clip``, ``holdout_fraction``, ``seed``, ``progress``
+            and the transition keys, as for :class:`LSTMDetector`.
 
     Fitted attributes: ``net``, ``history_``, ``validation_loss_``.
 
@@ -319,8 +322,8 @@ class RIQNDetector(_SequenceDetector):
 
     def __init__(self, hidden_size: int = 64, n_cos: int = 128, n_train_quantiles: int = 8,
                  n_score_quantiles: int = 8, scheduled_sampling: float = 0.5, learning_rate: float = 1e-3,
-                 **kwargs):
-        super().__init__(learning_rate=learning_rate, **kwargs)
+                 max_epochs: int = 50, **kwargs):
+        super().__init__(learning_rate=learning_rate, max_epochs=max_epochs, **kwargs)
         for name, value in (("hidden_size", hidden_size), ("n_cos", n_cos), ("n_train_quantiles", n_train_quantiles),
                             ("n_score_quantiles", n_score_quantiles)):
             if int(value) < 1:
