@@ -10,10 +10,15 @@ from torchrl_ood.detectors import BASELINES, GaussianDetector, GMMDetector, Isol
 from torchrl_ood.detectors import NotFittedError, OODDetector, PEDM, SequentialDetector
 from torchrl_ood.fallback import DampingFallback, FallbackPolicy, HoldLastAction, NeutralAction, make_fallback, protect
 from torchrl_ood.hooks import OODEvalHook, pedm_refitter
-from torchrl_ood.transforms.ood import OODTransform
+from torchrl_ood.transforms import (ActionFactor, ActionNoise, ActionOffset, BodyMassFactor, ExternalForce,
+                                    InjectionSchedule, OODTransform, PhysicsParameter, ScheduledPerturbation,
+                                    SensorCalibration, SensorDrift, SensorNoise, SensorShutdown, action_perturbations)
 
 __all__ = ["__version__", "BASELINES", "CheckpointError", "GaussianDetector", "GMMDetector", "IsolationForestDetector",
            "KNNDetector", "LSTMDetector", "NotFittedError", "OODDetector", "OODTransform", "PEDM", "RIQNDetector",
            "SequentialDetector",
            "FallbackPolicy", "NeutralAction", "HoldLastAction", "DampingFallback", "make_fallback", "protect",
-           "OODEvalHook", "pedm_refitter"]
+           "OODEvalHook", "pedm_refitter",
+           "ActionFactor", "ActionNoise", "ActionOffset", "BodyMassFactor", "ExternalForce", "InjectionSchedule",
+           "PhysicsParameter", "ScheduledPerturbation", "SensorCalibration", "SensorDrift", "SensorNoise",
+           "SensorShutdown", "action_perturbations"]

@@ -1,4 +1,5 @@
 """TorchRL transforms: OOD monitoring and perturbations."""
+from torchrl_ood.transforms.ood import OODTransform
 from torchrl_ood.transforms.perturbations import (
     ActionFactor,
     ActionNoise,
@@ -17,6 +18,7 @@ from torchrl_ood.transforms.perturbations import (
 )
 
 __all__ = [
+    "OODTransform",
     "InjectionSchedule",
     "ScheduledPerturbation",
     "ActionOffset",
