@@ -88,3 +88,20 @@ def test_bad_hook_arguments():
     hook = OODEvalHook("cartpole", lambda data: None, every_n_frames=10, scenarios=[])
     with pytest.raises(TypeError, match="no policy"):
         hook(10)
+
+
+def test_td3_trainer_turns_the_hook_on_with_one_option(tmp_path, monkeypatch):
+    import torchrl_ood.hooks as hooks
+    from torchrl_ood.trainers import TD3Config, train
+
+    tiny = hooks.pedm_refitter
+    monkeypatch.setattr(hooks, "pedm_refitter", lambda task: tiny(task, max_epochs=2, hidden=(16,), particles=20))
+    cfg = TD3Config.for_task("cartpole", total_frames=200, init_random_frames=50, frames_per_batch=50, batch_size=16,
+                             hidden_sizes=(8,), eval_every=200, eval_episodes=1, checkpoint_every=200,
+                             buffer_size=1000, logger="csv", progress=False, out_dir=str(tmp_path),
+                             ood_eval_every=100)
+    train(cfg)
+    logs = logged(tmp_path / "logs")
+    assert NOMINAL_KEYS <= set(logs) and "ood/force/auroc" in logs and "ood/sensor_noise/fallback_rate" in logs
+    assert [step for step, _ in logs["ood/nominal/fallback_rate"]] == [100, 200]
+    assert TD3Config().ood_eval_every == 0  # off by default

@@ -116,6 +116,8 @@ class OODEvalHook:
         max_steps: episode length cap (default: the task's horizon).
         prefix: logged names start with ``"<prefix>/"``.
         seed: env seed of the first evaluation (each evaluation uses new seeds).
+        start_frames: frames already collected (a resumed run): the first evaluation is the next multiple of
+            ``every_n_frames`` after it.
 
     Example:
         >>> hook = OODEvalHook("cartpole", pedm_refitter("cartpole", max_epochs=2, hidden=(16,)),
@@ -128,7 +130,7 @@ class OODEvalHook:
                  episodes: int = 2, logger=None, *, env_factory: Callable[[str | None, int], EnvBase] | None = None,
                  policy=None, fallback=None, mode: str = "latch", n: int = 1, m: int = 1, severity: str = "severe",
                  injection: int | None = None, fit_episodes: int = 5, max_steps: int | None = None,
-                 prefix: str = "ood", seed: int = 0):
+                 prefix: str = "ood", seed: int = 0, start_frames: int = 0):
         if detector is None:
             raise TypeError("OODEvalHook needs a detector: a fitted OODDetector or a callable nominal -> detector "
                             "(e.g. pedm_refitter(task))")
@@ -153,7 +155,7 @@ class OODEvalHook:
         self.episodes, self.logger, self.env_factory, self.policy = int(episodes), logger, env_factory, policy
         self.guard = dict(fallback=fallback, mode=mode, n=n, m=m)
         self.fit_episodes, self.max_steps, self.prefix, self.seed = int(fit_episodes), max_steps, prefix, int(seed)
-        self.next_frames = self.every_n_frames
+        self.next_frames = (int(start_frames) // self.every_n_frames + 1) * self.every_n_frames
         self.evaluations = 0
         self.history: list[dict] = []
 

@@ -82,6 +82,10 @@ class TD3Config:
     """Show a tqdm progress bar (frames, last return, frames/s)."""
     out_dir: str = "runs/td3"
     """Run directory: ``config.json``, ``checkpoint.pt``, ``best_actor.safetensors``, logs."""
+    ood_eval_every: int = 0
+    """Frames between two OOD evaluations of the actor (``torchrl_ood.hooks.OODEvalHook``: PEDM refitted on the
+    current actor's nominal episodes, every severe scenario of the task, fallback in shadow mode), logged under
+    ``ood/...``; 0 (default) = off."""
     tags: dict[str, Any] = field(default_factory=dict)
     """Free-form notes stored with the config."""
 
@@ -138,6 +142,8 @@ class TD3Config:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.init_random_frames < 0:
             raise ValueError(f"init_random_frames must be >= 0, got {self.init_random_frames}")
+        if self.ood_eval_every < 0:
+            raise ValueError(f"ood_eval_every must be >= 0 (0 = off), got {self.ood_eval_every}")
         if self.logger not in ("csv", "tensorboard", "none"):
             raise ValueError(f"logger must be 'csv', 'tensorboard' or 'none', got {self.logger!r}")
         if self.max_minutes is not None and self.max_minutes <= 0:

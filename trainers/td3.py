@@ -256,6 +256,12 @@ def train(config: TD3Config, resume: bool = False) -> TD3Result:
         torch.set_rng_state(state["torch_rng"])
 
     logger = _make_logger(cfg, run_dir)
+    ood_hook = None
+    if cfg.ood_eval_every:
+        from torchrl_ood.hooks import OODEvalHook, pedm_refitter
+
+        ood_hook = OODEvalHook(cfg.task, pedm_refitter(cfg.task), every_n_frames=cfg.ood_eval_every, logger=logger,
+                               seed=cfg.seed + 20_000, start_frames=frames)
 
     def checkpoint() -> None:
         _atomic_torch_save({
@@ -344,6 +350,8 @@ def train(config: TD3Config, resume: bool = False) -> TD3Result:
             if frames >= next_eval:
                 run_eval(cfg.eval_episodes)
                 next_eval += cfg.eval_every
+            if ood_hook is not None:
+                ood_hook(frames, actor)
             now = time.monotonic()
             out_of_time = deadline is not None and now >= deadline
             finished = frames >= cfg.total_frames
@@ -413,7 +421,7 @@ def _make_logger(cfg: TD3Config, run_dir: Path):
 # ----------------------------------------------------------------------------------------------------------- CLI
 def _cmd_train(args) -> int:
     overrides = {"total_frames": args.frames, "max_minutes": args.max_minutes, "seed": args.seed,
-                 "num_threads": args.threads, "logger": args.logger}
+                 "num_threads": args.threads, "logger": args.logger, "ood_eval_every": args.ood_eval_every}
     out = args.out or f"runs/td3-{args.task}-s{args.seed if args.seed is not None else 0}"
     saved = Path(out) / "config.json"
     if args.resume and saved.is_file():
@@ -446,6 +454,7 @@ def register_cli(subparsers) -> None:
     p.add_argument("--out", default=None, help="run directory (default runs/td3-<task>-s<seed>)")
     p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt if present")
     p.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
+    p.add_argument("--ood-eval-every", type=int, default=None, help="frames between OOD evaluations (0/unset: off)")
     p.set_defaults(func=_cmd_train)
     try:
         from torchrl_ood.trainers import bench
