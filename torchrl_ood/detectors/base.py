@@ -190,6 +190,8 @@ class OODDetector(TensorDictModuleBase):
         Only when there are non-finite rows does this cost more than a handful of tensor ops beyond the model.
         """
         data, finite = self._finite_inputs(data)
+        if len(data) == 0:  # some models (scikit-learn's) refuse empty input
+            return torch.empty(0)
         with torch.no_grad():
             scores = self._score(data)
         return self._guard_scores(scores, finite)

@@ -367,6 +367,8 @@ class ActionOffset(_ActionPerturbation):
                  schedule: InjectionSchedule | None = None):
         super().__init__(action_key=action_key, clip=clip, schedule=schedule)
         self.offset = torch.as_tensor(offset, dtype=torch.float32)
+        if not torch.isfinite(self.offset).all():
+            raise ValueError(f"ActionOffset: offset must be finite, got {self.offset.tolist()}")
 
     def _perturb_action(self, action):
         return action + self.magnitude * self.offset.to(action)
@@ -394,6 +396,8 @@ class ActionFactor(_ActionPerturbation):
                  schedule: InjectionSchedule | None = None):
         super().__init__(action_key=action_key, clip=clip, schedule=schedule)
         self.factor = torch.as_tensor(factor, dtype=torch.float32)
+        if not torch.isfinite(self.factor).all():
+            raise ValueError(f"ActionFactor: factor must be finite, got {self.factor.tolist()}")
 
     def _perturb_action(self, action):
         return action * _scaled_factor(self.factor.to(action), self.magnitude)
@@ -422,8 +426,10 @@ class ActionNoise(_ActionPerturbation):
                  action_key="action", clip: bool = True, schedule: InjectionSchedule | None = None):
         super().__init__(action_key=action_key, clip=clip, schedule=schedule)
         self.std = torch.as_tensor(std, dtype=torch.float32)
-        if (self.std < 0).any():
-            raise ValueError(f"ActionNoise: std must be >= 0, got {self.std.tolist()}")
+        if not (torch.isfinite(self.std) & (self.std >= 0)).all():
+            raise ValueError(f"ActionNoise: std must be finite and >= 0, got {self.std.tolist()}")
+        if not math.isfinite(mean):
+            raise ValueError(f"ActionNoise: mean must be finite, got {mean}")
         self.mean = float(mean)
         self.generator = torch.Generator()
         self.generator.manual_seed(int(torch.randint(2**62, ()).item()) if seed is None else int(seed))
@@ -951,6 +957,8 @@ class SensorNoise(_SensorPerturbation):
         super().__init__(**kwargs)
         if not (math.isfinite(std) and std >= 0):
             raise ValueError(f"SensorNoise: std must be >= 0, got {std}")
+        if not math.isfinite(mean):
+            raise ValueError(f"SensorNoise: mean must be finite, got {mean}")
         self.mean, self.std = float(mean), float(std)
 
     def _corrupt(self, obs, active):
