@@ -50,7 +50,9 @@ def run_jobs(func: Callable, jobs: Sequence[tuple], workers: int = 1, ray_addres
         bar.close()
         return results
     results = [None] * len(jobs)
-    context = multiprocessing.get_context("spawn")
+    # fork (where available) spares each worker the imports; torch is pinned to one thread before any job runs
+    method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+    context = multiprocessing.get_context(method)
     with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=init_worker) as pool:
         futures = {pool.submit(func, *args): i for i, args in enumerate(jobs)}
         for future in as_completed(futures):

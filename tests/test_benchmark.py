@@ -1,0 +1,122 @@
+"""The benchmark protocol end to end on a tiny configuration: outputs, resumability, pool / Ray = in-process."""
+import json
+
+import pytest
+import torch
+
+from torchrl_ood.benchmark import BenchmarkConfig, run_benchmark
+from torchrl_ood.benchmark.registry import get_detector_spec, register_detector
+from torchrl_ood.benchmark.store import RunStore
+from torchrl_ood.cli import main
+
+TINY_PEDM = {"hidden": [32, 32], "max_epochs": 2, "particles": 16}
+
+
+def tiny(**overrides) -> BenchmarkConfig:
+    kwargs = dict(tasks=["dm-cartpole"], scenarios=["force", "action_factor"], severities=["severe"],
+                  detectors=["PEDM", "PEDM-pdf", "PEDM-mean", "PEDM-1det"], episodes=2, nominal_episodes=4,
+                  magnitudes=[0.5], policy="random", pedm=TINY_PEDM)
+    kwargs.update(overrides)
+    return BenchmarkConfig(**kwargs)
+
+
+def _metrics(store: RunStore) -> dict:
+    keep = ("auroc", "ap", "fpr95", "alarms", "return", "thresholds", "seeds")
+    return {(c["task"], c["detector"], c["condition"]): {k: c.get(k) for k in keep} for c in store.cells()}
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    torch.set_num_threads(1)
+    out = tmp_path_factory.mktemp("bench")
+    summary = run_benchmark(tiny(), out, progress=False)
+    return out, summary
+
+
+def test_end_to_end_outputs(tiny_run):
+    out, summary = tiny_run
+    store = RunStore(out)
+    conditions = {"nominal", "force-severe", "action_factor-severe", "force-severe@0.5"}
+    assert summary["cells_computed"] == 4 * len(conditions)
+    cells = store.cells()
+    assert {(c["detector"], c["condition"]) for c in cells} == {
+        (d, c) for d in ("PEDM", "PEDM-pdf", "PEDM-mean", "PEDM-1det") for c in conditions}
+    for c in cells:
+        assert BenchmarkConfig(**c["config"]) == tiny()  # every result carries its config
+        assert len(c["seeds"]) == 2 and len(set(c["seeds"])) == 2
+        if c["condition"] != "nominal":
+            assert 0.0 <= c["auroc"] <= 1.0 and set(c["alarms"]) == {"mean", "max", "k_max"}
+            assert c["alarms"]["k_max"]["f1"] is not None
+    assert c["thresholds"]["k_max"] == pytest.approx(1.5 * c["thresholds"]["max"])
+    for stem in ("table2_severe", "table4_scoring", "table5_f1", "alarms", "table7_per_disturbance"):
+        assert (out / "tables" / f"{stem}.csv").exists() and (out / "tables" / f"{stem}.md").exists()
+    assert "(paper)" in (out / "tables" / "table2_severe.md").read_text()
+    assert {p.name for p in summary["plots"]} == {f"fig{i}-dm-cartpole.png" for i in (1, 2, 3, 4)}
+    assert BenchmarkConfig.from_json((out / "config.json").read_text()) == tiny()
+
+
+def test_episodes_have_per_episode_seeds_and_injection_steps(tiny_run):
+    data, seeds = RunStore(tiny_run[0]).read_episodes("dm-cartpole", "force-severe")
+    onsets = [int(data[data["collector", "traj_ids"] == i]["next", "ood_label"].flatten().nonzero()[0])
+              for i in range(2)]
+    assert seeds == [tiny().episode_seed("dm-cartpole", "force-severe", i) for i in range(2)]
+    assert all(2 <= o < 200 for o in onsets) and onsets[0] != onsets[1]
+
+
+def test_rerun_recomputes_nothing(tiny_run):
+    out, _ = tiny_run
+    files = sorted(p for p in out.rglob("*") if p.suffix in (".json", ".pt", ".safetensors"))
+    before = {p: p.stat().st_mtime_ns for p in files if p.name != "config.json"}
+    summary = run_benchmark(tiny(), out, progress=False)
+    assert summary["cells_computed"] == 0 and summary["timing"]["collect_jobs"] == 0
+    assert {p: p.stat().st_mtime_ns for p in before} == before
+
+
+def test_added_detector_reuses_the_shared_fit(tiny_run):
+    out, _ = tiny_run
+    model = RunStore(out).model_path("dm-cartpole", "PEDM")
+    stamp = model.stat().st_mtime_ns
+    summary = run_benchmark(tiny(detectors=["PEDM", "PEDM-pdf", "PEDM-mean", "PEDM-1det", "PEDM-cdf"]), out,
+                            progress=False)
+    assert summary["cells_computed"] == 4 and model.stat().st_mtime_ns == stamp
+
+
+def test_changed_protocol_is_refused(tiny_run):
+    with pytest.raises(ValueError, match="episodes"):
+        run_benchmark(tiny(episodes=3), tiny_run[0], progress=False)
+
+
+def test_registry_is_open_to_new_detectors():
+    spec = register_detector("PEDM-q90", get_detector_spec("PEDM").factory, fit_key="PEDM",
+                             score_params={"aggregation": "quantile", "quantile": 0.9})
+    assert get_detector_spec("PEDM-q90") is spec
+    with pytest.raises(ValueError, match="registered"):
+        get_detector_spec("NO-SUCH")
+
+
+def test_report_only_cli(tiny_run, capsys):
+    assert main(["benchmark", "--report-only", "--out", str(tiny_run[0])]) == 0
+    assert "Table 2" in capsys.readouterr().out
+
+
+SMALL = dict(scenarios=["force"], detectors=["PEDM", "PEDM-1det"], magnitudes=[], nominal_episodes=3)
+
+
+def test_process_pool_matches_in_process(tmp_path):
+    torch.set_num_threads(1)
+    run_benchmark(tiny(**SMALL), tmp_path / "serial", workers=1, progress=False)
+    run_benchmark(tiny(**SMALL), tmp_path / "pool", workers=2, progress=False)
+    serial, pool = _metrics(RunStore(tmp_path / "serial")), _metrics(RunStore(tmp_path / "pool"))
+    assert len(serial) == 4 and serial == pool
+
+
+@pytest.mark.slow  # starting a local Ray instance takes 30 s to minutes on the shared 2-core machine
+def test_ray_matches_in_process(tmp_path):
+    ray = pytest.importorskip("ray", reason="Ray is an optional extra (pip install 'torchrl-ood[ray]')")
+    torch.set_num_threads(1)
+    run_benchmark(tiny(**SMALL), tmp_path / "serial", workers=1, progress=False)
+    try:
+        run_benchmark(tiny(**SMALL), tmp_path / "ray", ray_address="local", progress=False)
+    finally:
+        ray.shutdown()
+    assert _metrics(RunStore(tmp_path / "serial")) == _metrics(RunStore(tmp_path / "ray"))
