@@ -120,6 +120,17 @@ def write_docs(policy_dir: Path = POLICY_DIR, out: Path = DOCS) -> None:
              "numbers. Returns are the mean ± std over 10 deterministic episodes (eval seed 20000) at the task's "
              "horizon. Load one with `torchrl_ood.trainers.load_policy(task)`; the JSON card next to each "
              "`.safetensors` file in `trainers/policies/` has the full config.", "",
+             "Hyperparameters (all tasks): the TD3 authors' reference settings — actor and two critics 256x256 "
+             "ReLU MLPs, Adam 3e-4, batch 256, γ 0.99, τ 0.005, policy delay 2, target-policy noise 0.2 clipped at "
+             "0.5 and exploration noise N(0, 0.1), both as fractions of the action bound, one gradient step per "
+             "frame, replay buffer 1e6. The PEDM paper's appendix (paper-parameters.md) lists the defaults of a "
+             "common TD3 library instead (batch 100, learning starts 100, same buffer/τ/γ/noises); we keep its "
+             "τ, γ, buffer and noise values, and use batch 256 with 256x256 networks (the TD3 authors' current "
+             "configuration) and a longer random warm-up (1k frames for cartpole/reacher-style short tasks, 2k–10k "
+             "for the others, `trainers/configs/<task>.json`) because our runs are short and a larger warm-up "
+             "stabilises the first critic updates. Each run is bounded by wall clock (`--max-minutes`), which "
+             "is why frames differ per task; the shipped actor is the better (over 10 fresh episodes) of the "
+             "run's best-periodic-evaluation and final actors.", "",
              "| task | env | horizon | frames | wall time | eval return (10 ep.) | published TD3 | gap |",
              "|---|---|---|---|---|---|---|---|"]
     for c in cards:

@@ -22,6 +22,8 @@ Example:
 from __future__ import annotations
 
 import copy
+import hashlib
+import io
 import json
 import math
 import os
@@ -74,20 +76,32 @@ class TD3Result:
     stopped: str = ""
     """Why the run ended: ``"total_frames"``, ``"max_minutes"`` or ``"signal"``."""
     update_ms: float = float("nan")
-    """Median-free mean wall time of one gradient step (critic step + every ``policy_delay``-th actor step), ms."""
+    """Mean wall time of one gradient step (critic step + every ``policy_delay``-th actor step), ms."""
     collect_fps: float = float("nan")
     """Collector throughput (policy + env step + replay write), frames per second of collection time."""
     train_fps: float = float("nan")
-    """Frames per second of this session's total wall time (collection + updates + evaluation + checkpoints)."""
+    """Frames per second of this session's training loop (collection + updates + periodic evals and checkpoints;
+    the final evaluation and export are excluded)."""
     evals: list = field(default_factory=list)
+
+
+# A checkpoint is torch.save's zip followed by this marker and the SHA-256 of the zip: torch's zip reader checks no
+# checksum, so without it a bit flip in the weights or the replay buffer would load silently.
+_DIGEST_MARKER = b"TORCHRL-OOD-SHA256"
+_ZIP_END = b"PK\x05\x06"  # a zip's end-of-central-directory record: 22 bytes from the end of a legacy checkpoint
 
 
 def _atomic_torch_save(obj: Any, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "wb") as f:
+        with os.fdopen(fd, "w+b") as f:
             torch.save(obj, f)
+            f.flush()
+            f.seek(0)
+            digest = hashlib.file_digest(f, "sha256").digest()
+            f.seek(0, os.SEEK_END)
+            f.write(_DIGEST_MARKER + digest)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -113,8 +127,16 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such training checkpoint")
+    data = path.read_bytes()
+    if data[-22:-18] != _ZIP_END:  # not a legacy checkpoint: the SHA-256 trailer must be there and match
+        body, marker, digest = data[:-50], data[-50:-32], data[-32:]
+        if marker != _DIGEST_MARKER:
+            raise CheckpointError(f"{path}: not a torchrl-ood TD3 training checkpoint (truncated or corrupted?)")
+        if hashlib.sha256(body).digest() != digest:
+            raise CheckpointError(f"{path}: checksum mismatch, the training checkpoint was modified or corrupted")
+        data = body
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as e:  # truncated zip, foreign pickle, ...
         raise CheckpointError(f"{path}: not a readable training checkpoint (truncated or corrupted?): {e}") from None
     if not isinstance(state, dict) or state.get("kind") != "td3-training":
@@ -373,6 +395,7 @@ def train(config: TD3Config, resume: bool = False) -> TD3Result:
         if old_handler is not None:
             signal.signal(signal.SIGTERM, old_handler)
 
+    t_loop_end = time.monotonic()
     final_mean = run_eval(cfg.eval_episodes) if frames > 0 else float("nan")
     checkpoint()
     wall = wall_before + (time.monotonic() - t_start)
@@ -389,7 +412,7 @@ def train(config: TD3Config, resume: bool = False) -> TD3Result:
         best_eval_frames=best["frames"], final_eval_return=final_mean, actor_path=str(actor_path), stopped=stopped,
         update_ms=1000.0 * update_time / session_updates if session_updates else float("nan"),
         collect_fps=session_frames / collect_time if collect_time > 0 else float("nan"),
-        train_fps=session_frames / max(time.monotonic() - t_start, 1e-9), evals=evals,
+        train_fps=session_frames / max(t_loop_end - t_start, 1e-9), evals=evals,
     )
     (run_dir / "result.json").write_text(json.dumps(asdict(result), indent=2) + "\n")
     if logger is not None and hasattr(logger, "experiment") and hasattr(logger.experiment, "close"):
