@@ -10,12 +10,13 @@ from torchrl_ood.benchmark.store import RunStore
 from torchrl_ood.cli import main
 
 TINY_PEDM = {"hidden": [32, 32], "max_epochs": 2, "particles": 16}
+TINY_DETECTORS = ["PEDM", "PEDM-pdf", "PEDM-mean", "PEDM-1det", "KNN+", "LSTM"]  # LSTM: a sequence detector
 
 
 def tiny(**overrides) -> BenchmarkConfig:
     kwargs = dict(tasks=["dm-cartpole"], scenarios=["force", "action_factor"], severities=["severe"],
-                  detectors=["PEDM", "PEDM-pdf", "PEDM-mean", "PEDM-1det"], episodes=2, nominal_episodes=4,
-                  magnitudes=[0.5], policy="random", pedm=TINY_PEDM)
+                  detectors=TINY_DETECTORS, episodes=2, nominal_episodes=4, magnitudes=[0.5], policy="random",
+                  pedm=TINY_PEDM, params={"LSTM": {"max_epochs": 1, "num_layers": 1}})
     kwargs.update(overrides)
     return BenchmarkConfig(**kwargs)
 
@@ -37,10 +38,9 @@ def test_end_to_end_outputs(tiny_run):
     out, summary = tiny_run
     store = RunStore(out)
     conditions = {"nominal", "force-severe", "action_factor-severe", "force-severe@0.5"}
-    assert summary["cells_computed"] == 4 * len(conditions)
+    assert summary["cells_computed"] == len(TINY_DETECTORS) * len(conditions)
     cells = store.cells()
-    assert {(c["detector"], c["condition"]) for c in cells} == {
-        (d, c) for d in ("PEDM", "PEDM-pdf", "PEDM-mean", "PEDM-1det") for c in conditions}
+    assert {(c["detector"], c["condition"]) for c in cells} == {(d, c) for d in TINY_DETECTORS for c in conditions}
     for c in cells:
         assert BenchmarkConfig(**c["config"]) == tiny()  # every result carries its config
         assert len(c["seeds"]) == 2 and len(set(c["seeds"])) == 2
@@ -50,7 +50,8 @@ def test_end_to_end_outputs(tiny_run):
     assert c["thresholds"]["k_max"] == pytest.approx(1.5 * c["thresholds"]["max"])
     for stem in ("table2_severe", "table4_scoring", "table5_f1", "alarms", "table7_per_disturbance"):
         assert (out / "tables" / f"{stem}.csv").exists() and (out / "tables" / f"{stem}.md").exists()
-    assert "(paper)" in (out / "tables" / "table2_severe.md").read_text()
+    table2 = (out / "tables" / "table2_severe.md").read_text()
+    assert "(paper)" in table2 and "| KNN+ |" in table2 and "| LSTM |" in table2
     assert {p.name for p in summary["plots"]} == {f"fig{i}-dm-cartpole.png" for i in (1, 2, 3, 4)}
     assert BenchmarkConfig.from_json((out / "config.json").read_text()) == tiny()
 
@@ -76,8 +77,7 @@ def test_added_detector_reuses_the_shared_fit(tiny_run):
     out, _ = tiny_run
     model = RunStore(out).model_path("dm-cartpole", "PEDM")
     stamp = model.stat().st_mtime_ns
-    summary = run_benchmark(tiny(detectors=["PEDM", "PEDM-pdf", "PEDM-mean", "PEDM-1det", "PEDM-cdf"]), out,
-                            progress=False)
+    summary = run_benchmark(tiny(detectors=TINY_DETECTORS + ["PEDM-cdf"]), out, progress=False)
     assert summary["cells_computed"] == 4 and model.stat().st_mtime_ns == stamp
 
 

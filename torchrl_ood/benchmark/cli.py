@@ -6,6 +6,7 @@ Example:
 from __future__ import annotations
 
 import argparse
+import json
 import time
 
 import torch
@@ -49,7 +50,8 @@ def _cli(args) -> int:
                               ("particles", args.pedm_particles)) if v is not None}
     config = BenchmarkConfig(tasks=tasks, scenarios=args.scenarios, severities=args.severities,
                              detectors=args.detectors, episodes=args.episodes, nominal_episodes=args.nominal_episodes,
-                             magnitudes=args.magnitudes, policy=args.policy, seed=args.seed, pedm=pedm)
+                             magnitudes=args.magnitudes, policy=args.policy, seed=args.seed, pedm=pedm,
+                             params=json.loads(args.detector_params))
     started = time.perf_counter()
     summary = run_benchmark(config, args.out, args.workers, args.ray_address, progress=not args.no_progress)
     tables = summary["tables"]
@@ -79,6 +81,8 @@ def register_cli(subparsers) -> None:
     p.add_argument("--pedm-hidden", nargs="+", type=int, default=None, help="override the task's PEDM widths")
     p.add_argument("--pedm-max-epochs", type=int, default=None)
     p.add_argument("--pedm-particles", type=int, default=None)
+    p.add_argument("--detector-params", default="{}",
+                   help='JSON constructor overrides per detector, e.g. \'{"LSTM": {"max_epochs": 20}}\'')
     p.add_argument("--workers", type=int, default=1, help="local processes (1 = in this process)")
     p.add_argument("--ray-address", default=None, help="run the jobs on Ray: an address, or 'local'")
     p.add_argument("--threads", type=int, default=1, help="torch threads in this process")

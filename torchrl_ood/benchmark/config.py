@@ -62,6 +62,7 @@ class BenchmarkConfig:
         policy: ``"shipped"`` (the task's TD3 actor), ``"random"`` or a policy file.
         seed: master seed of episodes and detectors.
         pedm: PEDM constructor overrides for every PEDM variant (e.g. ``{"max_epochs": 2}``).
+        params: constructor overrides per registry name (e.g. ``{"LSTM": {"max_epochs": 20}}``).
         k: factor of the ``k_max`` threshold rule (paper: 1.5).
     """
 
@@ -76,6 +77,7 @@ class BenchmarkConfig:
     policy: str = "shipped"
     seed: int = 0
     pedm: dict = field(default_factory=dict)
+    params: dict = field(default_factory=dict)
     k: float = 1.5
 
     def __post_init__(self):

@@ -73,7 +73,7 @@ def _fitted(config: BenchmarkConfig, store: RunStore, task: str, spec: DetectorS
     path = store.model_path(task, spec.fit_key)
     if path.exists():
         return OODDetector.load(path)
-    detector = spec.factory(task, config.seed, dict(config.pedm))
+    detector = spec.factory(task, config)
     torch.manual_seed(config.seed)
     detector.fit(train, validation=validation)
     store.save_model(task, spec.fit_key, detector)

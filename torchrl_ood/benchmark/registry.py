@@ -17,12 +17,13 @@ import copy
 from dataclasses import dataclass, field
 from typing import Callable
 
+from torchrl_ood.benchmark.config import BenchmarkConfig
 from torchrl_ood.detectors.base import OODDetector
 from torchrl_ood.detectors.pedm import PEDM
 from torchrl_ood.envs import get_task
 
-#: factory(task name, seed, overrides) -> an unfitted detector
-Factory = Callable[[str, int, dict], OODDetector]
+#: factory(task name, config) -> an unfitted detector (seeded from ``config.seed``)
+Factory = Callable[[str, BenchmarkConfig], OODDetector]
 
 
 @dataclass(frozen=True)
@@ -31,13 +32,13 @@ class DetectorSpec:
 
     Attributes:
         name: the name used on the command line and in the tables.
-        factory: ``factory(task, seed, overrides)`` builds the unfitted detector (``overrides``: the config's
-            ``pedm`` dict, which non-PEDM factories may ignore).
+        factory: ``factory(task, config)`` builds the unfitted detector, seeded from ``config.seed`` and with the
+            config's overrides (``config.pedm`` for PEDM, ``config.params[name]`` for any entry).
         fit_key: entries with the same key share one fitted model per task.
         score_params: attributes set on a copy of the fitted model before scoring.
 
     Example:
-        >>> DetectorSpec("MINE", lambda task, seed, overrides: PEDM(seed=seed)).fit_key
+        >>> DetectorSpec("MINE", lambda task, config: PEDM(seed=config.seed)).fit_key
         'MINE'
     """
 
@@ -72,7 +73,7 @@ def register_detector(name: str, factory: Factory, fit_key: str | None = None,
 
     Example:
         >>> from torchrl_ood.detectors.classical import KNNDetector
-        >>> register_detector("KNN-transition", lambda task, seed, overrides: KNNDetector(features="transition")).name
+        >>> register_detector("KNN-transition", lambda task, config: KNNDetector(features="transition")).name
         'KNN-transition'
     """
     spec = DetectorSpec(name, factory, fit_key or name, dict(score_params or {}))
@@ -80,35 +81,41 @@ def register_detector(name: str, factory: Factory, fit_key: str | None = None,
     return spec
 
 
-def _pedm_factory(**variant) -> Factory:
-    def build(task: str, seed: int, overrides: dict) -> PEDM:
-        kwargs = {**get_task(task).pedm_kwargs(), "seed": seed, "progress": False, **overrides, **variant}
-        return PEDM(**kwargs)
+def _pedm_factory(name: str, **variant) -> Factory:
+    def build(task: str, config: BenchmarkConfig) -> PEDM:
+        return PEDM(**{**get_task(task).pedm_kwargs(), "seed": config.seed, "progress": False, **config.pedm,
+                       **config.params.get(name, {}), **variant})
 
     return build
 
 
 def _register_pedm() -> None:
-    register_detector("PEDM", _pedm_factory())
+    register_detector("PEDM", _pedm_factory("PEDM"))
     for scoring, name in (("pdf", "PEDM-pdf"), ("cdf", "PEDM-cdf"), ("variance", "PEDM-var")):
-        register_detector(name, _pedm_factory(), fit_key="PEDM", score_params={"scoring": scoring})
+        register_detector(name, _pedm_factory("PEDM"), fit_key="PEDM", score_params={"scoring": scoring})
     for aggregation in ("mean", "median", "max"):
-        register_detector(f"PEDM-{aggregation}", _pedm_factory(), fit_key="PEDM",
+        register_detector(f"PEDM-{aggregation}", _pedm_factory("PEDM"), fit_key="PEDM",
                           score_params={"aggregation": aggregation})
     # Fig. 2's dynamics-model ablation: single deterministic / single probabilistic / deterministic ensemble.
-    register_detector("PEDM-1det", _pedm_factory(members=1, probabilistic=False))
-    register_detector("PEDM-1prob", _pedm_factory(members=1, probabilistic=True))
-    register_detector("PEDM-ensdet", _pedm_factory(probabilistic=False))
+    register_detector("PEDM-1det", _pedm_factory("PEDM-1det", members=1, probabilistic=False))
+    register_detector("PEDM-1prob", _pedm_factory("PEDM-1prob", members=1, probabilistic=True))
+    register_detector("PEDM-ensdet", _pedm_factory("PEDM-ensdet", probabilistic=False))
+
+
+def _baseline_factory(name: str, make) -> Factory:
+    def build(task: str, config: BenchmarkConfig) -> OODDetector:
+        seeded = {"seed": config.seed} if "seed" in make().get_params() else {}
+        return make(**seeded, **config.params.get(name, {}))
+
+    return build
 
 
 def _register_baselines() -> None:
-    """Entries for the baselines' ``BASELINES`` dict (name -> factory taking no arguments), once it exists."""
-    try:
-        from torchrl_ood.detectors import BASELINES
-    except ImportError:
-        return
+    """Entries for the paper's baselines (``torchrl_ood.detectors.BASELINES``: name -> keyword factory)."""
+    from torchrl_ood.detectors import BASELINES
+
     for name, make in BASELINES.items():
-        register_detector(name, lambda task, seed, overrides, make=make: make())
+        register_detector(name, _baseline_factory(name, make))
 
 
 def get_detector_spec(name: str) -> DetectorSpec:
