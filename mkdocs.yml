@@ -76,7 +76,6 @@ nav:
   - Tutorials:
       - Monitor your own env: monitor-your-env.md
       - Perturbations: perturbations.md
-  - Baselines: baselines.md
   - Design: design.md
   - Policies (model cards): policies.md
   - API reference:

@@ -5,8 +5,10 @@ blocks of one page share one namespace, so a later block may use what an earlier
 a fresh temporary working directory with torch pinned to one thread. Markers, written as HTML comments (invisible
 on the rendered site):
 
-- ``<!-- docs-test: skip -->`` on the line before a block: do not run that block (for a block that would take
-  minutes; say why next to it). Blocks that are not Python at all are tagged ``bash`` / ``text`` instead.
+- ``<!-- docs-test: skip -->`` on the line before a block: never run that block (a fragment of a larger program;
+  say why next to it). Blocks that are not Python at all are tagged ``bash`` / ``text`` instead.
+- ``<!-- docs-test: slow -->`` on the line before a block: run it only with ``-m slow`` (a block that takes a
+  while, e.g. one that starts worker processes).
 - ``<!-- docs-test: skip-page -->`` anywhere on a page: run none of its blocks.
 - ``<!-- docs-test: setup`` ... ``-->``: hidden Python run at that point of the page, for the fixtures a page's
   fragments assume (a policy, a fitted detector) without showing them to the reader.
@@ -41,6 +43,7 @@ DOCS = ROOT / "docs"
 PAGES = sorted(p for p in DOCS.rglob("*.md") if "_hooks" not in p.parts)
 
 SKIP = "<!-- docs-test: skip -->"
+SLOW = "<!-- docs-test: slow -->"
 SKIP_PAGE = "<!-- docs-test: skip-page -->"
 _FENCE = re.compile(r"^(?P<indent>[ \t]*)(?P<fence>`{3,}|~{3,})[ \t]*(?P<info>[^\n`]*)$")
 _SETUP = re.compile(r"<!--[ \t]*docs-test:[ \t]*setup[ \t]*\n(?P<code>.*?)-->", re.DOTALL)
@@ -71,6 +74,7 @@ class Block:
     code: str
     kind: str  # "python" | "setup"
     skip: bool = False
+    slow: bool = False
 
 
 def _fenced_blocks(lines: list[str]):
@@ -119,8 +123,8 @@ def extract_blocks(text: str, page: str = "<page>") -> list[Block]:
         k = i - 1
         while k >= 0 and not lines[k].strip():
             k -= 1
-        skipped = k >= 0 and lines[k].strip() == SKIP
-        found.append((i, Block(page, i + 1, "\n".join(body) + "\n", "python", skipped)))
+        marker = lines[k].strip() if k >= 0 else ""
+        found.append((i, Block(page, i + 1, "\n".join(body) + "\n", "python", marker == SKIP, marker == SLOW)))
     return [block for _, block in sorted(found, key=lambda item: item[0])]
 
 
@@ -132,28 +136,43 @@ def _pages_with_code() -> list[Path]:
     return [p for p in PAGES if extract_blocks(p.read_text(), _page_id(p))]
 
 
-@pytest.mark.parametrize("page", _pages_with_code(), ids=_page_id)
-def test_page_snippets_run(page: Path, tmp_path, monkeypatch):
+def _run_page(page: Path, include_slow: bool) -> int:
     text = page.read_text()
     name = _page_id(page)
-    if skips_page(text):
-        pytest.skip(f"{name} opts out with {SKIP_PAGE}")
-    monkeypatch.chdir(tmp_path)
-    namespace: dict = {"__name__": f"docs.{name}"}
+    namespace: dict = {"__name__": "__main__"}  # a page reads like a script: `if __name__ == "__main__":` runs
     setup = PAGE_SETUP.get(name)
     if setup:
         exec(compile(textwrap.dedent(setup), f"PAGE_SETUP[{name!r}]", "exec"), namespace)
     ran = 0
     for block in extract_blocks(text, name):
-        if block.skip:
+        if block.skip or (block.slow and not include_slow):
             continue
         try:
             exec(compile(block.code, f"docs/{name}:{block.line}", "exec"), namespace)
         except Exception as e:  # noqa: BLE001 - re-raised with the page and line
             raise AssertionError(f"docs/{name}, {block.kind} block at line {block.line} failed: {e!r}") from e
         ran += 1
-    if not ran:
-        pytest.skip(f"every block of {name} is marked {SKIP}")
+    return ran
+
+
+@pytest.mark.parametrize("page", _pages_with_code(), ids=_page_id)
+def test_page_snippets_run(page: Path, tmp_path, monkeypatch):
+    if skips_page(page.read_text()):
+        pytest.skip(f"{_page_id(page)} opts out with {SKIP_PAGE}")
+    monkeypatch.chdir(tmp_path)
+    if not _run_page(page, include_slow=False):
+        pytest.skip(f"every block of {_page_id(page)} is marked skip or slow")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("page", [p for p in _pages_with_code() if any(b.slow for b in extract_blocks(p.read_text()))],
+                         ids=_page_id)
+def test_page_snippets_run_including_slow(page: Path, tmp_path, monkeypatch):
+    """``-m slow``: the page again, with its blocks marked ``docs-test: slow``."""
+    if skips_page(page.read_text()):
+        pytest.skip(f"{_page_id(page)} opts out with {SKIP_PAGE}")
+    monkeypatch.chdir(tmp_path)
+    _run_page(page, include_slow=True)
 
 
 # ----------------------------------------------------------------------------------------- the parser itself
@@ -174,6 +193,10 @@ def test_extract_blocks_markers():
         <!-- docs-test: setup
         y = 2
         -->
+        <!-- docs-test: slow -->
+        ```python
+        w = 3
+        ```
         !!! note
             ```py title="indented"
             z = x + y
@@ -188,9 +211,9 @@ def test_extract_blocks_markers():
     assert not skips_page(page)
     assert skips_page(page + "\n<!-- docs-test: skip-page -->\n")
     blocks = extract_blocks(page)
-    assert [(b.kind, b.skip, b.code.strip()) for b in blocks] == [
-        ("python", False, "x = 1"), ("python", True, "raise SystemExit"), ("setup", False, "y = 2"),
-        ("python", False, "z = x + y")]
+    assert [(b.kind, b.skip, b.slow, b.code.strip()) for b in blocks] == [
+        ("python", False, False, "x = 1"), ("python", True, False, "raise SystemExit"),
+        ("setup", False, False, "y = 2"), ("python", False, True, "w = 3"), ("python", False, False, "z = x + y")]
 
 
 # ----------------------------------------------------------------------------------------- doctests
