@@ -76,6 +76,8 @@ nav:
   - Tutorials:
       - Monitor your own env: monitor-your-env.md
       - Perturbations: perturbations.md
+  - Detectors:
+      - Baselines: baselines.md
   - Design: design.md
   - Policies (model cards): policies.md
   - API reference:
