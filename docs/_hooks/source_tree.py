@@ -30,6 +30,11 @@ def build_source_tree(root: Path = ROOT, tree: Path = TREE) -> Path:
     return tree
 
 
-def on_config(config, **kwargs):
+def on_startup(command, dirty, **kwargs):
+    # Before any plugin's on_config: mkdocstrings' python handler drops search paths that do not exist yet.
     build_source_tree()
+
+
+def on_config(config, **kwargs):
+    build_source_tree()  # again for every rebuild of `mkdocs serve`, which re-reads the sources
     return config
