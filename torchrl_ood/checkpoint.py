@@ -2,9 +2,11 @@
 
 Every artefact torchrl-ood writes (fitted detectors, shipped policies) is a safetensors file: loading it never
 executes code. The metadata carries a ``kind`` (what the file holds), the package version and a SHA-256 of the
-tensor bytes, so a truncated, bit-flipped or foreign file is refused with a clear :class:`CheckpointError`
-instead of yielding silently wrong weights. Writes go to a temporary file that is renamed over the target, so a
-crash mid-save leaves the previous file intact.
+tensor bytes; a second SHA-256 covers that JSON header itself (thresholds and dimensions live there). So a
+truncated, bit-flipped or foreign file is refused with a clear :class:`CheckpointError` instead of yielding
+silently wrong weights or a silently wrong threshold. Writes go to a temporary file that is renamed over the
+target, so a crash mid-save leaves the previous file intact; the file gets the usual permissions (``0o666``
+minus the umask), not the temporary file's private ``0o600``.
 
 Example:
     >>> import torch, tempfile, os
@@ -20,7 +22,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
+import secrets
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +34,7 @@ from safetensors.torch import save as _st_save
 from torchrl_ood._version import __version__
 
 _META_KEY = "torchrl_ood"
+_HEADER_DIGEST_KEY = "torchrl_ood_sha256"  # SHA-256 of the header JSON; files written before it lack it
 
 
 class CheckpointError(ValueError):
@@ -52,11 +55,14 @@ def _digest(tensors: dict[str, torch.Tensor]) -> str:
 def save_tensors(path: str | os.PathLike, tensors: dict[str, torch.Tensor], kind: str, metadata: dict[str, Any]) -> None:
     """Write ``tensors`` and JSON-serialisable ``metadata`` to ``path`` atomically."""
     tensors = {k: v.detach().cpu().contiguous() for k, v in tensors.items()}
-    header = {"kind": kind, "version": __version__, "sha256": _digest(tensors), "metadata": metadata}
-    blob = _st_save(tensors, metadata={_META_KEY: json.dumps(header)})
+    header = json.dumps({"kind": kind, "version": __version__, "sha256": _digest(tensors), "metadata": metadata})
+    blob = _st_save(tensors, metadata={_META_KEY: header,
+                                       _HEADER_DIGEST_KEY: hashlib.sha256(header.encode()).hexdigest()})
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    # not mkstemp: its files are private (0o600), and os.replace would carry that mode over to the checkpoint
+    tmp = path.parent / f".{path.name}.{secrets.token_hex(8)}.tmp"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(blob)
@@ -79,11 +85,18 @@ def load_tensors(path: str | os.PathLike, kind: str | None = None) -> tuple[dict
         tensors = _st_load(data)
         # safetensors layout: 8-byte little-endian header length, then the JSON header with "__metadata__".
         header_len = int.from_bytes(data[:8], "little")
-        raw = (json.loads(data[8 : 8 + header_len]).get("__metadata__") or {}).get(_META_KEY)
+        file_meta = json.loads(data[8 : 8 + header_len]).get("__metadata__") or {}
     except (SafetensorError, ValueError, OSError, RuntimeError) as e:
         raise CheckpointError(f"{path}: not a readable safetensors file (truncated or corrupted?): {e}") from None
+    raw = file_meta.get(_META_KEY)
     if raw is None:
         raise CheckpointError(f"{path}: a safetensors file, but not written by torchrl-ood (no {_META_KEY!r} header)")
+    header_digest = file_meta.get(_HEADER_DIGEST_KEY)
+    if set(file_meta) - {_META_KEY, _HEADER_DIGEST_KEY}:  # e.g. a bit flip in the digest entry's name
+        raise CheckpointError(f"{path}: corrupted torchrl-ood header: unexpected entries {sorted(file_meta)}")
+    if header_digest is not None and hashlib.sha256(raw.encode()).hexdigest() != header_digest:
+        raise CheckpointError(f"{path}: checksum mismatch, the metadata (threshold, dimensions, ...) was modified "
+                              "or corrupted")
     try:
         header = json.loads(raw)
         file_kind, digest, metadata = header["kind"], header["sha256"], header["metadata"]
