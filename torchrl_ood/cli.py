@@ -13,7 +13,7 @@ import importlib
 
 _COMMAND_MODULES = [
     "torchrl_ood.demo",
-    "torchrl_ood.benchmarks",
+    "torchrl_ood.detectors.bench_pedm",
     "torchrl_ood.benchmark.cli",
     "torchrl_ood.trainers.td3",
     "torchrl_ood.envs.scenarios",
