@@ -254,8 +254,8 @@ def train(config: TD3Config, resume: bool = False) -> TD3Result:
     target_updater = SoftUpdate(loss, tau=cfg.tau)
     actor_params = list(loss.actor_network_params.flatten_keys().values())
     critic_params = list(loss.qvalue_network_params.flatten_keys().values())
-    actor_opt = torch.optim.Adam(actor_params, lr=cfg.actor_lr)
-    critic_opt = torch.optim.Adam(critic_params, lr=cfg.critic_lr)
+    actor_opt = _adam(actor_params, cfg.actor_lr)
+    critic_opt = _adam(critic_params, cfg.critic_lr)
 
     noise = AdditiveGaussianModule(spec=act_spec, sigma_init=1.0, sigma_end=1.0, annealing_num_steps=1,
                                    mean=0.0, std=cfg.exploration_noise * (high - low) / 2)
@@ -421,6 +421,14 @@ def train(config: TD3Config, resume: bool = False) -> TD3Result:
         except Exception:
             pass
     return result
+
+
+def _adam(params, lr: float) -> torch.optim.Optimizer:
+    # fused Adam: one kernel over all tensors (the two critics are already stacked by TD3Loss); same update rule
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except (RuntimeError, TypeError):
+        return torch.optim.Adam(params, lr=lr)
 
 
 def _is_main_thread() -> bool:
