@@ -76,6 +76,7 @@ nav:
   - Tutorials:
       - Monitor your own env: monitor-your-env.md
       - Perturbations: perturbations.md
+      - Fallback policies and training hooks: fallback.md
   - Detectors:
       - Baselines: baselines.md
   - Design: design.md
