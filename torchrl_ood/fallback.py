@@ -97,10 +97,6 @@ def _spec_mismatch(expected, actual) -> str | None:
     return None
 
 
-def _per_env(flag: torch.Tensor, batch: torch.Size) -> torch.Tensor:
-    return flag.reshape(batch)
-
-
 class NeutralAction(TensorDictModuleBase):
     """Zero actuation: the action ``0`` clamped into the spec's bounds, for every sub-env (see the module doc).
 
@@ -170,7 +166,7 @@ class HoldLastAction(TensorDictModuleBase):
         is_init = tensordict.get("is_init", None)
         if is_init is None:
             raise KeyError(f"HoldLastAction needs the root 'is_init' entry to know where episodes restart: {_INIT_HINT}")
-        fresh = _per_env(is_init, tensordict.batch_size).unsqueeze(-1)
+        fresh = is_init.reshape(tensordict.batch_size).unsqueeze(-1)
         return tensordict.set(self.action_key, torch.where(fresh, neutral, self._last))
 
     def record(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -359,13 +355,13 @@ class FallbackPolicy(TensorDictModuleBase):
         if flag is None:
             raise KeyError(f"FallbackPolicy reads the root {self.flag_key!r} entry, which is missing: append "
                            "OODTransform(detector) to the env (outermost)")
-        flag = _per_env(flag, batch).bool()
+        flag = flag.reshape(batch).bool()
         if self._active is None or self._active.shape != batch:
             self._active = torch.zeros(batch, dtype=torch.bool, device=flag.device)
             self._run = torch.zeros(batch, dtype=torch.long, device=flag.device)
         is_init = tensordict.get("is_init", None)
         if is_init is not None:
-            fresh = _per_env(is_init, batch)
+            fresh = is_init.reshape(batch)
             self._active = self._active & ~fresh
             self._run = torch.where(fresh, 0, self._run)
         elif self.stateful:
