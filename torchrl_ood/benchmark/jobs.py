@@ -25,6 +25,7 @@ Example:
 from __future__ import annotations
 
 import json
+import time
 
 import torch
 from tensordict import TensorDictBase
@@ -69,15 +70,18 @@ def _returns(data: TensorDictBase) -> list[float]:
 
 
 def _fitted(config: BenchmarkConfig, store: RunStore, task: str, spec: DetectorSpec,
-            train: TensorDictBase, validation: TensorDictBase) -> OODDetector:
+            train: TensorDictBase, validation: TensorDictBase) -> tuple[OODDetector, float | None]:
+    """The fitted model of ``spec.fit_key`` (loaded when stored) and its fit time in seconds (None when loaded)."""
     path = store.model_path(task, spec.fit_key)
     if path.exists():
-        return OODDetector.load(path)
+        return OODDetector.load(path), None
     detector = spec.factory(task, config)
     torch.manual_seed(config.seed)
+    started = time.perf_counter()
     detector.fit(train, validation=validation)
+    fit_s = time.perf_counter() - started
     store.save_model(task, spec.fit_key, detector)
-    return detector
+    return detector, fit_s
 
 
 def _thresholds(config: BenchmarkConfig, validation_scores: torch.Tensor) -> dict:
@@ -125,7 +129,7 @@ def fit_score_job(config_json: str, root: str, task: str, fit_key: str) -> dict:
         return {"task": task, "fit_key": fit_key, "computed": 0}
     nominal, _ = store.read_episodes(task, NOMINAL_FIT)
     train, validation = split_episodes(nominal, config.validation_episodes())
-    fitted = _fitted(config, store, task, specs[0], train, validation)
+    fitted, fit_s = _fitted(config, store, task, specs[0], train, validation)
     if fig1:
         _fig1_artifact(store, task, fitted, conditions)
     nominal_test, _ = store.read_episodes(task, NOMINAL_TEST)
@@ -137,16 +141,19 @@ def fit_score_job(config_json: str, root: str, task: str, fit_key: str) -> dict:
         scorer = spec.scorer(fitted)
         thresholds = _thresholds(config, scorer.score(validation))
         header = {"task": task, "detector": spec.name, "fit_key": fit_key, "params": scorer.get_params(),
-                  "thresholds": thresholds, "config": json.loads(config_json)}
+                  "fit_s": fit_s, "thresholds": thresholds, "config": json.loads(config_json)}
         for condition in todo[spec.name]:
             data, seeds = store.read_episodes(task, condition)
+            started = time.perf_counter()
             scores = _split_scores(scorer, data)
+            score_s = time.perf_counter() - started
             if condition == NOMINAL_TEST:
                 result = nominal_cell_metrics(scores, _returns(data), thresholds)
             else:
                 labels = _per_episode(data, ("next", "ood_label"))
                 result = perturbed_cell_metrics(scores, labels, _returns(data), thresholds, nominal_return)
             store.write_cell(task, spec.name, condition,
-                             {**header, **_describe(config, task, condition), "seeds": seeds, **result})
+                             {**header, **_describe(config, task, condition), "seeds": seeds, "score_s": score_s,
+                              **result})
             computed += 1
     return {"task": task, "fit_key": fit_key, "computed": computed}

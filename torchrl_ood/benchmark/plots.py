@@ -85,7 +85,8 @@ def magnitude_figure(cells: list[dict], task: str, path) -> Path:
     twin = ax.twinx()
     twin.plot([c["magnitude"] for c in first], [c["return"] for c in first], color="grey", ls="--", label="return")
     twin.set_ylabel("mean episode return")
-    ax.legend(loc="lower right", fontsize=7)
+    handles = ax.get_legend_handles_labels()[0] + twin.get_legend_handles_labels()[0]
+    ax.legend(handles=handles, loc="lower right", fontsize=7)
     ax.set_title(f"Fig. 4 — {task}: AUROC and return over force magnitude", fontsize=9)
     return _save(fig, path)
 
