@@ -65,6 +65,7 @@ def write_reports(root: str | Path) -> dict:
 def run_benchmark(config: BenchmarkConfig, out: str | Path, workers: int = 1, ray_address: str | None = None,
                   progress: bool = True) -> dict:
     """Run (or resume) the benchmark into ``out``; returns cells computed, wall times and the report paths."""
+    fit_keys = list(dict.fromkeys(get_detector_spec(name).fit_key for name in config.detectors))  # names checked
     store = RunStore(out)
     check_compatible(store, config)
     store.write_json("config.json", json.loads(config.to_json()))
@@ -74,7 +75,6 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, workers: int = 1, ra
                for condition in conditions(config, task) if not store.episodes_path(task, condition).exists()]
     run_jobs(collect_job, collect, workers, ray_address, desc="collect episodes", progress=progress)
     collected = time.perf_counter()
-    fit_keys = list(dict.fromkeys(get_detector_spec(name).fit_key for name in config.detectors))
     fits = [(config_json, str(store.root), task, key) for key in fit_keys for task in config.tasks]
     results = run_jobs(fit_score_job, fits, workers, ray_address, desc="fit + score", progress=progress)
     scored = time.perf_counter()
