@@ -452,7 +452,8 @@ def _make_logger(cfg: TD3Config, run_dir: Path):
 # ----------------------------------------------------------------------------------------------------------- CLI
 def _cmd_train(args) -> int:
     overrides = {"total_frames": args.frames, "max_minutes": args.max_minutes, "seed": args.seed,
-                 "num_threads": args.threads, "logger": args.logger, "ood_eval_every": args.ood_eval_every}
+                 "num_threads": args.threads, "logger": args.logger, "ood_eval_every": args.ood_eval_every,
+                 "hidden_sizes": tuple(args.hidden) if args.hidden else None}
     out = args.out or f"runs/td3-{args.task}-s{args.seed if args.seed is not None else 0}"
     saved = Path(out) / "config.json"
     if args.resume and saved.is_file():
@@ -482,6 +483,7 @@ def register_cli(subparsers) -> None:
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--threads", type=int, default=None, help="torch threads (default 1)")
     p.add_argument("--logger", choices=["csv", "tensorboard", "none"], default=None)
+    p.add_argument("--hidden", type=int, nargs="+", default=None, help="hidden widths, e.g. --hidden 64 64")
     p.add_argument("--out", default=None, help="run directory (default runs/td3-<task>-s<seed>)")
     p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt if present")
     p.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
