@@ -171,10 +171,13 @@ def disturbance_table(cells: list[dict]) -> Table:
     """Table 7 shape: every (task, scenario, severity, detector) with AUROC / AP / FPR95, the paper's beside."""
     header = ["task", "scenario", "severity", "magnitude", "detector", "AUROC", "AUROC (paper)", "AP", "AP (paper)",
               "FPR95", "FPR95 (paper)", "F1 max", "detected", "median delay", "return", "return change"]
+    order = {name: i for i, name in enumerate(SEMANTIC_SCENARIOS + SENSOR_SCENARIOS)}
+    detectors = {name: i for i, name in enumerate(dict.fromkeys(c["detector"] for c in cells))}
+    perturbed = sorted((c for c in cells if c["scenario"] != "nominal"), key=lambda c: (
+        c["task"], c.get("magnitude") is not None, c["severity"], order.get(c["scenario"], 99),
+        c.get("magnitude") or 0.0, detectors[c["detector"]]))
     rows = []
-    for c in cells:
-        if c["scenario"] == "nominal":
-            continue
+    for c in perturbed:
         theirs = (paper.paper_row(c["task"], c["detector"], c["severity"], c["scenario"])
                   if c.get("magnitude") is None else None) or {}
         a = c["alarms"]["max"]
