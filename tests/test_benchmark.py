@@ -99,6 +99,12 @@ def test_report_only_cli(tiny_run, capsys):
     assert "Table 2" in capsys.readouterr().out
 
 
+def test_cli_reruns_a_saved_config(tiny_run, capsys):
+    out = str(tiny_run[0])
+    assert main(["benchmark", "--config", f"{out}/config.json", "--out", out, "--no-progress"]) == 0
+    assert "0 cells computed" in capsys.readouterr().out
+
+
 SMALL = dict(scenarios=["force"], detectors=["PEDM", "PEDM-1det"], magnitudes=[], nominal_episodes=3)
 
 

@@ -2,12 +2,14 @@
 
 Example:
     $ torchrl-ood benchmark --tasks cartpole --episodes 10 --nominal-episodes 20 --workers 2 --out runs/bench
+    $ torchrl-ood benchmark --config runs/bench/config.json --out runs/bench-again   # reproduce a run
 """
 from __future__ import annotations
 
 import argparse
 import json
 import time
+from pathlib import Path
 
 import torch
 
@@ -42,16 +44,19 @@ def _cli(args) -> int:
         reports = write_reports(args.out)
         print("\n\n".join(t.markdown() for t in reports["tables"].values()))
         return 0
-    tasks = runnable_tasks(args.tasks, args.policy)
-    if not tasks:
-        print("nothing to run")
-        return 1
-    pedm = {k: v for k, v in (("hidden", args.pedm_hidden), ("max_epochs", args.pedm_max_epochs),
-                              ("particles", args.pedm_particles)) if v is not None}
-    config = BenchmarkConfig(tasks=tasks, scenarios=args.scenarios, severities=args.severities,
-                             detectors=args.detectors, episodes=args.episodes, nominal_episodes=args.nominal_episodes,
-                             magnitudes=args.magnitudes, policy=args.policy, seed=args.seed, pedm=pedm,
-                             params=json.loads(args.detector_params))
+    if args.config:
+        config = BenchmarkConfig.from_json(Path(args.config).read_text())
+    else:
+        tasks = runnable_tasks(args.tasks, args.policy)
+        if not tasks:
+            print("nothing to run")
+            return 1
+        pedm = {k: v for k, v in (("hidden", args.pedm_hidden), ("max_epochs", args.pedm_max_epochs),
+                                  ("particles", args.pedm_particles)) if v is not None}
+        config = BenchmarkConfig(tasks=tasks, scenarios=args.scenarios, severities=args.severities,
+                                 detectors=args.detectors, episodes=args.episodes,
+                                 nominal_episodes=args.nominal_episodes, magnitudes=args.magnitudes,
+                                 policy=args.policy, seed=args.seed, pedm=pedm, params=json.loads(args.detector_params))
     started = time.perf_counter()
     summary = run_benchmark(config, args.out, args.workers, args.ray_address, progress=not args.no_progress)
     tables = summary["tables"]
@@ -86,6 +91,8 @@ def register_cli(subparsers) -> None:
     p.add_argument("--workers", type=int, default=1, help="local processes (1 = in this process)")
     p.add_argument("--ray-address", default=None, help="run the jobs on Ray: an address, or 'local'")
     p.add_argument("--threads", type=int, default=1, help="torch threads in this process")
+    p.add_argument("--config", default=None,
+                   help="rerun a saved OUT/config.json (the protocol options above are then ignored)")
     p.add_argument("--out", default="runs/benchmark")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--report-only", action="store_true", help="rebuild tables and plots from --out and exit")
