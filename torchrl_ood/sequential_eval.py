@@ -9,10 +9,10 @@ max-validation threshold:
 
 - ``step-max``: PEDM alone, threshold = the largest calibration score (the paper's rule);
 - ``step``: PEDM alone at the target rate (``SequentialDetector(statistic="window", window=1)``);
-- ``cusum``, ``ewma``, ``window``: the sequential statistics.
+- ``cusum k=...`` (one per ``--drifts`` value), ``ewma``, ``window``: the sequential statistics.
 
 Then, for each scenario of the task at each severity, it runs perturbed episodes (onset drawn uniformly in
-``[2, --max-onset)``) monitored online by the CUSUM detector through ``OODTransform``, scores the same
+``[2, --max-onset)``) monitored online by the first CUSUM detector through ``OODTransform``, scores the same
 episodes offline with the other detectors, and prints one row per (scenario, detector): pooled AUROC, share of
 perturbed episodes detected after onset, median delay, share of episodes with a false alarm before onset, and
 share of episodes flagged at all (the number to compare with the nominal rate for minor disturbances).
@@ -36,14 +36,13 @@ from torchrl_ood.envs import get_task, list_scenarios, make_env
 from torchrl_ood.evaluation import collect_episodes, detection_metrics, monitored_episodes
 from torchrl_ood.transforms.perturbations import InjectionSchedule
 
-ONLINE = "cusum"
-
-
-def build_detectors(pedm: PEDM, calibration, target: float, drift: float, alpha: float, window: int) -> dict:
+def build_detectors(pedm: PEDM, calibration, target: float, drifts, alpha: float, window: int) -> dict:
     """The compared detectors, each calibrated on the nominal ``calibration`` episodes (see the module docstring)."""
     detectors = {"step-max": pedm.calibrate(calibration, rule="max")}
-    for name, kw in (("step", dict(statistic="window", window=1)), ("cusum", dict(statistic="cusum", drift=drift)),
-                     ("ewma", dict(statistic="ewma", alpha=alpha)), ("window", dict(statistic="window", window=window))):
+    variants = [("step", dict(statistic="window", window=1))]
+    variants += [(f"cusum k={k:g}", dict(statistic="cusum", drift=k)) for k in drifts]
+    variants += [("ewma", dict(statistic="ewma", alpha=alpha)), ("window", dict(statistic="window", window=window))]
+    for name, kw in variants:
         detector = SequentialDetector(pedm, **kw).fit(calibration)
         detectors[name] = detector.calibrate(calibration, rule="episode_false_alarm", target=target)
     return detectors
@@ -58,12 +57,13 @@ def _with_scores(run, detector):
     return run
 
 
-def scenario_rows(runs, detectors: dict, scenario: str, severity: str) -> tuple[list[dict], float]:
-    """One row of metrics per detector on the monitored ``runs``; also the largest online-offline difference."""
+def scenario_rows(runs, detectors: dict, online: str, scenario: str, severity: str) -> tuple[list[dict], float]:
+    """One row of metrics per detector on the ``runs`` monitored by ``detectors[online]``; also the largest
+    online-offline difference of that detector's statistic."""
     rows, gap = [], 0.0
     for name, detector in detectors.items():
         scored = [_with_scores(r, detector) for r in runs]
-        if name == ONLINE:
+        if name == online:
             gap = max(float((a["next", "ood_score"] - b["next", "ood_score"]).abs().nan_to_num(0.0).max())
                       for a, b in zip(runs, scored))
         flagged = sum(bool(r["next", "ood_flag"].any()) for r in scored) / len(scored)
@@ -75,7 +75,7 @@ def scenario_rows(runs, detectors: dict, scenario: str, severity: str) -> tuple[
 
 def run_sequential_eval(task: str = "cartpole", train_episodes: int = 40, calibration_episodes: int = 40,
                         heldout_episodes: int = 100, test_episodes: int = 20, severities=("severe", "minor"), scenarios=None,
-                        target: float = 0.05, drift: float = 0.5, alpha: float = 0.1, window: int = 10,
+                        target: float = 0.05, drifts=(0.5, 2.0), alpha: float = 0.1, window: int = 10,
                         max_onset: int | None = None, policy: str = "shipped", seed: int = 0,
                         max_epochs: int = 40, out: str | None = None) -> dict:
     """Run the comparison (see the module docstring); returns the nominal rates and the scenario rows."""
@@ -93,7 +93,8 @@ def run_sequential_eval(task: str = "cartpole", train_episodes: int = 40, calibr
     print(f"{task}: {policy_name}; nominal episodes {train_episodes} train / {calibration_episodes} calibration / "
           f"{heldout_episodes} held-out, mean length {lengths.mean():.0f} steps (horizon {spec.horizon})")
     pedm = PEDM.fit(train, seed=seed, max_epochs=max_epochs, progress=False, **spec.pedm_kwargs())
-    detectors = build_detectors(pedm, calibration, target, drift, alpha, window)
+    detectors = build_detectors(pedm, calibration, target, drifts, alpha, window)
+    online = f"cusum k={drifts[0]:g}"
     fit_s = time.perf_counter() - started
     nominal_rates = {name: _heldout_rate(d, heldout) for name, d in detectors.items()}
     print(f"PEDM fitted and detectors calibrated in {fit_s:.0f} s; false alarms per held-out nominal episode "
@@ -103,19 +104,19 @@ def run_sequential_eval(task: str = "cartpole", train_episodes: int = 40, calibr
               if scenarios is None or s.scenario in scenarios]
     for i, s in enumerate(chosen):
         injection = InjectionSchedule(low=2, horizon=max_onset, seed=seed + 1 + i)
-        runs = monitored_episodes(task, s.scenario, s.severity, detectors[ONLINE], actor, test_episodes,
+        runs = monitored_episodes(task, s.scenario, s.severity, detectors[online], actor, test_episodes,
                                   seed=seed + 1 + i, injection=injection)
-        scenario_result, gap = scenario_rows(runs, detectors, s.scenario, s.severity)
+        scenario_result, gap = scenario_rows(runs, detectors, online, s.scenario, s.severity)
         rows += scenario_result
         gaps.append(gap)
     wall = time.perf_counter() - started
     print(format_table(rows))
-    print(f"online ({ONLINE}, OODTransform) vs offline statistic: max |difference| {max(gaps):.2g}")
+    print(f"online ({online}, OODTransform) vs offline statistic: max |difference| {max(gaps):.2g}")
     print(f"total wall time {wall:.0f} s")
     result = {"config": dict(task=task, policy=policy_name, train_episodes=train_episodes,
                              calibration_episodes=calibration_episodes, heldout_episodes=heldout_episodes,
                              test_episodes=test_episodes, severities=list(severities),
-                             scenarios=sorted({s.scenario for s in chosen}), target=target, drift=drift,
+                             scenarios=sorted({s.scenario for s in chosen}), target=target, drifts=list(drifts),
                              alpha=alpha, window=window, max_onset=max_onset, seed=seed, max_epochs=max_epochs,
                              threads=torch.get_num_threads()),
               "nominal_false_alarm_rate": nominal_rates, "rows": rows, "online_offline_gap": max(gaps),
@@ -148,7 +149,7 @@ def format_table(rows: list[dict]) -> str:
 def _cli(args) -> int:
     torch.set_num_threads(args.threads)
     run_sequential_eval(args.task, args.train_episodes, args.calibration_episodes, args.heldout_episodes,
-                        args.test_episodes, args.severities, args.scenarios, args.target, args.drift, args.alpha, args.window,
+                        args.test_episodes, args.severities, args.scenarios, args.target, args.drifts, args.alpha, args.window,
                         args.max_onset, args.policy, args.seed, args.max_epochs, args.out)
     return 0
 
@@ -164,7 +165,8 @@ def register_cli(subparsers) -> None:
     p.add_argument("--severities", nargs="+", default=["severe", "minor"], choices=["severe", "minor"])
     p.add_argument("--scenarios", nargs="+", default=None, help="only these scenarios (default: all of the task)")
     p.add_argument("--target", type=float, default=0.05, help="false-alarm probability per nominal episode")
-    p.add_argument("--drift", type=float, default=0.5, help="CUSUM allowance k")
+    p.add_argument("--drifts", type=float, nargs="+", default=[0.5, 2.0],
+                   help="CUSUM allowances k, one detector each (the first one monitors online)")
     p.add_argument("--alpha", type=float, default=0.1, help="EWMA weight")
     p.add_argument("--window", type=int, default=10, help="sliding-window length")
     p.add_argument("--max-onset", type=int, default=None, help="onsets drawn in [2, max-onset) (default: horizon)")
