@@ -179,7 +179,9 @@ class DampingFallback(TensorDictModuleBase):
     """A viscous brake for MuJoCo bodies: each actuator pushes against the velocity of the joint it drives.
 
     ``a_i = clip(-gain * h_i * qdot_i, low_i, high_i)`` with ``h_i`` half the actuator's action range, so
-    ``gain=1`` saturates at a joint speed of 1 (rad/s or m/s). Only joint-transmission actuators are supported
+    ``gain=1`` saturates at a joint speed of 1 (rad/s or m/s). Keep the gain low: the brake acts once per control
+    step, and too strong a brake overshoots and chatters between the bounds (Reacher-v5 does at ``gain=1``; the
+    default 0.1 is calm on the suite's bodies). Only joint-transmission actuators are supported
     (every actuator of the suite's bodies); others raise ``ValueError``.
 
     Where the velocities come from:
@@ -206,7 +208,7 @@ class DampingFallback(TensorDictModuleBase):
         torch.Size([6])
     """
 
-    def __init__(self, env: EnvBase, gain: float = 1.0, velocity_index=None, observation_key="observation",
+    def __init__(self, env: EnvBase, gain: float = 0.1, velocity_index=None, observation_key="observation",
                  action_key="action"):
         super().__init__()
         import mujoco

@@ -26,13 +26,16 @@ import torch
 
 from torchrl_ood.envs import get_task, list_scenarios, make_env
 from torchrl_ood.evaluation import collect_episodes, run_episode, split_episodes
-from torchrl_ood.fallback import FALLBACKS, protect
+from torchrl_ood.fallback import FALLBACKS, make_fallback, protect
 from torchrl_ood.hooks import summarize
 
 DEFAULT_OUT = "docs/fallback-results.md"
 
 
 def _episodes(task, scenario, detector, policy, fallback, mode, n, m, episodes, seed):
+    if fallback is not None:
+        name, kwargs = fallback
+        fallback = lambda env: make_fallback(name, env, **kwargs)  # noqa: E731
     env, guarded = protect(make_env(task, scenario, "severe", seed=seed), detector, policy, fallback, mode, n=n, m=m)
     with torch.no_grad():
         return summarize([run_episode(env, guarded, get_task(task).horizon) for _ in range(episodes)])
@@ -40,7 +43,7 @@ def _episodes(task, scenario, detector, policy, fallback, mode, n, m, episodes, 
 
 def evaluate_task(task: str, fallbacks=FALLBACKS, mode: str = "latch", n: int = 1, m: int = 1, episodes: int = 15,
                   validation: int = 2, test_episodes: int = 5, max_epochs: int = 40, rule: str = "max",
-                  scenarios=None, seed: int = 0) -> dict:
+                  scenarios=None, seed: int = 0, damping_gain: float = 0.1) -> dict:
     """Fit PEDM for ``task`` and measure every condition (see the module docstring); one dict per table row."""
     from torchrl_ood.detectors.pedm import PEDM
     from torchrl_ood.trainers import load_policy
@@ -62,7 +65,8 @@ def evaluate_task(task: str, fallbacks=FALLBACKS, mode: str = "latch", n: int = 
                "false_alarm_rate": shadow["false_alarm_rate"], "return_unmonitored": shadow["return"],
                "fallback": {}}
         for name in fallbacks:
-            s = _episodes(task, scenario, detector, policy, name, mode, n, m, test_episodes, env_seed)
+            kwargs = {"gain": damping_gain} if name == "damping" else {}
+            s = _episodes(task, scenario, detector, policy, (name, kwargs), mode, n, m, test_episodes, env_seed)
             row["fallback"][name] = {"return": s["return"], "activation_rate": s["fallback_rate"],
                                      "episode_length": s["episode_length"]}
         rows.append(row)
@@ -97,7 +101,7 @@ def format_report(results: list[dict], config: dict, wall_s: float, command: str
         f"{config['episodes'] - config['validation']} nominal episodes of the shipped TD3 policy, threshold "
         f"`{config['rule']}` over {config['validation']} held-out episodes; then {config['test_episodes']} "
         "episodes per row on fresh seeds, the perturbation injected at a uniformly drawn step (the paper's "
-        f"protocol). Fallback mode: {mode}. Episodes of one row share env seeds (so onsets) across columns.",
+        f"protocol). Fallback mode: {mode}; damping gain {config['damping_gain']}. Episodes of one row share env seeds (so onsets) across columns.",
         "",
         "Columns: **AUROC** and **flags after onset** from the unmonitored (shadow) episodes; **false alarms**: share "
         "of pre-onset (nominal row: all) steps flagged; **nominal**: the task's nominal return, unmonitored; "
@@ -120,7 +124,7 @@ def format_report(results: list[dict], config: dict, wall_s: float, command: str
 
 
 def run(tasks=None, fallbacks=FALLBACKS, mode="latch", n=1, m=1, episodes=15, validation=2, test_episodes=5,
-        max_epochs=40, rule="max", scenarios=None, seed=0, threads=1, out=DEFAULT_OUT,
+        max_epochs=40, rule="max", scenarios=None, seed=0, threads=1, out=DEFAULT_OUT, damping_gain=0.1,
         command="torchrl-ood fallback-eval") -> list[dict]:
     """Run :func:`evaluate_task` for ``tasks`` (default: every task with a shipped policy) and write the report."""
     from torchrl_ood.trainers import shipped_tasks
@@ -139,12 +143,12 @@ def run(tasks=None, fallbacks=FALLBACKS, mode="latch", n=1, m=1, episodes=15, va
     json_path = str(Path(out).with_suffix(".json"))
     config = dict(tasks=tasks, fallbacks=list(fallbacks), mode=mode, n=n, m=m, episodes=episodes,
                   validation=validation, test_episodes=test_episodes, max_epochs=max_epochs, rule=rule,
-                  scenarios=scenarios, seed=seed, threads=threads, json=json_path,
+                  scenarios=scenarios, seed=seed, threads=threads, damping_gain=damping_gain, json=json_path,
                   machine=f"{platform.machine()} CPU, no GPU",
                   torch=torch.__version__)
     started = time.perf_counter()
     results = [evaluate_task(t, fallbacks, mode, n, m, episodes, validation, test_episodes, max_epochs, rule,
-                             scenarios, seed) for t in tasks]
+                             scenarios, seed, damping_gain) for t in tasks]
     wall = time.perf_counter() - started
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     Path(out).write_text(format_report(results, config, wall, command) + "\n")
@@ -161,7 +165,7 @@ def _cli(args) -> int:
     command = "torchrl-ood " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["fallback-eval"] \
         else "torchrl-ood fallback-eval"
     run(args.tasks, args.fallbacks, args.mode, args.n, args.m, args.episodes, args.validation, args.test_episodes,
-        args.max_epochs, args.rule, args.scenarios, args.seed, args.threads, args.out, command)
+        args.max_epochs, args.rule, args.scenarios, args.seed, args.threads, args.out, args.damping_gain, command)
     return 0
 
 
@@ -183,6 +187,7 @@ def register_cli(subparsers) -> None:
     p.add_argument("--max-epochs", type=int, default=40)
     p.add_argument("--rule", default="max", help="threshold rule: mean, max, k_max, quantile")
     p.add_argument("--scenarios", nargs="+", default=None, help="default: every severe scenario of the task")
+    p.add_argument("--damping-gain", type=float, default=0.1, help="gain of the damping fallback")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default=DEFAULT_OUT, help="Markdown table; the JSON goes next to it")
