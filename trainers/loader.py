@@ -43,7 +43,7 @@ def policy_card(task: str) -> dict:
 
     Example:
         >>> if "cartpole" in shipped_tasks():
-        ...     card = policy_card("cartpole"); "eval_return_mean" in card
+        ...     assert "eval_return_mean" in policy_card("cartpole")
     """
     import json
 
