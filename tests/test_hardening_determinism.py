@@ -79,6 +79,7 @@ def test_serial_and_parallel_env_give_identical_monitored_rollouts(detector, inn
             rollouts.append(env.rollout(150, _policy(), break_when_any_done=False))
         finally:
             env.close()
+            torch.set_num_threads(1)  # torchrl's batched envs raise the thread count on close
     serial, parallel = rollouts
     for key in MONITORED:
         assert torch.equal(serial[key], parallel[key]), key

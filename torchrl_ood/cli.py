@@ -19,6 +19,7 @@ _COMMAND_MODULES = [
     "torchrl_ood.envs.scenarios",
     "torchrl_ood.fallback_eval",
     "torchrl_ood.sequential_eval",
+    "torchrl_ood.soak",
 ]
 
 

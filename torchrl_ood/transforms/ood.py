@@ -16,7 +16,8 @@ so the detector scores the policy's own action, as the paper prescribes.
 
 Safety inside a rollout: a transition with NaN/Inf in s, a or s' scores ``+inf`` and is flagged. With
 ``fail_safe=True`` (default) an exception raised by the detector is not propagated: the step scores ``+inf``, is
-flagged, the error is kept in ``errors`` and warned about once; ``fail_safe=False`` re-raises.
+flagged, the error is kept in ``errors`` (the most recent 100; ``error_count`` counts all of them, so a detector
+failing on every step of a long run costs no memory) and warned about once; ``fail_safe=False`` re-raises.
 
 Example:
     >>> from torchrl.envs import GymEnv
@@ -25,13 +26,14 @@ Example:
     >>> data = env.rollout(100, break_when_any_done=False)
     >>> detector = PEDM.fit(data.unsqueeze(0).expand(2, -1).clone(), hidden=(16,), max_epochs=1, progress=False)
     >>> env = env.append_transform(OODTransform(detector.calibrate(data)))
-    >>> td = env.rollout(5)
+    >>> td = env.rollout(5, break_when_any_done=False)  # random actions can tip the pole within 5 steps
     >>> td["next", "ood_score"].shape, td["next", "ood_flag"].dtype
     (torch.Size([5, 1]), torch.bool)
 """
 from __future__ import annotations
 
 import warnings
+from collections import deque
 
 import torch
 from tensordict import TensorDictBase
@@ -39,6 +41,8 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import Transform
 
 from torchrl_ood.detectors.base import NotFittedError, OODDetector
+
+_KEPT_ERRORS = 100  # detector errors kept in OODTransform.errors (the most recent ones)
 
 
 class OODTransform(Transform):
@@ -66,7 +70,8 @@ class OODTransform(Transform):
         self.detector = detector
         self.threshold = threshold
         self.score_key, self.flag_key, self.fail_safe = score_key, flag_key, fail_safe
-        self.errors: list[str] = []
+        self.errors: deque[str] = deque(maxlen=_KEPT_ERRORS)
+        self.error_count = 0
         self._state = None
 
     # ----------------------------------------------------------------------------------------- online
@@ -80,8 +85,9 @@ class OODTransform(Transform):
         except Exception as e:  # noqa: BLE001 - a monitor inside a rollout must not crash the rollout
             if not self.fail_safe:
                 raise
-            if not self.errors:
+            if not self.error_count:
                 warnings.warn(f"OODTransform: the detector raised {e!r}; flagging the step (fail-safe)")
+            self.error_count += 1
             self.errors.append(repr(e))
             score = torch.full(obs.shape[:-1], float("inf"))
         return score.to(next_obs.device)

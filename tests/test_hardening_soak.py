@@ -1,0 +1,51 @@
+"""The soak benchmark as a smoke test (a few thousand steps; the real run is ``torchrl-ood soak``), and the memory
+regression it is there to catch."""
+import torch
+from tensordict import TensorDict
+
+from torchrl_ood import OODDetector, OODTransform
+from torchrl_ood.cli import main
+from torchrl_ood.soak import SoakConfig, run_soak
+
+
+def test_soak_smoke_reports_windows_and_a_verdict():
+    cfg = SoakConfig(task="cartpole", steps=3000, envs=4, scenario="sensor_noise", fallback="hold", mode="hysteresis",
+                     window=500, fit_episodes=3, fit_epochs=2, progress=False)
+    report = run_soak(cfg)
+    assert report["steps"] == 3000 and len(report["windows"]) == 6
+    assert all(w["rss_mb"] > 0 and w["steps_per_s"] > 0 for w in report["windows"])
+    assert report["episodes_ended"] > 0 and report["detector_errors"] == 0 and report["torch_threads"] == 1
+    assert torch.get_num_threads() == 1  # closing the batched env does not leave torch on more threads
+    assert set(report["verdict"]) >= {"memory_ok", "speed_ok", "passed", "rss_growth_mb", "speed_ratio"}
+
+
+def test_soak_cli(tmp_path, capsys):
+    rc = main(["soak", "--steps", "800", "--envs", "2", "--window", "200", "--fit-episodes", "2", "--fit-epochs", "1",
+               "--no-progress", "--out", str(tmp_path / "soak.json")])
+    assert rc in (0, 1)  # the verdict of a run this short is noise; the report must be complete
+    assert "monitored steps" in capsys.readouterr().out
+    assert (tmp_path / "soak.json").exists()
+
+
+class _AlwaysFails(OODDetector):
+    def _fit(self, train, validation):
+        pass
+
+    def _score(self, data):
+        raise RuntimeError("broken model")
+
+
+def test_regression_fail_safe_errors_do_not_grow_without_bound(pendulum_data):
+    """Bug found for the soak: every fail-safe step appended to OODTransform.errors, so a detector failing on
+    every step of a 1e6-step run grew a million-entry list."""
+    transform = OODTransform(_AlwaysFails().fit(pendulum_data), threshold=0.0)
+    transform._reset(None, TensorDict({"observation": torch.zeros(2, 4)}, [2]))
+    root = TensorDict({"observation": torch.zeros(2, 4), "action": torch.zeros(2, 1)}, [2])
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for _ in range(1000):
+            assert transform._step(root, TensorDict({"observation": torch.zeros(2, 4)}, [2]))["ood_flag"].all()
+    assert len(caught) == 1  # warned once
+    assert transform.error_count == 1000 and len(transform.errors) == 100 and "broken model" in transform.errors[-1]
