@@ -64,6 +64,14 @@ detector = PEDM.fit(base.rollout(60, break_when_any_done=False).unsqueeze(0).exp
                     hidden=(16,), max_epochs=1, particles=8, progress=False)
 detector.calibrate(base.rollout(30, break_when_any_done=False))
 """,
+    "sequential.md": """
+import torch
+from torchrl_ood.envs import make_env
+env = make_env("cartpole", seed=0)
+def _episodes(n, steps=25):
+    return torch.stack([env.rollout(steps, break_when_any_done=False) for _ in range(n)])
+train, calibration, held_out = _episodes(2), _episodes(3), _episodes(2)   # tiny: PEDM.fit(train) uses defaults
+""",
 }
 
 
