@@ -44,6 +44,10 @@ markdown_extensions:
   - pymdownx.arithmatex:
       generic: true
 
+extra_javascript:          # renders the $...$ formulas (pymdownx.arithmatex); needs a network connection to view
+  - js/mathjax-config.js
+  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+
 plugins:
   - search
   - mkdocstrings:
