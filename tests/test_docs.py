@@ -238,8 +238,6 @@ def package_modules() -> list[str]:
 
 # Docstring examples that fail today (their owners are told); xfail, not strict, so a fix shows up as XPASS.
 KNOWN_DOCTEST_FAILURES: dict[str, str] = {
-    "torchrl_ood.transforms.perturbations": "class and function examples use GymEnv, TransformedEnv, model ... "
-                                            "imported only in the module docstring (each docstring runs alone)",
     "torchrl_ood.trainers.td3": "train() example expects 50 updates, gets 100",
 }
 # Modules whose examples take more than a few seconds here (they train): run with -m slow.
