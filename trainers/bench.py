@@ -76,10 +76,10 @@ def plain_td3(task_name: str, frames: int, warmup: int, batch_size: int = 256, h
         return mid + scale * torch.tanh(net(o))
 
     n, updates = 0, 0
-    t_collect = t_update = 0.0
+    t_collect = t_update = c_collect = c_update = 0.0
     t0 = time.monotonic()
     while n < frames:
-        tc = time.monotonic()
+        tc, tcc = time.monotonic(), time.thread_time()
         o = torch.as_tensor(obs, dtype=torch.float32)
         if n < warmup:
             a = torch.as_tensor(env.action_space.sample(), dtype=torch.float32)
@@ -92,8 +92,9 @@ def plain_td3(task_name: str, frames: int, warmup: int, batch_size: int = 256, h
         n += 1
         obs = env.reset()[0] if (term or trunc) else obs2
         t_collect += time.monotonic() - tc
+        c_collect += time.thread_time() - tcc
         if n >= warmup and n >= batch_size:
-            tu = time.monotonic()
+            tu, tuc = time.monotonic(), time.thread_time()
             idx = torch.randint(0, n, (batch_size,))
             so, sa, sr, so2, sd = buf_o[idx], buf_a[idx], buf_r[idx], buf_o2[idx], buf_d[idx]
             with torch.no_grad():
@@ -118,12 +119,91 @@ def plain_td3(task_name: str, frames: int, warmup: int, batch_size: int = 256, h
                         for p, pt in zip(net.parameters(), tgt.parameters()):
                             pt.lerp_(p, 0.005)
             t_update += time.monotonic() - tu
+            c_update += time.thread_time() - tuc
     wall = time.monotonic() - t0
     out = {"frames": n, "updates": updates, "wall_s": wall, "fps": n / wall,
-           "update_ms": 1000 * t_update / max(updates, 1), "collect_fps": n / t_collect}
+           "update_ms": 1000 * t_update / max(updates, 1), "collect_fps": n / t_collect,
+           "update_cpu_ms": 1000 * c_update / max(updates, 1), "collect_cpu_fps": n / c_collect,
+           "cpu_fps": n / (c_update + c_collect)}
     if return_actor:
         out["actor"] = lambda o: pi(actor, o)
     return out
+
+
+def sota_style_td3(task_name: str, frames: int, warmup: int, batch_size: int = 256, hidden=(256, 256),
+                   seed: int = 0, frames_per_batch: int = 100) -> dict:
+    """The loop of TorchRL's ``sota-implementations/td3`` script, written out without hydra, on 0.15's ``Collector``.
+
+    Collector (random warm-up, then actor + additive Gaussian noise), ``TensorDictReplayBuffer`` on
+    ``LazyTensorStorage``, ``TD3Loss`` (critic step every update, actor step + ``SoftUpdate`` every 2nd),
+    plain Adam, one update per frame, and nothing else (no eval, checkpoints or logging).
+
+    Example:
+        >>> r = sota_style_td3("cartpole", frames=300, warmup=200, batch_size=32, hidden=(16,))
+        >>> r["frames"]
+        300
+    """
+    from tensordict.nn import TensorDictSequential
+    from torchrl.collectors import Collector
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+    from torchrl.envs import ExplorationType
+    from torchrl.modules import AdditiveGaussianModule
+    from torchrl.objectives import SoftUpdate, TD3Loss, ValueEstimators
+
+    from torchrl_ood.envs import make_env
+    from torchrl_ood.trainers.networks import build_actor, build_critic
+
+    torch.manual_seed(seed)
+    env = make_env(task_name, seed=seed)
+    spec = env.action_spec
+    od, ad = env.observation_spec["observation"].shape[-1], spec.shape[-1]
+    low, high = spec.space.low.float(), spec.space.high.float()
+    bound = float(((high - low) / 2).max())
+    actor = build_actor(od, ad, hidden, low, high)
+    loss = TD3Loss(actor, build_critic(od, ad, hidden), action_spec=spec, num_qvalue_nets=2,
+                   policy_noise=0.2 * bound, noise_clip=0.5 * bound, loss_function="l2")
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=0.99)
+    updater = SoftUpdate(loss, tau=0.005)
+    a_opt = torch.optim.Adam(list(loss.actor_network_params.flatten_keys().values()), lr=3e-4)
+    c_opt = torch.optim.Adam(list(loss.qvalue_network_params.flatten_keys().values()), lr=3e-4)
+    policy = TensorDictSequential(actor, AdditiveGaussianModule(spec=spec, sigma_init=1.0, sigma_end=1.0,
+                                                                annealing_num_steps=1, std=0.1 * (high - low) / 2))
+    collector = Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=frames,
+                          init_random_frames=warmup, exploration_type=ExplorationType.RANDOM)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(frames), batch_size=batch_size)
+    n = updates = 0
+    t_collect = t_update = c_collect = c_update = 0.0
+    t0 = time.monotonic()
+    tc, tcc = time.monotonic(), time.thread_time()
+    for batch in collector:
+        rb.extend(batch.reshape(-1))
+        n += batch.numel()
+        t_collect += time.monotonic() - tc
+        c_collect += time.thread_time() - tcc
+        if n >= warmup and len(rb) >= batch_size:
+            tu, tuc = time.monotonic(), time.thread_time()
+            for _ in range(batch.numel()):
+                sample = rb.sample()
+                q_loss, _ = loss.value_loss(sample)
+                c_opt.zero_grad()
+                q_loss.backward()
+                c_opt.step()
+                updates += 1
+                if updates % 2 == 0:
+                    a_loss, _ = loss.actor_loss(sample)
+                    a_opt.zero_grad()
+                    a_loss.backward()
+                    a_opt.step()
+                    updater.step()
+            t_update += time.monotonic() - tu
+            c_update += time.thread_time() - tuc
+        tc, tcc = time.monotonic(), time.thread_time()
+    wall = time.monotonic() - t0
+    collector.shutdown()
+    return {"frames": n, "updates": updates, "wall_s": wall, "fps": n / wall,
+            "update_ms": 1000 * t_update / max(updates, 1), "collect_fps": n / t_collect,
+            "update_cpu_ms": 1000 * c_update / max(updates, 1), "collect_cpu_fps": n / c_collect,
+            "cpu_fps": n / (c_update + c_collect)}
 
 
 def ours_td3(task_name: str, frames: int, warmup: int, batch_size: int = 256, hidden=(256, 256),
@@ -149,7 +229,9 @@ def ours_td3(task_name: str, frames: int, warmup: int, batch_size: int = 256, hi
         res = train(cfg)
         total = time.monotonic() - t0
     return {"frames": res.frames, "updates": res.updates, "wall_s": total, "fps": res.train_fps,
-            "update_ms": res.update_ms, "collect_fps": res.collect_fps}
+            "update_ms": res.update_ms, "collect_fps": res.collect_fps, "update_cpu_ms": res.update_cpu_ms,
+            "collect_cpu_fps": res.collect_cpu_fps,
+            "cpu_fps": res.frames / (res.updates * res.update_cpu_ms / 1000 + res.frames / res.collect_cpu_fps)}
 
 
 def run_benchmark(task: str = "halfcheetah", frames: int = 1500, warmup: int = 500, repeats: int = 2,
@@ -160,27 +242,37 @@ def run_benchmark(task: str = "halfcheetah", frames: int = 1500, warmup: int = 5
         >>> out = run_benchmark("cartpole", frames=300, warmup=200, repeats=1)  # doctest: +SKIP
     """
     torch.set_num_threads(threads)
-    runs = {"ours": [], "plain": []}
+    runs = {"ours": [], "sota_style": [], "plain": []}
     for _ in range(repeats):
         runs["ours"].append(ours_td3(task, frames, warmup))
+        runs["sota_style"].append(sota_style_td3(task, frames, warmup))
         runs["plain"].append(plain_td3(task, frames, warmup))
-    med = {k: {m: statistics.median(r[m] for r in v) for m in ("fps", "update_ms", "collect_fps")}
+    metrics = ("fps", "update_ms", "collect_fps", "cpu_fps", "update_cpu_ms", "collect_cpu_fps")
+    med = {k: {m: statistics.median(r[m] for r in v) for m in metrics}
            for k, v in runs.items()}
     # "fps" of ours excludes setup (env + storage construction), as the plain loop's does
     return {"task": task, "frames": frames, "warmup_random_frames": warmup, "repeats": repeats, "threads": threads,
             "batch_size": 256, "hidden": [256, 256], "update_to_data": 1.0, "median": med,
-            "ratio_ours_over_plain": {m: med["ours"][m] / med["plain"][m] for m in med["ours"]}, "runs": runs}
+            "ratio_ours_over_plain": {m: med["ours"][m] / med["plain"][m] for m in med["ours"]},
+            "ratio_ours_over_sota_style": {m: med["ours"][m] / med["sota_style"][m] for m in med["ours"]},
+            "runs": runs}
 
 
 def _cmd(args) -> int:
     out = run_benchmark(args.task, args.frames, args.warmup, args.repeats, args.threads)
-    m, r = out["median"], out["ratio_ours_over_plain"]
+    m = out["median"]
     print(f"TD3 benchmark on {args.task}: {args.frames} frames ({args.warmup} random warm-up), batch 256, 256x256, "
           f"1 update/frame, {args.threads} thread(s), medians of {args.repeats} alternating runs")
-    print(f"{'':>8} {'frames/s':>10} {'update ms/step':>15} {'collect frames/s':>17}")
-    for k in ("ours", "plain"):
-        print(f"{k:>8} {m[k]['fps']:10.1f} {m[k]['update_ms']:15.2f} {m[k]['collect_fps']:17.1f}")
-    print(f"{'ratio':>8} {r['fps']:10.3f} {r['update_ms']:15.3f} {r['collect_fps']:17.3f}   (ours / plain)")
+    print("wall clock (affected by other processes) | thread CPU time (the work itself)")
+    print(f"{'':>10} {'frames/s':>10} {'update ms':>10} {'collect fr/s':>13} | {'frames/s':>10} {'update ms':>10} "
+          f"{'collect fr/s':>13}")
+    for k in ("ours", "sota_style", "plain"):
+        print(f"{k:>10} {m[k]['fps']:10.1f} {m[k]['update_ms']:10.2f} {m[k]['collect_fps']:13.1f} | "
+              f"{m[k]['cpu_fps']:10.1f} {m[k]['update_cpu_ms']:10.2f} {m[k]['collect_cpu_fps']:13.1f}")
+    for name, key in (("/sota", "ratio_ours_over_sota_style"), ("/plain", "ratio_ours_over_plain")):
+        r = out[key]
+        print(f"{'ours' + name:>10} {r['fps']:10.3f} {r['update_ms']:10.3f} {r['collect_fps']:13.3f} | "
+              f"{r['cpu_fps']:10.3f} {r['update_cpu_ms']:10.3f} {r['collect_cpu_fps']:13.3f}   (ratios)")
     if args.json:
         print(json.dumps(out, indent=2))
     return 0

@@ -39,7 +39,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.envs import ExplorationType, RewardSum, set_exploration_type
+from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.modules import AdditiveGaussianModule
 from torchrl.objectives import SoftUpdate, TD3Loss, ValueEstimators
 
@@ -77,6 +77,10 @@ class TD3Result:
     """Why the run ended: ``"total_frames"``, ``"max_minutes"`` or ``"signal"``."""
     update_ms: float = float("nan")
     """Mean wall time of one gradient step (critic step + every ``policy_delay``-th actor step), ms."""
+    update_cpu_ms: float = float("nan")
+    """Like ``update_ms`` in thread CPU time (unaffected by other processes on the machine)."""
+    collect_cpu_fps: float = float("nan")
+    """Like ``collect_fps`` per second of thread CPU time."""
     collect_fps: float = float("nan")
     """Collector throughput (policy + env step + replay write), frames per second of collection time."""
     train_fps: float = float("nan")
@@ -237,7 +241,7 @@ def train(config: TD3Config, resume: bool = False) -> TD3Result:
 
     torch.manual_seed(cfg.seed)
     frames = 0 if state is None else int(state["frames"])
-    env = make_env(task, seed=cfg.seed + frames).append_transform(RewardSum())
+    env = make_env(task, seed=cfg.seed + frames)
     eval_env = make_env(task, seed=cfg.seed + 10_000)
     obs_dim = env.observation_spec["observation"].shape[-1]
     act_spec = env.action_spec
@@ -330,28 +334,36 @@ def train(config: TD3Config, resume: bool = False) -> TD3Result:
     t_start = time.monotonic()
     deadline = None if cfg.max_minutes is None else t_start + 60.0 * cfg.max_minutes
     collect_time, update_time, session_frames, session_updates = 0.0, 0.0, 0, 0
+    collect_cpu, update_cpu = 0.0, 0.0  # thread CPU time: robust to other processes sharing the cores
     next_eval = (frames // cfg.eval_every + 1) * cfg.eval_every
     next_ckpt = (frames // cfg.checkpoint_every + 1) * cfg.checkpoint_every
-    last_return = float("nan")
+    last_return, running_return = float("nan"), 0.0  # episode returns from the batches (cheaper than RewardSum)
     stopped = "total_frames"
     steps_per_round = max(1, int(round(cfg.frames_per_batch * cfg.update_to_data)))
     try:
-        t_c = time.monotonic()
+        t_c, t_cc = time.monotonic(), time.thread_time()
         for batch in collector:
             batch = batch.reshape(-1)
             n_new = batch.numel()
             rb.extend(batch.select(*_STORED_KEYS))
             collect_time += time.monotonic() - t_c
+            collect_cpu += time.thread_time() - t_cc
             frames += n_new
             session_frames += n_new
             done = batch["next", "done"].squeeze(-1)
-            if done.any():
-                episodes += int(done.sum())
-                last_return = float(batch["next", "episode_reward"][done].mean())
+            finished_returns = []
+            for r, d in zip(batch["next", "reward"].reshape(-1).tolist(), done.tolist()):
+                running_return += r
+                if d:
+                    finished_returns.append(running_return)
+                    running_return = 0.0
+            if finished_returns:
+                episodes += len(finished_returns)
+                last_return = sum(finished_returns) / len(finished_returns)
                 if logger is not None:
                     logger.log_scalar("train/episode_return", last_return, step=frames)
             if frames >= cfg.init_random_frames and len(rb) >= cfg.batch_size:
-                t_u = time.monotonic()
+                t_u, t_uc = time.monotonic(), time.thread_time()
                 for _ in range(steps_per_round):
                     sample = rb.sample()
                     q_loss, _ = loss.value_loss(sample)
@@ -366,6 +378,7 @@ def train(config: TD3Config, resume: bool = False) -> TD3Result:
                         actor_opt.step()
                         target_updater.step()
                 update_time += time.monotonic() - t_u
+                update_cpu += time.thread_time() - t_uc
                 session_updates += steps_per_round
                 if logger is not None and updates % (10 * steps_per_round) < steps_per_round:
                     logger.log_scalar("train/loss_qvalue", float(q_loss.detach()), step=frames)
@@ -387,7 +400,7 @@ def train(config: TD3Config, resume: bool = False) -> TD3Result:
             if finished or out_of_time or stop_signal["hit"]:
                 stopped = "total_frames" if finished else ("max_minutes" if out_of_time else "signal")
                 break
-            t_c = time.monotonic()
+            t_c, t_cc = time.monotonic(), time.thread_time()
     finally:
         collector.shutdown()
         if pbar is not None:
@@ -412,6 +425,8 @@ def train(config: TD3Config, resume: bool = False) -> TD3Result:
         best_eval_frames=best["frames"], final_eval_return=final_mean, actor_path=str(actor_path), stopped=stopped,
         update_ms=1000.0 * update_time / session_updates if session_updates else float("nan"),
         collect_fps=session_frames / collect_time if collect_time > 0 else float("nan"),
+        update_cpu_ms=1000.0 * update_cpu / session_updates if session_updates else float("nan"),
+        collect_cpu_fps=session_frames / collect_cpu if collect_cpu > 0 else float("nan"),
         train_fps=session_frames / max(t_loop_end - t_start, 1e-9), evals=evals,
     )
     (run_dir / "result.json").write_text(json.dumps(asdict(result), indent=2) + "\n")
