@@ -21,6 +21,9 @@ Example:
 """
 from __future__ import annotations
 
+import hashlib
+from pathlib import Path
+
 import torch
 from tensordict import TensorDictBase
 
@@ -71,10 +74,31 @@ def collect_episodes_for(config: BenchmarkConfig, task: str, condition: str, pol
     return torch.cat(runs), seeds
 
 
+def policy_fingerprint(task: str, policy: str) -> str:
+    """``"random"``, or the SHA-256 of the policy file (the shipped one for ``"shipped"``), to record with results.
+
+    Example:
+        >>> policy_fingerprint("cartpole", "random")
+        'random'
+    """
+    if policy == "random":
+        return "random"
+    if policy == "shipped":
+        from torchrl_ood.trainers.loader import POLICY_DIR
+
+        policy = POLICY_DIR / f"{task}.safetensors"
+    return hashlib.sha256(Path(policy).read_bytes()).hexdigest()
+
+
 def collect_condition(config: BenchmarkConfig, store: RunStore, task: str, condition: str) -> str:
-    """Collect and store one condition's episodes unless the store has them; returns the condition."""
+    """Collect and store one condition's episodes unless the store has them; returns the condition.
+
+    The fingerprint of the policy that ran goes to ``OUT/episodes/TASK/CONDITION.policy.json``.
+    """
     if not store.episodes_path(task, condition).exists():
+        fingerprint = policy_fingerprint(task, config.policy)
         policy, _ = resolve_policy(task, config.policy)
         data, seeds = collect_episodes_for(config, task, condition, policy)
+        store.write_json(f"episodes/{task}/{condition}.policy.json", {"policy": config.policy, "sha256": fingerprint})
         store.write_episodes(task, condition, data, seeds)
     return condition

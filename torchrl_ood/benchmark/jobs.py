@@ -154,6 +154,7 @@ def fit_score_job(config_json: str, root: str, task: str, fit_key: str) -> dict:
                 result = perturbed_cell_metrics(scores, labels, _returns(data), thresholds, nominal_return)
             store.write_cell(task, spec.name, condition,
                              {**header, **_describe(config, task, condition), "seeds": seeds, "score_s": score_s,
+                              "policy_sha256": store.read_json(f"episodes/{task}/{condition}.policy.json")["sha256"],
                               **result})
             computed += 1
     return {"task": task, "fit_key": fit_key, "computed": computed}

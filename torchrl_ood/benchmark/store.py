@@ -5,6 +5,7 @@ run leaves either the whole file or none, and a rerun skips exactly what is alre
 
     OUT/config.json                               the run's BenchmarkConfig
     OUT/episodes/TASK/CONDITION.pt                episodes of one condition (nominal-fit, nominal, cell keys)
+    OUT/episodes/TASK/CONDITION.policy.json       the SHA-256 of the policy that ran them
     OUT/models/TASK/FIT_KEY.safetensors           fitted detectors
     OUT/cells/TASK/DETECTOR/CELL.json             metrics of one (task, cell, detector), with the config
     OUT/artifacts/NAME.json                       data behind a plot (Fig. 1)
