@@ -27,17 +27,24 @@ EVAL_EPISODES = 10
 REFERENCES: dict[str, dict] = {
     "cartpole": {"return": 1000.0, "source": "Fujimoto et al. 2018 (TD3), InvertedPendulum-v1, 1000-step episodes",
                  "comparable": 200.0,
-                 "note": "reward 1 per step while upright; our horizon is 200 steps, so the maximum (=solved) is 200."},
+                 "note": "reward 1 per step while upright; our horizon is 200 steps, so the maximum is 200.",
+                 "solved_threshold": 190.0,
+                 "threshold_source": "gymnasium reward_threshold 950 / 1000 steps, scaled to 200 steps"},
     "halfcheetah": {"return": 9636.95, "source": "Fujimoto et al. 2018 (TD3), HalfCheetah-v1, 1M frames "
                     "(9636.95 +- 859.07); gymnasium v4/v5 reference runs report similar ~9-10k at 1M",
-                    "comparable": 9636.95, "note": "same 1000-step horizon; we train for far fewer frames."},
+                    "comparable": 9636.95, "note": "same 1000-step horizon; we train for far fewer frames.",
+                    "solved_threshold": 4800.0, "threshold_source": "gymnasium reward_threshold of HalfCheetah-v5"},
     "hopper": {"return": 3564.07, "source": "Fujimoto et al. 2018 (TD3), Hopper-v1, 1M frames (3564.07 +- 114.74)",
-               "comparable": 3564.07, "note": "same 1000-step horizon; we train for far fewer frames."},
+               "comparable": 3564.07, "note": "same 1000-step horizon; we train for far fewer frames.",
+               "solved_threshold": 3800.0, "threshold_source": "gymnasium reward_threshold of Hopper-v5"},
     "reacher": {"return": -3.60, "source": "Fujimoto et al. 2018 (TD3), Reacher-v1, 50-step episodes "
                 "(-3.60 +- 0.56)", "comparable": None,
                 "note": "our episodes are 150 steps (paper horizon), not 50: the 50-step cost is mostly incurred "
                         "while moving to the target, so a solved 150-step episode should land around -4 to -7 "
-                        "(our estimate, not a published number)."},
+                        "(our estimate, not a published number).",
+                "solved_threshold": -6.0,
+                "threshold_source": "gymnasium reward_threshold -3.75 at 50 steps plus ~100 near-target steps "
+                                    "(our estimate)"},
     "pusher": {"return": -58.0, "source": "PEDM paper Table 7 nominal TD3 policy, PETS Pusher variant, 150 steps "
                "(different env version and reward scale: indicative only)", "comparable": None,
                "note": "no published TD3 number for gymnasium Pusher-v5 that we know of; random actions score "
@@ -46,7 +53,8 @@ REFERENCES: dict[str, dict] = {
     "dm-cartpole": {"return": 1000.0, "source": "dm-control cartpole/balance maximum per 1000 steps; TD3/DDPG-style "
                     "agents on states reach ~990-1000 (DMC benchmark tables, e.g. Tassa et al. 2018 D4PG/DDPG; "
                     "approximate)", "comparable": 200.0,
-                    "note": "our horizon is 200 steps, so ~200 (reward <= 1 per step) is the solved score."},
+                    "note": "our horizon is 200 steps, so ~200 (reward <= 1 per step) is the solved score.",
+                    "solved_threshold": 190.0, "threshold_source": "95 % of the 200-step maximum (our choice)"},
 }
 
 
@@ -96,6 +104,7 @@ def ship(task: str, run_dir: str | Path, policy_dir: Path = POLICY_DIR) -> dict:
         "stopped": result.get("stopped"), "seed": int(config.get("seed", 0)), "config": config,
         "reference": ref,
         "gap_to_reference": (None if comparable is None else round(mean - comparable, 3)),
+        "solved": (None if ref.get("solved_threshold") is None else bool(mean >= ref["solved_threshold"])),
         "gap_to_reference_pct": (None if not comparable else round(100.0 * (mean - comparable) / abs(comparable), 1)),
     }
     meta = dict(meta)
@@ -131,14 +140,22 @@ def write_docs(policy_dir: Path = POLICY_DIR, out: Path = DOCS) -> None:
              "stabilises the first critic updates. Each run is bounded by wall clock (`--max-minutes`), which "
              "is why frames differ per task; the shipped actor is the better (over 10 fresh episodes) of the "
              "run's best-periodic-evaluation and final actors.", "",
-             "| task | env | horizon | frames | wall time | eval return (10 ep.) | published TD3 | gap |",
-             "|---|---|---|---|---|---|---|---|"]
+             "Train your own: `torchrl-ood train-policy --task halfcheetah --max-minutes 60 --out runs/hc` "
+             "(or `python -m torchrl_ood.trainers.td3 train-policy ...`, or `torchrl_ood.trainers.train(TD3Config"
+             ".for_task(...))`); `--resume` continues a stopped or killed run from `runs/hc/checkpoint.pt`; "
+             "`python -m torchrl_ood.trainers.ship --task halfcheetah --run runs/hc` evaluates it and writes the "
+             "policy file and card. Benchmark: `torchrl-ood bench-trainer --task halfcheetah`.", "",
+             "| task | env | horizon | frames | wall time | eval return (10 ep.) | solved (threshold) | published TD3 "
+             "| gap |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for c in cards:
         ref = c.get("reference") or {}
         gap = "n/a (not comparable)" if c.get("gap_to_reference") is None else (
             f"{c['gap_to_reference']:+.1f} ({c['gap_to_reference_pct']:+.1f} %) vs {ref.get('comparable')}")
         lines.append(f"| {c['task']} | {c['env_id']} | {c['horizon']} | {c['frames']:,} | {c['wall_time_min']} min | "
-                     f"{c['eval_return_mean']:.1f} ± {c['eval_return_std']:.1f} | {ref.get('return', 'n/a')} | {gap} |")
+                     f"{c['eval_return_mean']:.1f} ± {c['eval_return_std']:.1f} | "
+                     f"{ {True: 'yes', False: 'no', None: 'n/a'}[c.get('solved')]} ({ref.get('solved_threshold', 'n/a')}) | "
+                     f"{ref.get('return', 'n/a')} | {gap} |")
     lines.append("")
     for c in cards:
         ref = c.get("reference") or {}
