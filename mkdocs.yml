@@ -83,6 +83,7 @@ nav:
       - Fallback policies and training hooks: fallback.md
   - Detectors:
       - Baselines: baselines.md
+  - Hardening: hardening.md
   - Design: design.md
   - Policies (model cards): policies.md
   - API reference:

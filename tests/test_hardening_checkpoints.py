@@ -250,6 +250,8 @@ def test_sigkilled_writer_never_leaves_a_broken_checkpoint(tmp_path, kind, monke
         mid_write += bool(set(os.listdir(tmp_path)) - before)
         seen.add(_load_consistent(kind, path))
     leftovers = [p for p in tmp_path.iterdir() if p.name != name]
+    print(f"{kind}: {kills} SIGKILLs, {mid_write} mid-write, {len(seen) - 1} distinct complete writes seen, "
+          f"{len(leftovers)} temporary files left")  # the figures of docs/hardening.md (pytest -s)
     assert mid_write >= 3, f"only {mid_write} of {kills} kills landed mid-write"
     assert all(p.name.startswith(f".{name}.") and p.name.endswith(".tmp") for p in leftovers)
     # what globs for checkpoints never picks a leftover: shipped policies, run-store cells
