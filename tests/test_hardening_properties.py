@@ -229,6 +229,13 @@ def test_transform_construction_errors(pendulum_data, fitted_pedm):
         OODTransform(uncalibrated)
 
 
+@pytest.mark.parametrize("threshold", [float("nan"), float("inf"), -float("inf")])
+def test_regression_nonfinite_threshold_is_refused(fitted_pedm, threshold):
+    """Found here: OODTransform(detector, threshold=nan) (or +inf) never flagged anything, NaN inputs included."""
+    with pytest.raises(ValueError, match="threshold must be finite"):
+        OODTransform(fitted_pedm, threshold=threshold)
+
+
 # ------------------------------------------------------------------------------------------------------ perturbations
 any_float = st.floats(allow_nan=True, allow_infinity=True, width=32)
 

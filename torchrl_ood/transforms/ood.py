@@ -32,6 +32,7 @@ Example:
 """
 from __future__ import annotations
 
+import math
 import warnings
 from collections import deque
 
@@ -65,6 +66,8 @@ class OODTransform(Transform):
         if threshold is None:
             raise NotFittedError("the detector has no threshold: call detector.calibrate(validation, rule=...) "
                                  "or pass threshold=")
+        if not math.isfinite(threshold):  # score > NaN or > inf is never True: not even NaN inputs would be flagged
+            raise ValueError(f"the threshold must be finite, got {threshold}")
         keys = detector.keys
         super().__init__(in_keys=[keys.observation, keys.action], out_keys=[score_key, flag_key])
         self.detector = detector
