@@ -83,6 +83,8 @@ nav:
       - Fallback policies and training hooks: fallback.md
   - Detectors:
       - Baselines: baselines.md
+  - Results:
+      - Fallback results: fallback-results.md
   - Hardening: hardening.md
   - Design: design.md
   - Policies (model cards): policies.md
