@@ -194,3 +194,15 @@ def test_sigkilled_benchmark_cli_resumes_without_recomputing(tmp_path):
     assert len(store.cells()) == _CELLS
     timing = [json.loads(line) for line in (out / "timing.jsonl").read_text().splitlines()]
     assert [t["cells_computed"] for t in timing] == [_CELLS - done]  # only the completed run logs its timing
+
+
+def test_regression_run_store_files_are_not_private(tmp_path):
+    """Found here: the run store's mkstemp files kept their 0o600 through os.replace, so a shared benchmark
+    directory's cells, episodes and models were unreadable for other users."""
+    store = RunStore(tmp_path)
+    store.write_cell("cartpole", "PEDM", "force-severe", {"auroc": 0.5})
+    umask = os.umask(0o022)
+    os.umask(umask)
+    path = tmp_path / "cells" / "cartpole" / "PEDM" / "force-severe.json"
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask
+    assert [p.name for p in path.parent.iterdir()] == ["force-severe.json"]  # no temporary file left
