@@ -385,3 +385,12 @@ def test_regression_nonfinite_perturbation_parameters_are_refused(build):
     """Found by the properties above: these were accepted and sent NaN/Inf actions or observations."""
     with pytest.raises(ValueError, match="finite"):
         build()
+
+
+def test_transform_on_an_incompatible_env_fails_before_the_rollout(fitted_pedm):
+    """A detector fitted on InvertedPendulum (4 / 1 dims) on HalfCheetah (17 / 6): a ValueError naming the dims when
+    the env is built, not a crash mid-rollout."""
+    from torchrl_ood.envs import make_env
+
+    with pytest.raises(ValueError, match="observation dim 4.*shape \\[17\\]"):
+        make_env("halfcheetah").append_transform(OODTransform(fitted_pedm)).reset()
