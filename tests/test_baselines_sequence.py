@@ -100,6 +100,10 @@ def test_fit_is_seeded_and_keeps_the_best_epoch(pendulum_data):
     stopped = RIQNDetector.fit(pendulum_data, hidden_size=8, n_cos=8, learning_rate=1e-12, max_epochs=50, patience=2,
                                progress=False)
     assert len(stopped.history_) == 3
+    whole = LSTMDetector.fit(pendulum_data, seed=1, bptt_steps=None, **kw)
+    assert not torch.equal(whole.score(pendulum_data), a.score(pendulum_data))
+    with pytest.raises(ValueError, match="bptt_steps"):
+        LSTMDetector(bptt_steps=0)
 
 
 def test_explicit_validation_set(pendulum_data):

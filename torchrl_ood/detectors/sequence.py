@@ -70,20 +70,24 @@ class _SequenceDetector(OODDetector):
 
     Subclasses build ``self.net`` in ``_build_net(in_dim, out_dim)`` and implement ``_state_shape``,
     ``_forward(x [E, T, in], state [E, ...]) -> (out, state)``, ``_step_scores(out, y) -> [E, T]`` and
-    ``_loss(x, y, mask, progress)`` (``progress`` in [0, 1] over the epochs; ``None`` for the validation loss).
+    ``_loss(x, y, mask, progress, state) -> (loss, state)`` (``progress`` in [0, 1] over the epochs; ``None`` for
+    the validation loss).
     """
 
     sequential = True
 
     def __init__(self, use_actions: bool = False, learning_rate: float = 1e-3, batch_episodes: int = 16,
-                 max_epochs: int = 100, patience: int = 20, grad_clip: float = 1.0, holdout_fraction: float = 0.1,
-                 seed: int = 0, progress: bool = True, **keys):
+                 bptt_steps: int | None = 100, max_epochs: int = 100, patience: int = 20, grad_clip: float = 1.0,
+                 holdout_fraction: float = 0.1, seed: int = 0, progress: bool = True, **keys):
         super().__init__(**keys)
         for name, value in (("batch_episodes", batch_episodes), ("max_epochs", max_epochs), ("patience", patience)):
             if int(value) < 1:
                 raise ValueError(f"{name} must be >= 1, got {value}")
         if not 0.0 < holdout_fraction < 1.0:
             raise ValueError(f"holdout_fraction must be in (0, 1), got {holdout_fraction}")
+        if bptt_steps is not None and int(bptt_steps) < 1:
+            raise ValueError(f"bptt_steps must be >= 1 or None, got {bptt_steps}")
+        self.bptt_steps = None if bptt_steps is None else int(bptt_steps)
         self.use_actions, self.learning_rate, self.batch_episodes = bool(use_actions), learning_rate, int(batch_episodes)
         self.max_epochs, self.patience, self.grad_clip = int(max_epochs), int(patience), float(grad_clip)
         self.holdout_fraction, self.seed, self.progress = holdout_fraction, int(seed), progress
@@ -102,7 +106,8 @@ class _SequenceDetector(OODDetector):
     def _step_scores(self, out: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
 
-    def _loss(self, x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor, progress: float | None) -> torch.Tensor:
+    def _loss(self, x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor, progress: float | None,
+              state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         raise NotImplementedError
 
     def _build(self, obs_dim: int, act_dim: int) -> None:
@@ -156,23 +161,30 @@ class _SequenceDetector(OODDetector):
             self.net.train()
             order = torch.randperm(n_episodes, generator=gen)
             progress = epoch / max(1, self.max_epochs - 1)
-            total = 0.0
+            total, counted = 0.0, 0
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(self.seed + 1 + epoch)  # dropout and the losses' own sampling
                 for start in range(0, n_episodes, self.batch_episodes):
                     rows = order[start : start + self.batch_episodes].to(device)
                     steps = int(mask[rows].sum(-1).max())
-                    loss = self._loss(x[rows, :steps], y[rows, :steps], mask[rows, :steps], progress)
-                    optimizer.zero_grad(set_to_none=True)
-                    loss.backward()
-                    nn.utils.clip_grad_norm_(self.net.parameters(), self.grad_clip)
-                    optimizer.step()
-                    total += loss.item() * len(rows)
+                    state = self.init_state(torch.Size([len(rows)]))
+                    chunk = self.bptt_steps or steps
+                    for t0 in range(0, steps, chunk):  # truncated backpropagation through time
+                        window = slice(t0, t0 + chunk)
+                        loss, state = self._loss(x[rows, window], y[rows, window], mask[rows, window], progress,
+                                                 state)
+                        state = state.detach()
+                        optimizer.zero_grad(set_to_none=True)
+                        loss.backward()
+                        nn.utils.clip_grad_norm_(self.net.parameters(), self.grad_clip)
+                        optimizer.step()
+                        n_valid = int(mask[rows, window].sum())
+                        total, counted = total + loss.item() * n_valid, counted + n_valid
             self.net.eval()
             with torch.no_grad():
-                val_loss = float(self._loss(x_val, y_val, val_mask, None))
-            self.history_.append({"epoch": epoch, "train_loss": total / n_episodes, "val_loss": val_loss})
-            bar.set_postfix(loss=f"{total / n_episodes:.4f}", val=f"{val_loss:.4f}")
+                val_loss = float(self._loss(x_val, y_val, val_mask, None, self.init_state(torch.Size([len(x_val)])))[0])
+            self.history_.append({"epoch": epoch, "train_loss": total / counted, "val_loss": val_loss})
+            bar.set_postfix(loss=f"{total / counted:.4f}", val=f"{val_loss:.4f}")
             if val_loss < best * (1 - 1e-4):
                 best, best_state, stale = val_loss, copy.deepcopy(self.net.state_dict()), 0
             else:
@@ -223,14 +235,18 @@ class LSTMDetector(_SequenceDetector):
 
     Architecture (paper appendix): LSTM (``num_layers`` × ``hidden_size``, dropout between layers) → ReLU →
     FC ``head_size`` → ReLU → FC to the state dimension. Trained on whole episodes, ``batch_episodes`` at a time,
-    by masked MSE with Adam; the weights of the best validation loss are kept (early stopping after ``patience``
-    epochs without improvement).
+    by masked MSE with Adam and truncated backpropagation through time: each batch is run from the episodes'
+    start in windows of ``bptt_steps`` with the hidden state carried from window to window, one update per window;
+    the weights of the best validation loss are kept (early stopping after ``patience`` epochs without
+    improvement).
 
     Args:
         use_actions: also feed a_t (LSTM+).
         num_layers, hidden_size, dropout, head_size: the network (paper: 8, 32, 0.1, 128).
         learning_rate: Adam step (paper: 0.005).
-        batch_episodes: episodes per update (paper: 16).
+        batch_episodes: episodes per batch (paper: 16).
+        bptt_steps: window of truncated backpropagation (``None``: whole episodes, one update per batch). 100 on
+            1000-step episodes makes 10 updates per batch, so 100 epochs give the paper's 1000 epochs' updates.
         max_epochs, patience: training length (paper: 1000 epochs; default here 100, see docs/baselines.md).
         grad_clip: gradient-norm clip per update.
         holdout_fraction: share of episodes held out for early stopping when ``fit`` gets no ``validation``.
@@ -279,9 +295,9 @@ class LSTMDetector(_SequenceDetector):
     def _step_scores(self, out, y):
         return (out - y).square().mean(-1)
 
-    def _loss(self, x, y, mask, progress):
-        out, _ = self._forward(x, self.init_state(torch.Size([x.shape[0]])))
-        return self._step_scores(out, y)[mask].mean()
+    def _loss(self, x, y, mask, progress, state):
+        out, state = self._forward(x, state)
+        return self._step_scores(out, y)[mask].mean(), state
 
 
 class RIQNDetector(_SequenceDetector):
@@ -292,7 +308,8 @@ class RIQNDetector(_SequenceDetector):
     → FC(64→d). Trained by the quantile-Huber loss (κ = 1) at ``n_train_quantiles`` random τ per step, with
     scheduled sampling: at each step of training an episode feeds, with a probability rising linearly from 0 to
     ``scheduled_sampling`` over the epochs, the model's own prediction of the state (at a random τ) instead of
-    the observed one. Scoring feeds the observed states. The score's quantiles are the fixed midpoints
+    the observed one (a window of truncated backpropagation starts from the observed state). Scoring feeds the
+    observed states. The score's quantiles are the fixed midpoints
     τ_k = (k + ½)/K (a deterministic stand-in for the paper's 8 random samples, so scores are reproducible and
     online == offline).
 
@@ -368,12 +385,11 @@ class RIQNDetector(_SequenceDetector):
         q = self._quantiles(out, self._score_tau(out.device).expand(*out.shape[:-1], -1))
         return (y.unsqueeze(-2) - q).abs().mean((-1, -2))
 
-    def _sampled_forward(self, x, p_feedback: float):
+    def _sampled_forward(self, x, p_feedback: float, state):
         """Training run with scheduled sampling: the state input at t is, with probability ``p_feedback`` per
         episode and step, the model's prediction s_{t-1} + Δ̂ (at a random τ) instead of the observation."""
         n, steps = x.shape[:2]
         obs_dim = self.delta_mean.numel()
-        state = self.init_state(torch.Size([n]))
         features, x_t = [], x[:, 0]
         for t in range(steps):
             z, state = self._cell(x_t, state)
@@ -390,16 +406,16 @@ class RIQNDetector(_SequenceDetector):
                     feed = torch.rand(n, 1, device=x.device) < p_feedback
                 observed = torch.cat([torch.where(feed, predicted, observed[:, :obs_dim]), observed[:, obs_dim:]], -1)
             x_t = observed
-        return torch.stack(features, 1)
+        return torch.stack(features, 1), state
 
-    def _loss(self, x, y, mask, progress):
+    def _loss(self, x, y, mask, progress, state):
         if progress is None:  # validation: teacher forcing, the score's fixed quantiles
-            z, _ = self._forward(x, self.init_state(torch.Size([x.shape[0]])))
+            z, state = self._forward(x, state)
             tau = self._score_tau(x.device).expand(*z.shape[:-1], -1)
         else:
-            z = self._sampled_forward(x, self.scheduled_sampling * progress)
+            z, state = self._sampled_forward(x, self.scheduled_sampling * progress, state)
             tau = torch.rand(*z.shape[:-1], self.n_train_quantiles, device=x.device)
         u = y.unsqueeze(-2) - self._quantiles(z, tau)  # [E, T, Q, d]
         huber = torch.where(u.abs() <= 1.0, 0.5 * u.square(), u.abs() - 0.5)
         loss = (tau.unsqueeze(-1) - (u.detach() < 0).float()).abs() * huber
-        return loss.mean((-1, -2))[mask].mean()
+        return loss.mean((-1, -2))[mask].mean(), state
