@@ -3,7 +3,8 @@
 The data are random-action rollouts of ``make_env("halfcheetah")`` (the timings depend on the data's size, not
 on the policy). For each detector of :data:`~torchrl_ood.detectors.baselines.BASELINES` (at its defaults) it
 reports the fit time, the offline scoring rate on ``test_episodes`` × 1000 further transitions, and the online
-cost of ``score_step`` for one env (median ms per step, the detector alone), and the machine's load average
+cost of ``score_step`` for one env (median ms per step, the detector alone), the recurrent models' epochs and
+best validation loss (in z-scored units: 1 ≈ predicting the mean change), and the machine's load average
 after each detector (other processes on a shared machine slow every figure down). torch and the BLAS / OpenMP
 pools of scikit-learn are limited to ``threads``.
 
@@ -70,10 +71,12 @@ def bench_baselines(names=None, episodes: int = 45, validation_episodes: int = 5
                    "score_transitions_per_s": test.numel() / score_s,
                    "online_ms_per_step": 1e3 * statistics.median(step_times),
                    "epochs": len(getattr(detector, "history_", [])) or None,
+                   "validation_loss": getattr(detector, "validation_loss_", None),
                    "test_score_median": float(scores.median()), "load_average": os.getloadavg()[0]}
             rows.append(row)
             if verbose:
-                epochs = f", {row['epochs']} epochs" if row["epochs"] else ""
+                epochs = f", {row['epochs']} epochs, validation loss {row['validation_loss']:.3f}" \
+                    if row["epochs"] else ""
                 print(f"{name:9s} fit {fit_s:7.1f} s{epochs}; offline {row['score_transitions_per_s']:9.0f} "
                       f"transitions/s; online {row['online_ms_per_step']:6.2f} ms/step (load average "
                       f"{row['load_average']:.1f})", flush=True)
