@@ -49,3 +49,14 @@ def test_shipped_policy_reaches_recorded_return(task):
 @pytest.mark.parametrize("task", sorted(set(SHIPPED) - FAST))
 def test_shipped_policy_reaches_recorded_return_slow(task):
     _check_return(task)
+
+
+@pytest.mark.skipif("dm-cartpole" not in SHIPPED, reason="dm-cartpole policy not shipped")
+def test_shipped_policy_runs_in_a_collector():
+    from torchrl.collectors import Collector
+
+    collector = Collector(make_env("dm-cartpole", seed=0), load_policy("dm-cartpole"), frames_per_batch=20,
+                          total_frames=40)
+    batches = list(collector)
+    collector.shutdown()
+    assert len(batches) == 2 and batches[0]["action"].shape == (20, 1)
