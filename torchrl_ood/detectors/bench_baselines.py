@@ -4,7 +4,8 @@ The data are random-action rollouts of ``make_env("halfcheetah")`` (the timings 
 on the policy). For each detector of :data:`~torchrl_ood.detectors.baselines.BASELINES` (at its defaults) it
 reports the fit time, the offline scoring rate on ``test_episodes`` × 1000 further transitions, and the online
 cost of ``score_step`` for one env (median ms per step, the detector alone), the recurrent models' epochs and
-best validation loss (in z-scored units: 1 ≈ predicting the mean change), and the machine's load average
+best validation loss (LSTM: MSE of the z-scored change, 1 ≈ predicting its mean; RIQN: quantile-Huber loss),
+and the machine's load average
 after each detector (other processes on a shared machine slow every figure down). torch and the BLAS / OpenMP
 pools of scikit-learn are limited to ``threads``.
 
