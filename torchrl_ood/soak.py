@@ -70,6 +70,11 @@ class SoakConfig:
         seed: seeds the envs, the fit and the random actions.
         threads: torch threads.
         progress: print every window.
+
+    Example:
+        >>> cfg = SoakConfig(task="halfcheetah", steps=200_000, scenario="sensor_noise", fallback="damping")
+        >>> cfg.envs, cfg.window
+        (8, 20000)
     """
 
     task: str = "cartpole"
