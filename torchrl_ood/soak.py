@@ -58,7 +58,8 @@ class SoakConfig:
         scenario: a suite scenario applied to every sub-env (None: nominal), at ``severity``.
         severity: ``"minor"`` or ``"severe"``.
         policy: ``"shipped"`` (falls back to random when the task has none) or ``"random"``.
-        fallback: stock fallback name (``"neutral"``, ``"hold"``, ``"damping"``; see :func:`make_fallback`).
+        fallback: stock fallback name, ``"neutral"`` or ``"hold"`` (see :func:`make_fallback`; ``"damping"``
+            reads the MuJoCo state of one unbatched env, so it does not apply to the batched soak env).
         mode: FallbackPolicy mode.
         detector: path of a saved detector; None fits a small PEDM on ``fit_episodes`` nominal episodes.
         fit_episodes, fit_epochs: size of that fit.
@@ -72,7 +73,7 @@ class SoakConfig:
         progress: print every window.
 
     Example:
-        >>> cfg = SoakConfig(task="halfcheetah", steps=200_000, scenario="sensor_noise", fallback="damping")
+        >>> cfg = SoakConfig(task="halfcheetah", steps=200_000, scenario="sensor_noise", fallback="hold")
         >>> cfg.envs, cfg.window
         (8, 20000)
     """
@@ -235,7 +236,7 @@ def register_cli(subparsers) -> None:
     p.add_argument("--scenario", default=d.scenario, help="suite scenario for every sub-env (default nominal)")
     p.add_argument("--severity", default=d.severity, choices=["minor", "severe"])
     p.add_argument("--policy", default=d.policy, choices=["shipped", "random"])
-    p.add_argument("--fallback", default=d.fallback, choices=["neutral", "hold", "damping"])
+    p.add_argument("--fallback", default=d.fallback, choices=["neutral", "hold"])
     p.add_argument("--mode", default=d.mode, choices=["immediate", "latch", "hysteresis"])
     p.add_argument("--detector", default=d.detector, help="saved detector; default: fit a small PEDM")
     p.add_argument("--fit-episodes", type=int, default=d.fit_episodes)
