@@ -83,6 +83,7 @@ nav:
       - Fallback policies and training hooks: fallback.md
   - Detectors:
       - Baselines: baselines.md
+      - Sequential detection: sequential.md
   - Results:
       - Fallback results: fallback-results.md
   - Hardening: hardening.md
