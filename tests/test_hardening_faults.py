@@ -206,3 +206,30 @@ def test_regression_run_store_files_are_not_private(tmp_path):
     path = tmp_path / "cells" / "cartpole" / "PEDM" / "force-severe.json"
     assert path.stat().st_mode & 0o777 == 0o666 & ~umask
     assert [p.name for p in path.parent.iterdir()] == ["force-severe.json"]  # no temporary file left
+
+
+def test_nan_sensor_hands_control_to_the_fallback_at_the_next_step(fitted_pedm):
+    """End to end: a NaN observation at step t is flagged at t, and the fallback acts from t+1 (latch mode)."""
+    from torchrl.envs import InitTracker
+
+    from torchrl_ood import FallbackPolicy, NeutralAction
+    from tensordict.nn import TensorDictModule
+
+    class NaNSensor(SensorNoise):
+        def _corrupt(self, obs, active):
+            return torch.full_like(obs, float("nan"))
+
+    faulty = TransformedEnv(make_env("cartpole", seed=4), NaNSensor(dims=[0], seed=0, schedule=_schedule(3)),
+                            auto_unwrap=False)
+    env = TransformedEnv(faulty, OODTransform(fitted_pedm, threshold=1e30), auto_unwrap=False)
+    env.append_transform(InitTracker())
+    primary = TensorDictModule(lambda o: torch.full_like(o[..., :1], 0.01), in_keys=["observation"],
+                               out_keys=["action"])
+    policy = FallbackPolicy(primary, NeutralAction(env.action_spec), mode="latch", env=env)
+    td = env.rollout(8, policy)  # one episode: an episode restart would (correctly) release the latch
+    flags = td["next", "ood_flag"].squeeze(-1)
+    assert len(td) > int(flags.nonzero()[0]) + 2, "the episode ended too early to see the hand-over"
+    active = td["fallback_active"].squeeze(-1)
+    first = int(flags.nonzero()[0])
+    assert not active[: first + 1].any() and active[first + 1 :].all()
+    assert td["action"][first + 1 :].eq(0).all() and td["action"][: first + 1].eq(0.01).all()

@@ -394,3 +394,14 @@ def test_transform_on_an_incompatible_env_fails_before_the_rollout(fitted_pedm):
 
     with pytest.raises(ValueError, match="observation dim 4.*shape \\[17\\]"):
         make_env("halfcheetah").append_transform(OODTransform(fitted_pedm)).reset()
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**62), low=st.integers(0, 50), span=st.integers(1, 500), index=st.integers(0, 64),
+       episode=st.integers(0, 10_000))
+def test_injection_onsets_stay_in_range_and_replay(seed, low, span, index, episode):
+    schedule = InjectionSchedule(low=low, horizon=low + span, seed=seed)
+    onset = schedule.onsets(torch.tensor([index]), torch.tensor([episode]))
+    assert onset.dtype == torch.int64 and low <= int(onset) < low + span
+    assert torch.equal(onset, InjectionSchedule(low=low, horizon=low + span, seed=seed).onsets(
+        torch.tensor([index]), torch.tensor([episode])))
