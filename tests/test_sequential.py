@@ -77,11 +77,27 @@ def test_false_alarm_rate_matches_target_on_held_out_nominal_streams(stub, stati
     assert abs(achieved - target) < 0.03 + 0.1 * target
 
 
+def test_step_standardisation_removes_a_nominal_trend(stub):
+    def trending(n, seed, shift=0.0):
+        data = streams(n, seed, shift=shift)
+        data["next", "observation"][:, :20] += 3.0  # every nominal episode starts with high scores
+        return data
+
+    found = {}
+    for standardise in ("global", "step"):
+        detector = SequentialDetector(stub, drift=0.5, standardise=standardise).fit(trending(100, seed=1))
+        detector.calibrate(trending(400, seed=2), target=0.05)
+        assert abs(detector.false_alarm_rate(trending(2000, seed=5)) - 0.05) < 0.03
+        found[standardise] = delays(detector, trending(200, seed=3, shift=1.0))[0]
+    assert detector.location_.shape == (HORIZON + 1,) and float(detector.location_[:20].mean()) > 2.5
+    assert len(found["step"]) >= 0.9 * 200 and len(found["step"]) > len(found["global"]) + 20
+
+
 def test_per_step_window_one_is_a_monotone_function_of_the_base_score(stub):
     data = streams(3, seed=6)
     detector = SequentialDetector(stub, statistic="window", window=1).fit(streams(50, seed=1))
     z = (stub.score(data).log() - detector.location_) / detector.scale_
-    torch.testing.assert_close(detector.score(data), z, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(detector.score(data), z.float(), rtol=1e-5, atol=1e-5)
 
 
 def test_flat_collector_batch_with_traj_ids_equals_rows(stub):
@@ -97,9 +113,11 @@ def pendulum():
     return GymEnv("InvertedPendulum-v5")
 
 
+@pytest.mark.parametrize("standardise", ["global", "step"])
 @pytest.mark.parametrize("statistic", ["cusum", "ewma", "window"])
-def test_online_in_transform_equals_offline_across_resets(pendulum_data, statistic):
-    detector = SequentialDetector(StreamScore.fit(pendulum_data), statistic=statistic, window=4).fit(pendulum_data)
+def test_online_in_transform_equals_offline_across_resets(pendulum_data, statistic, standardise):
+    detector = SequentialDetector(StreamScore.fit(pendulum_data), statistic=statistic, window=4,
+                                  standardise=standardise).fit(pendulum_data)
     detector.calibrate(pendulum_data, rule="quantile", q=0.9)
     env = TransformedEnv(pendulum(), OODTransform(detector))
     env.set_seed(0)
@@ -109,7 +127,7 @@ def test_online_in_transform_equals_offline_across_resets(pendulum_data, statist
 
 
 def test_online_pedm_under_serial_env_with_partial_resets_equals_offline(fitted_pedm, pendulum_data):
-    detector = SequentialDetector(fitted_pedm, statistic="cusum").fit(pendulum_data)
+    detector = SequentialDetector(fitted_pedm, statistic="cusum", standardise="step").fit(pendulum_data)
     detector.calibrate(pendulum_data, rule="episode_false_alarm", target=0.2)
     env = TransformedEnv(SerialEnv(2, pendulum), OODTransform(detector))
     env.set_seed(1)
@@ -123,7 +141,7 @@ def test_online_pedm_under_serial_env_with_partial_resets_equals_offline(fitted_
 
 # ----------------------------------------------------------------------------- persistence
 def test_save_load_round_trip(fitted_pedm, pendulum_data, tmp_path):
-    detector = SequentialDetector(fitted_pedm, statistic="ewma", alpha=0.3).fit(pendulum_data)
+    detector = SequentialDetector(fitted_pedm, statistic="ewma", alpha=0.3, standardise="step").fit(pendulum_data)
     detector.calibrate(pendulum_data, target=0.4)
     detector.save(tmp_path / "seq.safetensors")
     loaded = OODDetector.load(tmp_path / "seq.safetensors")
@@ -131,6 +149,7 @@ def test_save_load_round_trip(fitted_pedm, pendulum_data, tmp_path):
     assert (loaded.threshold_, loaded.calibration_) == (detector.threshold_, detector.calibration_)
     assert loaded.base.threshold_ == fitted_pedm.threshold_
     assert torch.equal(loaded.score(pendulum_data), detector.score(pendulum_data))
+    assert torch.equal(loaded.location_, detector.location_) and loaded.location_.numel() > 1
     with pytest.raises(CheckpointError):
         StreamScore.load(tmp_path / "seq.safetensors")
 
@@ -147,7 +166,7 @@ def test_unfitted_base_and_unfitted_detector_are_refused(stub):
         SequentialDetector("PEDM")
 
 
-@pytest.mark.parametrize("kw", [{"statistic": "sprt"}, {"drift": -1.0}, {"alpha": 0.0}, {"alpha": 1.5},
+@pytest.mark.parametrize("kw", [{"statistic": "sprt"}, {"standardise": "episode"}, {"drift": -1.0}, {"alpha": 0.0}, {"alpha": 1.5},
                                 {"window": 0}, {"eps": -1.0}])
 def test_bad_parameters(stub, kw):
     with pytest.raises(ValueError):
@@ -206,5 +225,5 @@ def test_nan_step_flags_safely_offline_and_online(stub, statistic):
         score, state = detector.score_step(step["observation"], step["action"], step["next", "observation"], state)
         online.append(score)
     assert torch.equal(torch.stack(online, 1), offline)
-    _, state = detector.reset_state(state, torch.tensor([True, False]))
-    assert (state[0] == 0).all() and torch.isfinite(state).all()
+    _, own, steps = detector.reset_state(state, torch.tensor([True, False]))
+    assert (own[0] == 0).all() and torch.isfinite(own).all() and steps.tolist() == [0, HORIZON]

@@ -10,7 +10,7 @@ def test_sequential_eval_cli_writes_one_row_per_scenario_and_detector(tmp_path, 
           "--calibration-episodes", "20", "--heldout-episodes", "5", "--test-episodes", "2", "--max-onset", "3",
           "--severities", "severe", "minor", "--scenarios", "action_offset", "--max-epochs", "1", "--out", str(out)])
     result = json.loads(out.read_text())
-    detectors = ["step-max", "step", "cusum k=0.5", "cusum k=2", "ewma", "window"]
+    detectors = ["step-max", "step", "cusum k=0.5", "cusum k=2", "cusum-t k=0.5", "ewma", "window"]
     assert [(r["severity"], r["detector"]) for r in result["rows"]] == \
         [(sev, d) for sev in ("severe", "minor") for d in detectors]
     assert set(result["nominal_false_alarm_rate"]) == set(detectors)

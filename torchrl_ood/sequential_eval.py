@@ -9,7 +9,9 @@ max-validation threshold:
 
 - ``step-max``: PEDM alone, threshold = the largest calibration score (the paper's rule);
 - ``step``: PEDM alone at the target rate (``SequentialDetector(statistic="window", window=1)``);
-- ``cusum k=...`` (one per ``--drifts`` value), ``ewma``, ``window``: the sequential statistics.
+- ``cusum k=...`` (one per ``--drifts`` value), ``ewma``, ``window``: the sequential statistics;
+- ``cusum-t k=...``: CUSUM with the first allowance on log-scores standardised per step index
+  (``standardise="step"``).
 
 Then, for each scenario of the task at each severity, it runs perturbed episodes (onset drawn uniformly in
 ``[2, --max-onset)``) monitored online by the first CUSUM detector through ``OODTransform``, scores the same
@@ -41,7 +43,8 @@ def build_detectors(pedm: PEDM, calibration, target: float, drifts, alpha: float
     detectors = {"step-max": pedm.calibrate(calibration, rule="max")}
     variants = [("step", dict(statistic="window", window=1))]
     variants += [(f"cusum k={k:g}", dict(statistic="cusum", drift=k)) for k in drifts]
-    variants += [("ewma", dict(statistic="ewma", alpha=alpha)), ("window", dict(statistic="window", window=window))]
+    variants += [(f"cusum-t k={drifts[0]:g}", dict(statistic="cusum", drift=drifts[0], standardise="step")),
+                 ("ewma", dict(statistic="ewma", alpha=alpha)), ("window", dict(statistic="window", window=window))]
     for name, kw in variants:
         detector = SequentialDetector(pedm, **kw).fit(calibration)
         detectors[name] = detector.calibrate(calibration, rule="episode_false_alarm", target=target)

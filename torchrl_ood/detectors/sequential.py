@@ -6,7 +6,9 @@ standardises its log-score on nominal data,
 
     z_t = (log(score_t + eps) - mu) / sigma,
 
-and turns the stream z_1, z_2, ... of one episode into a statistic that grows under a sustained shift:
+(``standardise="global"``: one mu, sigma over all nominal steps; ``standardise="step"``: mu_t, sigma_t per step
+index t of the episode, for scores whose nominal level changes along an episode, e.g. an arm that moves, then
+settles; steps seen in fewer than 2 nominal episodes use the global values) and turns the stream z_1, z_2, ... of one episode into a statistic that grows under a sustained shift:
 
 - ``"cusum"`` (Page's one-sided CUSUM): S_t = max(0, S_{t-1} + z_t - drift), S_0 = 0. ``drift`` is the
   per-step allowance: a shift of the mean of z larger than ``drift`` makes S grow linearly, so the delay is
@@ -67,6 +69,7 @@ from torchrl_ood.data import Transitions, episode_ids
 from torchrl_ood.detectors.base import NotFittedError, OODDetector
 
 STATISTICS = ("cusum", "ewma", "window")
+STANDARDISATIONS = ("global", "step")
 EPISODE_RULE = "episode_false_alarm"
 
 
@@ -82,10 +85,11 @@ class SequentialDetector(OODDetector):
         alpha: EWMA's weight of the newest step, in (0, 1].
         window: length of the sliding window (>= 1).
         log_scores: standardise log(score + eps) (True; needs non-negative scores) or the raw score.
+        standardise: ``"global"`` (one mean and standard deviation) or ``"step"`` (one per step index).
         eps: added before the log, so that a zero score stays finite.
 
-    Fitted attributes: ``location_`` and ``scale_`` (mean and standard deviation of the nominal per-step
-    log-scores), ``threshold_`` and ``calibration_`` after :meth:`calibrate`.
+    Fitted attributes: ``location_`` and ``scale_`` (float64 tensors: mean and standard deviation of the nominal
+    per-step log-scores, one entry, or one per step index followed by the global values), ``threshold_`` and ``calibration_`` after :meth:`calibrate`.
 
     Example:
         >>> from torchrl_ood import SequentialDetector
@@ -96,7 +100,7 @@ class SequentialDetector(OODDetector):
     sequential = True
 
     def __init__(self, base: OODDetector | dict, statistic: str = "cusum", drift: float = 0.5, alpha: float = 0.1,
-                 window: int = 10, log_scores: bool = True, eps: float = 1e-8):
+                 window: int = 10, log_scores: bool = True, eps: float = 1e-8, standardise: str = "global"):
         pending_dims = None
         if isinstance(base, dict):
             base, pending_dims = _base_from_spec(base)
@@ -113,11 +117,13 @@ class SequentialDetector(OODDetector):
             raise ValueError(f"window must be >= 1, got {window}")
         if not eps >= 0:
             raise ValueError(f"eps must be >= 0, got {eps}")
+        if standardise not in STANDARDISATIONS:
+            raise ValueError(f"unknown standardise {standardise!r}; valid: {', '.join(STANDARDISATIONS)}")
         self.base = base
         self.statistic, self.drift, self.alpha, self.window = statistic, float(drift), float(alpha), int(window)
-        self.log_scores, self.eps = bool(log_scores), float(eps)
-        self.location_: float | None = None
-        self.scale_: float | None = None
+        self.log_scores, self.eps, self.standardise = bool(log_scores), float(eps), standardise
+        self.location_: torch.Tensor | None = None
+        self.scale_: torch.Tensor | None = None
         self._pending_base_dims = pending_dims
 
     # ----------------------------------------------------------------------------------------- parameters
@@ -127,7 +133,8 @@ class SequentialDetector(OODDetector):
         spec = {"class": type(b).__name__, "params": b.get_params(), "observation_dim": b.observation_dim_,
                 "action_dim": b.action_dim_, "threshold": b.threshold_, "calibration": b.calibration_}
         return {"base": spec, "statistic": self.statistic, "drift": self.drift, "alpha": self.alpha,
-                "window": self.window, "log_scores": self.log_scores, "eps": self.eps}
+                "window": self.window, "log_scores": self.log_scores, "eps": self.eps,
+                "standardise": self.standardise}
 
     # ----------------------------------------------------------------------------------------- fitting
     def _fit(self, train: Transitions, validation: Transitions | None) -> None:
@@ -135,8 +142,9 @@ class SequentialDetector(OODDetector):
         if not self.base.is_fitted:
             raise NotFittedError(f"the base {type(self.base).__name__} is not fitted: fit it on nominal data first, "
                                  "then fit the SequentialDetector on other nominal episodes")
-        data = train if validation is None else Transitions(*(torch.cat(pair) for pair in zip(train, validation)))
-        scores = self.base._safe_score(data).double()
+        sets = [train] if validation is None else [train, validation]
+        scores = torch.cat([self.base._safe_score(d) for d in sets]).double()
+        steps = torch.cat([_episode_steps(d.episode)[1] for d in sets])
         if not torch.isfinite(scores).all():
             raise ValueError(f"{int((~torch.isfinite(scores)).sum())} nominal per-step scores are NaN/Inf")
         if self.log_scores and bool((scores < 0).any()):
@@ -145,8 +153,16 @@ class SequentialDetector(OODDetector):
         values = torch.log(scores + self.eps) if self.log_scores else scores
         if values.numel() < 2:
             raise ValueError("need at least 2 nominal transitions to standardise the scores")
-        self.location_ = float(values.mean())
-        self.scale_ = max(float(values.std()), 1e-12)
+        location, scale = values.mean().reshape(1), values.std().reshape(1)
+        if self.standardise == "step":
+            count = torch.bincount(steps).double()
+            total = torch.zeros_like(count).index_add_(0, steps, values)
+            mean = total / count
+            var = torch.zeros_like(count).index_add_(0, steps, (values - mean[steps]).square()) / (count - 1)
+            seen = count >= 2
+            location = torch.cat([torch.where(seen, mean, location), location])
+            scale = torch.cat([torch.where(seen, var.sqrt(), scale), scale])
+        self.location_, self.scale_ = location, scale.clamp_min(1e-12)
 
     def _require_fitted(self):
         super()._require_fitted()
@@ -154,10 +170,11 @@ class SequentialDetector(OODDetector):
             raise NotFittedError("this SequentialDetector is not fitted yet: call fit(nominal transitions) first")
 
     # ----------------------------------------------------------------------------------------- the statistic
-    def _standardise(self, scores: torch.Tensor) -> torch.Tensor:
-        """z of per-step scores (float32); NaN becomes +inf."""
+    def _standardise(self, scores: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
+        """z (float32) of per-step scores at episode steps ``steps`` (same shape); NaN becomes +inf."""
         values = torch.log(scores + self.eps) if self.log_scores else scores
-        z = (values - self.location_) / self.scale_
+        index = steps.clamp_max(self.location_.numel() - 1)
+        z = ((values - self.location_[index]) / self.scale_[index]).float()
         return torch.where(torch.isnan(z), math.inf, z)
 
     def _initial_state(self, batch_shape) -> torch.Tensor:
@@ -178,14 +195,9 @@ class SequentialDetector(OODDetector):
     # ----------------------------------------------------------------------------------------- offline
     def _safe_score(self, data: Transitions) -> torch.Tensor:
         """The statistic of every transition, each episode (``data.episode``) run in its rows' order."""
-        z = self._standardise(self.base._safe_score(data))
-        _, episode = torch.unique(data.episode, return_inverse=True)
-        order = torch.argsort(episode, stable=True)
-        lengths = torch.bincount(episode)
-        starts = lengths.cumsum(0) - lengths
-        step = torch.empty_like(episode)
-        step[order] = torch.arange(len(order)) - starts[episode[order]]
-        padded = torch.zeros(lengths.numel(), int(lengths.max()) if len(order) else 0)
+        episode, step = _episode_steps(data.episode)
+        z = self._standardise(self.base._safe_score(data), step)
+        padded = torch.zeros(int(episode.max()) + 1 if len(step) else 0, int(step.max()) + 1 if len(step) else 0)
         padded[episode, step] = z
         out = torch.empty_like(padded)
         state = self._initial_state(padded.shape[:1])
@@ -238,38 +250,50 @@ class SequentialDetector(OODDetector):
 
     # ----------------------------------------------------------------------------------------- online
     def init_state(self, batch_shape: torch.Size):
-        """(base's state, statistic state [*batch, W]) for ``batch_shape`` sub-envs at the start of an episode."""
-        return self.base.init_state(batch_shape), self._initial_state(batch_shape)
+        """(base's state, statistic state [*batch, W], step index [*batch]) for ``batch_shape`` new episodes."""
+        return self.base.init_state(batch_shape), self._initial_state(batch_shape), torch.zeros(batch_shape, dtype=torch.long)
 
     def reset_state(self, state, mask: torch.Tensor | None):
-        base_state, own = state
+        base_state, own, steps = state
         base_state = self.base.reset_state(base_state, mask)
         if mask is None:
-            return base_state, torch.zeros_like(own)
-        return base_state, own.masked_fill(mask.reshape(own.shape[:-1]).unsqueeze(-1).cpu(), 0.0)
+            return base_state, torch.zeros_like(own), torch.zeros_like(steps)
+        mask = mask.reshape(steps.shape).cpu()
+        return base_state, own.masked_fill(mask.unsqueeze(-1), 0.0), steps.masked_fill(mask, 0)
 
     def score_step(self, observation, action, next_observation, state=None):
         """Advance every sub-env's statistic by one step: returns (statistic [*batch], new state)."""
         self._require_fitted()
         if state is None:
             state = self.init_state(observation.shape[:-1])
-        base_state, own = state
+        base_state, own, steps = state
         scores, base_state = self.base.score_step(observation, action, next_observation, base_state)
-        statistic, own = self._advance(own, self._standardise(scores))
-        return self._guard_scores(statistic, None), (base_state, own)
+        statistic, own = self._advance(own, self._standardise(scores, steps))
+        return self._guard_scores(statistic, None), (base_state, own, steps + 1)
 
     # ----------------------------------------------------------------------------------------- persistence
     def _state_tensors(self) -> dict[str, torch.Tensor]:
         tensors = {f"base.{name}": t for name, t in self.base._state_tensors().items()}
-        tensors["standardisation"] = torch.tensor([self.location_, self.scale_], dtype=torch.float64)
+        tensors["standardisation"] = torch.stack([self.location_, self.scale_])
         return tensors
 
     def _load_state_tensors(self, tensors: dict[str, torch.Tensor]) -> None:
         if self._pending_base_dims is not None:
             self.base.observation_dim_, self.base.action_dim_ = self._pending_base_dims
         self.base._load_state_tensors({k[len("base."):]: v for k, v in tensors.items() if k.startswith("base.")})
-        self.location_, self.scale_ = tensors["standardisation"].tolist()
+        self.location_, self.scale_ = tensors["standardisation"].double().unbind(0)
         self._pending_base_dims = None
+
+
+def _episode_steps(episode: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each row's episode as 0..E-1 and its step within that episode (the episode's rows are in time order)."""
+    _, episode = torch.unique(episode, return_inverse=True)
+    order = torch.argsort(episode, stable=True)
+    lengths = torch.bincount(episode)
+    starts = lengths.cumsum(0) - lengths
+    step = torch.empty_like(episode)
+    step[order] = torch.arange(len(order)) - starts[episode[order]]
+    return episode, step
 
 
 def _base_from_spec(spec: dict) -> tuple[OODDetector, tuple[int, int] | None]:
