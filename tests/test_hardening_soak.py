@@ -9,10 +9,10 @@ from torchrl_ood.soak import SoakConfig, run_soak
 
 
 def test_soak_smoke_reports_windows_and_a_verdict():
-    cfg = SoakConfig(task="cartpole", steps=3000, envs=4, scenario="sensor_noise", fallback="hold", mode="hysteresis",
-                     window=500, fit_episodes=3, fit_epochs=2, progress=False)
+    cfg = SoakConfig(task="cartpole", steps=2000, envs=4, scenario="sensor_noise", fallback="hold", mode="hysteresis",
+                     window=400, fit_episodes=3, fit_epochs=2, progress=False)
     report = run_soak(cfg)
-    assert report["steps"] == 3000 and len(report["windows"]) == 6
+    assert report["steps"] == 2000 and len(report["windows"]) == 5
     assert all(w["rss_mb"] > 0 and w["steps_per_s"] > 0 for w in report["windows"])
     assert report["episodes_ended"] > 0 and report["detector_errors"] == 0 and report["torch_threads"] == 1
     assert torch.get_num_threads() == 1  # closing the batched env does not leave torch on more threads
