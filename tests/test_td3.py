@@ -47,16 +47,16 @@ def test_crashed_run_resumes_from_last_checkpoint(tmp_path, monkeypatch):
 
     def crashing(*a, **k):
         calls["n"] += 1
-        if calls["n"] == 5:  # eval at frame 250: die after checkpoints at 100 and 200
+        if calls["n"] == 3:  # eval at frame 300: die after checkpoints at 100 and 200
             raise RuntimeError("simulated crash")
         return real(*a, **k)
 
     monkeypatch.setattr(td3_mod, "evaluate", crashing)
     with pytest.raises(RuntimeError, match="simulated crash"):
-        train(_tiny(tmp_path, total_frames=400, eval_every=50))
+        train(_tiny(tmp_path, total_frames=400))
     assert load_checkpoint(tmp_path / "checkpoint.pt")["frames"] == 200  # lost at most one interval
     monkeypatch.setattr(td3_mod, "evaluate", real)
-    res = train(_tiny(tmp_path, total_frames=300, eval_every=50), resume=True)
+    res = train(_tiny(tmp_path, total_frames=300), resume=True)
     assert res.frames == 300 and res.updates == 300
 
 
