@@ -225,8 +225,9 @@ def _load_consistent(kind: str, path: Path) -> int:
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", ["tensors", "trainer"])
 def test_sigkilled_writer_never_leaves_a_broken_checkpoint(tmp_path, kind, monkeypatch):
-    """SIGKILL a writer that keeps saving over a good file, at random times: the file always loads intact, and the
-    temporary files a killed write leaves behind are never taken for a checkpoint."""
+    """SIGKILL a writer that keeps saving over a good file, 12 times (half at random times, half just after it
+    opened its temporary file): the file always loads intact, and the temporary files a killed write leaves behind
+    are never taken for a checkpoint."""
     name = "model.safetensors" if kind == "tensors" else "checkpoint.pt"
     path = tmp_path / name
     if kind == "tensors":
@@ -238,12 +239,18 @@ def test_sigkilled_writer_never_leaves_a_broken_checkpoint(tmp_path, kind, monke
     rng = random.Random(0)
     kills = mid_write = 0
     seen = {0}
-    while kills < 30 and (mid_write < 3 or kills < 6):
+    while kills < 12:
         before = set(os.listdir(tmp_path))
         ready = ctx.Event()
         writer = ctx.Process(target=_write_forever, args=(kind, str(path), ready), daemon=True)
         writer.start()
-        time.sleep(rng.uniform(0.05, 1.5))
+        if kills % 2:  # at a random time
+            time.sleep(rng.uniform(0.05, 1.5))
+        else:  # as soon as a new temporary file appears, i.e. while the bytes are being written
+            deadline = time.monotonic() + 20
+            while not set(os.listdir(tmp_path)) - before and time.monotonic() < deadline:
+                time.sleep(0.001)
+            time.sleep(rng.uniform(0.0, 0.01))
         os.kill(writer.pid, signal.SIGKILL)
         writer.join(10)
         kills += 1
