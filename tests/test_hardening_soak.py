@@ -49,3 +49,22 @@ def test_regression_fail_safe_errors_do_not_grow_without_bound(pendulum_data):
             assert transform._step(root, TensorDict({"observation": torch.zeros(2, 4)}, [2]))["ood_flag"].all()
     assert len(caught) == 1  # warned once
     assert transform.error_count == 1000 and len(transform.errors) == 100 and "broken model" in transform.errors[-1]
+
+
+def test_soak_interrupted_reports_the_complete_windows(monkeypatch):
+    """Ctrl-C after two windows: a report over those two windows, marked interrupted (how a long soak is cut short)."""
+    import torchrl_ood.soak as soak
+
+    calls = {"n": 0}
+    real = soak.rss_mb
+
+    def rss_then_interrupt():
+        calls["n"] += 1
+        if calls["n"] == 4:  # before the run, two windows, then Ctrl-C
+            raise KeyboardInterrupt
+        return real()
+
+    monkeypatch.setattr(soak, "rss_mb", rss_then_interrupt)
+    report = run_soak(SoakConfig(steps=10_000, envs=2, window=200, fit_episodes=2, fit_epochs=1, progress=False))
+    assert report["interrupted"] and len(report["windows"]) == 2 and report["steps"] == 600
+    assert "passed" in report["verdict"] and torch.get_num_threads() == 1

@@ -165,7 +165,11 @@ def _verdict(cfg: SoakConfig, windows: list[dict]) -> dict:
 
 
 def run_soak(cfg: SoakConfig) -> dict:
-    """Run the soak; returns the config, per-window measurements, totals and the verdict (see the module doc)."""
+    """Run the soak; returns the config, per-window measurements, totals and the verdict (see the module doc).
+
+    A ``KeyboardInterrupt`` (Ctrl-C, SIGINT) after the first complete window ends the run early with a report
+    (``interrupted=True``) over the windows completed so far.
+    """
     torch.set_num_threads(cfg.threads)
     get_task(cfg.task)
     env, policy, detector = build(cfg)
@@ -175,25 +179,32 @@ def run_soak(cfg: SoakConfig) -> dict:
     windows, flags, active, resets = [], 0, 0, 0
     done_steps, window_steps = 0, 0
     started = window_start = time.perf_counter()
-    with torch.no_grad():
-        td = env.reset()
-        while done_steps < cfg.steps:
-            td = policy(td)
-            step, td = env.step_and_maybe_reset(td)
-            flags += int(step["next", "ood_flag"].sum())
-            active += int(step["fallback_active"].sum())
-            resets += int(step["next", "done"].sum())
-            done_steps += cfg.envs
-            window_steps += cfg.envs
-            if window_steps >= cfg.window or done_steps >= cfg.steps:
-                now = time.perf_counter()
-                windows.append({"steps": done_steps, "steps_per_s": window_steps / (now - window_start),
-                                "rss_mb": rss_mb()})
-                if cfg.progress:
-                    w = windows[-1]
-                    print(f"{w['steps']:>10,d} steps  {w['steps_per_s']:8.0f} steps/s  RSS {w['rss_mb']:7.1f} MiB",
-                          flush=True)
-                window_start, window_steps = now, 0
+    interrupted = False
+    try:
+        with torch.no_grad():
+            td = env.reset()
+            while done_steps < cfg.steps:
+                td = policy(td)
+                step, td = env.step_and_maybe_reset(td)
+                flags += int(step["next", "ood_flag"].sum())
+                active += int(step["fallback_active"].sum())
+                resets += int(step["next", "done"].sum())
+                done_steps += cfg.envs
+                window_steps += cfg.envs
+                if window_steps >= cfg.window or done_steps >= cfg.steps:
+                    now = time.perf_counter()
+                    windows.append({"steps": done_steps, "steps_per_s": window_steps / (now - window_start),
+                                    "rss_mb": rss_mb()})
+                    if cfg.progress:
+                        w = windows[-1]
+                        print(f"{w['steps']:>10,d} steps  {w['steps_per_s']:8.0f} steps/s  "
+                              f"RSS {w['rss_mb']:7.1f} MiB", flush=True)
+                    window_start, window_steps = now, 0
+    except KeyboardInterrupt:  # Ctrl-C / SIGINT: stop and report the complete windows measured so far
+        interrupted = True
+        if not windows:
+            env.close()
+            raise
     elapsed = time.perf_counter() - started
     threads = torch.get_num_threads()
     env.close()  # torchrl's batched envs raise the thread count again on close
@@ -202,7 +213,7 @@ def run_soak(cfg: SoakConfig) -> dict:
         "config": dataclasses.asdict(cfg), "detector": type(detector).__name__, "steps": done_steps,
         "wall_s": elapsed, "steps_per_s": done_steps / elapsed, "rss_before_mb": rss_before,
         "flag_rate": flags / done_steps, "fallback_rate": active / done_steps, "episodes_ended": resets,
-        "detector_errors": transform.error_count, "torch_threads": threads,
+        "detector_errors": transform.error_count, "torch_threads": threads, "interrupted": interrupted,
         "windows": windows, "verdict": _verdict(cfg, windows),
     }
 
@@ -215,7 +226,8 @@ def _cli(args) -> int:
     print(f"{report['steps']:,d} monitored steps ({cfg.envs} x {cfg.task}, {cfg.scenario or 'nominal'}, "
           f"{cfg.fallback} fallback, {cfg.mode}) in {report['wall_s']:.0f} s, {report['steps_per_s']:.0f} steps/s, "
           f"{report['torch_threads']} torch thread(s); flag rate {report['flag_rate']:.3f}, fallback rate "
-          f"{report['fallback_rate']:.3f}, {report['episodes_ended']} episodes ended")
+          f"{report['fallback_rate']:.3f}, {report['episodes_ended']} episodes ended"
+          f"{' (interrupted: stopped before --steps)' if report['interrupted'] else ''}")
     print(f"RSS {v['rss_start_mb']:.1f} -> {v['rss_end_mb']:.1f} MiB (growth {v['rss_growth_mb']:+.1f}, allowed "
           f"{v['rss_allowed_mb']:.1f}): {'ok' if v['memory_ok'] else 'FAIL'}; steps/s {v['steps_per_s_start']:.0f} -> "
           f"{v['steps_per_s_end']:.0f} (x{v['speed_ratio']:.2f}): {'ok' if v['speed_ok'] else 'FAIL'}; "
