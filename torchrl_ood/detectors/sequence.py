@@ -197,8 +197,6 @@ class _SequenceDetector(OODDetector):
 
     # ----------------------------------------------------------------------------------------- scoring
     def _score(self, data: Transitions) -> torch.Tensor:
-        if len(data) == 0:
-            return torch.zeros(0)
         layout, x, y = self._padded(data)
         out, _ = self._forward(x, self.init_state(torch.Size([x.shape[0]])))
         return layout.unpad(self._step_scores(out, y))
