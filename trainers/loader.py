@@ -94,6 +94,14 @@ def load_policy(task: str | None = None, *, path: str | os.PathLike | None = Non
         if not path.is_file():
             raise ValueError(f"no shipped policy for task {task!r}; shipped: {', '.join(shipped_tasks()) or 'none'}"
                              " (train one with `torchrl-ood train-policy --task ...` and pass path=...)")
+        card = POLICY_DIR / f"{task}.json"
+        if card.is_file() and policy_card(task).get("solved") is False:
+            import warnings
+
+            c = policy_card(task)
+            warnings.warn(f"the shipped {task!r} policy is under-trained: eval return {c['eval_return_mean']:.1f} "
+                          f"< solved threshold {c['reference'].get('solved_threshold')} after {c['frames']} frames "
+                          f"(see trainers/policies/{task}.json)", UserWarning, stacklevel=2)
     tensors, meta = load_tensors(path, kind=ACTOR_KIND)
     try:
         obs_dim, act_dim = int(meta["obs_dim"]), int(meta["act_dim"])

@@ -48,8 +48,12 @@ REFERENCES: dict[str, dict] = {
     "pusher": {"return": -58.0, "source": "PEDM paper Table 7 nominal TD3 policy, PETS Pusher variant, 150 steps "
                "(different env version and reward scale: indicative only)", "comparable": None,
                "note": "no published TD3 number for gymnasium Pusher-v5 that we know of; random actions score "
-                       "roughly -150 to -200 over 150 steps here, a policy that pushes the puck to the goal "
-                       "around -30 to -60 (our estimate)."},
+                       "roughly -220 over 150 steps here, a policy that pushes the puck to the goal "
+                       "around -30 to -45 (our estimate); a policy that reaches the puck without pushing it "
+                       "scores about -55 to -65.",
+               "solved_threshold": -40.0,
+               "threshold_source": "our estimate (gymnasium's Pusher-v5 reward_threshold 0.0 at 100 steps is not "
+                                   "reached by published agents)"},
     "dm-cartpole": {"return": 1000.0, "source": "dm-control cartpole/balance maximum per 1000 steps; TD3/DDPG-style "
                     "agents on states reach ~990-1000 (DMC benchmark tables, e.g. Tassa et al. 2018 D4PG/DDPG; "
                     "approximate)", "comparable": 200.0,
