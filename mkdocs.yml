@@ -89,6 +89,7 @@ nav:
   - Hardening: hardening.md
   - Design: design.md
   - Policies (model cards): policies.md
+  - Benchmark results: results.md
   - API reference:
       - api/index.md
       - Top-level package: api/package.md
