@@ -19,6 +19,7 @@ Example:
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -58,14 +59,24 @@ def save_tensors(path: str | os.PathLike, tensors: dict[str, torch.Tensor], kind
     header = json.dumps({"kind": kind, "version": __version__, "sha256": _digest(tensors), "metadata": metadata})
     blob = _st_save(tensors, metadata={_META_KEY: header,
                                        _HEADER_DIGEST_KEY: hashlib.sha256(header.encode()).hexdigest()})
+    with atomic_writer(path) as f:
+        f.write(blob)
+
+
+@contextlib.contextmanager
+def atomic_writer(path: str | os.PathLike):
+    """Open a temporary file beside ``path`` for binary writing; on success fsync it and rename it over ``path``.
+
+    A crash or exception mid-write leaves the previous ``path`` intact (and removes the temporary file).
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     # not mkstemp: its files are private (0o600), and os.replace would carry that mode over to the checkpoint
     tmp = path.parent / f".{path.name}.{secrets.token_hex(8)}.tmp"
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o666)
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(blob)
+        with os.fdopen(fd, "w+b") as f:
+            yield f
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)

@@ -43,7 +43,7 @@ from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.modules import AdditiveGaussianModule
 from torchrl.objectives import SoftUpdate, TD3Loss, ValueEstimators
 
-from torchrl_ood.checkpoint import save_tensors
+from torchrl_ood.checkpoint import atomic_writer, save_tensors
 from torchrl_ood.trainers.config import TD3Config
 from torchrl_ood.trainers.networks import build_actor, build_critic
 
@@ -96,23 +96,13 @@ _ZIP_END = b"PK\x05\x06"  # a zip's end-of-central-directory record: 22 bytes fr
 
 
 def _atomic_torch_save(obj: Any, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w+b") as f:
-            torch.save(obj, f)
-            f.flush()
-            f.seek(0)
-            digest = hashlib.file_digest(f, "sha256").digest()
-            f.seek(0, os.SEEK_END)
-            f.write(_DIGEST_MARKER + digest)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_writer(path) as f:
+        torch.save(obj, f)
+        f.flush()
+        f.seek(0)
+        digest = hashlib.file_digest(f, "sha256").digest()
+        f.seek(0, os.SEEK_END)
+        f.write(_DIGEST_MARKER + digest)
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict:
