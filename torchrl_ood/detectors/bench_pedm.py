@@ -103,7 +103,8 @@ def bench_online(steps: int = 1000, reps: int = 5) -> dict:
     detector.threshold_ = 1.0
     actor, actor_name = _actor()
     plain = make_env("halfcheetah", seed=0)
-    monitored = TransformedEnv(make_env("halfcheetah", seed=0), OODTransform(detector), auto_unwrap=False)
+    # Appended to the env's own Compose: no perturbation sits in between, so no extra TransformedEnv layer.
+    monitored = make_env("halfcheetah", seed=0).append_transform(OODTransform(detector))
     plain_times, monitored_times = [], []
     with torch.no_grad():
         plain.rollout(50, actor), monitored.rollout(50, actor)
