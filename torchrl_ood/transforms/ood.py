@@ -41,6 +41,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import Transform
 
+from torchrl_ood.data import as_key
 from torchrl_ood.detectors.base import NotFittedError, OODDetector
 
 _KEPT_ERRORS = 100  # detector errors kept in OODTransform.errors (the most recent ones)
@@ -73,6 +74,9 @@ class OODTransform(Transform):
         self.detector = detector
         self.threshold = threshold
         self.score_key, self.flag_key, self.fail_safe = score_key, flag_key, fail_safe
+        # where s' sits inside the step's "next" tensordict, resolved once rather than on every step
+        nxt = keys.next_observation
+        self._next_key = as_key(nxt[1:]) if isinstance(nxt, tuple) and nxt[0] == "next" else nxt
         self.errors: deque[str] = deque(maxlen=_KEPT_ERRORS)
         self.error_count = 0
         self._state = None
@@ -80,9 +84,8 @@ class OODTransform(Transform):
     # ----------------------------------------------------------------------------------------- online
     def _score_step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> torch.Tensor:
         keys = self.detector.keys
-        next_key = keys.next_observation[1:] if isinstance(keys.next_observation, tuple) \
-            and keys.next_observation[0] == "next" else keys.next_observation
-        obs, action, next_obs = tensordict.get(keys.observation), tensordict.get(keys.action), next_tensordict.get(next_key)
+        obs, action = tensordict.get(keys.observation), tensordict.get(keys.action)
+        next_obs = next_tensordict.get(self._next_key)
         try:
             score, self._state = self.detector.score_step(obs, action, next_obs, self._state)
         except Exception as e:  # noqa: BLE001 - a monitor inside a rollout must not crash the rollout
