@@ -53,6 +53,25 @@ def test_scores_higher_on_shifted_transitions(fitted_pedm, pendulum_data):
     assert shifted_scores.median() > 10 * nominal.median()
 
 
+def test_folded_input_layer_equals_explicit_normalisation_and_follows_weight_edits(pendulum_data):
+    from torchrl_ood.scores import aggregate, particle_bank, particle_errors
+
+    det = PEDM.fit(pendulum_data, **TINY)
+    data = read_transitions(pendulum_data.reshape(-1), det.keys)
+
+    def explicit_scores():  # the unfolded model: z-score the inputs, run the ensemble's own first layer
+        x = det._inputs(data).unsqueeze(0).expand(det.members, -1, -1)
+        mean, logvar = det.net(x)
+        errors = particle_errors(mean, logvar.exp(), det._targets(data), particle_bank(det.noise))
+        return aggregate(errors, det.aggregation)
+
+    with torch.no_grad():
+        torch.testing.assert_close(det.score(pendulum_data).reshape(-1), explicit_scores())
+        det.net.hidden[0].weight.mul_(1.5)  # an in-place edit (as an optimizer step makes) must reach the scores
+        det.input_std.mul_(2.0)
+        torch.testing.assert_close(det.score(pendulum_data).reshape(-1), explicit_scores())
+
+
 @pytest.mark.parametrize("scoring", ["sampling", "pdf", "cdf", "variance"])
 @pytest.mark.parametrize("aggregation", ["min", "median", "quantile"])
 def test_every_score_and_aggregation(fitted_pedm, pendulum_data, scoring, aggregation):

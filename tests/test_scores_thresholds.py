@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from torchrl_ood.scores import aggregate, mixture_nll, particle_errors, predictive_variance, pvalue_score
+from torchrl_ood.scores import aggregate, mixture_nll, particle_bank, particle_errors, predictive_variance, pvalue_score
 from torchrl_ood.thresholds import compute_threshold
 
 
@@ -16,13 +16,14 @@ def test_particle_errors_match_explicit_particles():
     g = torch.Generator().manual_seed(0)
     mean, var = torch.randn(3, 7, 5, generator=g), torch.rand(3, 7, 5, generator=g) + 0.1
     target, noise = torch.randn(7, 5, generator=g), torch.randn(3, 11, 5, generator=g)
-    torch.testing.assert_close(particle_errors(mean, var, target, noise),
+    torch.testing.assert_close(particle_errors(mean, var, target, particle_bank(noise)),
                                _brute_force_errors(mean, var, target, noise), rtol=1e-5, atol=1e-5)
 
 
 def test_particle_errors_never_negative_under_cancellation():
     mean = torch.full((1, 4, 3), 1e4)
-    errors = particle_errors(mean, torch.full((1, 4, 3), 1e-8), torch.full((4, 3), 1e4), torch.randn(1, 9, 3))
+    errors = particle_errors(mean, torch.full((1, 4, 3), 1e-8), torch.full((4, 3), 1e4),
+                             particle_bank(torch.randn(1, 9, 3)))
     assert (errors >= 0).all()
 
 

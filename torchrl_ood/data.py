@@ -63,6 +63,10 @@ class Transitions(NamedTuple):
     def select(self, index: torch.Tensor) -> "Transitions":
         return Transitions(*(t[index] for t in self))
 
+    def all_finite(self) -> bool:
+        """True when s, a and s' hold no NaN or Inf (the cheap check before :meth:`finite_mask`)."""
+        return bool(torch.cat([self.observation, self.action, self.next_observation], -1).isfinite().all())
+
     def finite_mask(self) -> torch.Tensor:
         """True for transitions whose s, a and s' are all finite."""
         return torch.isfinite(torch.cat([self.observation, self.action, self.next_observation], -1)).all(-1)

@@ -10,13 +10,13 @@ one noise bank ``eps`` [B, K, D] shared by all transitions of a call, the per-pa
 
     mean_i (r_i - s_i e_ki)^2 = (|r|^2 - 2 (r*s) . e_k + (s^2) . e_k^2) / D,   r = target - mean, s = std,
 
-two matrix products instead of a [N, B*K, D] tensor.
+one matrix product (with ``[e^2, -2 e]`` stacked once, :func:`particle_bank`) instead of a [N, B*K, D] tensor.
 
 Example:
     >>> import torch
-    >>> from torchrl_ood.scores import particle_errors, aggregate
+    >>> from torchrl_ood.scores import aggregate, particle_bank, particle_errors
     >>> mean, var, target = torch.zeros(5, 3, 4), torch.ones(5, 3, 4), torch.zeros(3, 4)
-    >>> errors = particle_errors(mean, var, target, torch.randn(5, 200, 4))
+    >>> errors = particle_errors(mean, var, target, particle_bank(torch.randn(5, 200, 4)))
     >>> errors.shape, aggregate(errors, "min").shape
     (torch.Size([5, 3, 200]), torch.Size([3]))
 """
@@ -30,17 +30,20 @@ AGGREGATIONS = ("min", "mean", "median", "max", "quantile")
 SCORES = ("sampling", "pdf", "cdf", "variance")
 
 
-def particle_errors(mean: torch.Tensor, var: torch.Tensor, target: torch.Tensor, noise: torch.Tensor,
-                    noise_sq: torch.Tensor | None = None) -> torch.Tensor:
-    """Mean squared error of every particle ``mean + sqrt(var) * noise`` to ``target``: [B, N, K] (eq. 5).
+def particle_bank(noise: torch.Tensor) -> torch.Tensor:
+    """The noise bank [B, K, D] as the matmul operand of :func:`particle_errors`: ``(e^2, -2 e)`` stacked, [B, 2D, K]."""
+    return torch.cat([noise.square(), -2.0 * noise], -1).transpose(1, 2).contiguous()
 
-    ``noise_sq`` (= ``noise ** 2``) may be passed precomputed.
+
+def particle_errors(mean: torch.Tensor, var: torch.Tensor, target: torch.Tensor, bank: torch.Tensor) -> torch.Tensor:
+    """Mean squared error of every particle ``mean + sqrt(var) * e`` to ``target``: [B, N, K] (eq. 5).
+
+    ``bank`` is :func:`particle_bank` of the noise ``e`` [B, K, D]: all K errors of a transition come out of one
+    batched matmul, ``|r|^2 + [s^2, r*s] . [e^2, -2 e]``.
     """
     residual = target.unsqueeze(0) - mean  # [B, N, D]
-    noise_sq = noise.square() if noise_sq is None else noise_sq
     sq_norm = residual.square().sum(-1, keepdim=True)  # [B, N, 1]
-    spread = torch.baddbmm(sq_norm, var, noise_sq.transpose(1, 2))  # |r|^2 + (s^2).e^2, [B, N, K]
-    errors = torch.baddbmm(spread, residual * var.sqrt(), noise.transpose(1, 2), alpha=-2.0)
+    errors = torch.baddbmm(sq_norm, torch.cat([var, residual * var.sqrt()], -1), bank)
     # Rounding can push a tiny true error below zero when |r|^2 dominates; errors are non-negative by definition.
     return errors.div_(target.shape[-1]).clamp_min_(0.0)
 

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import functools
 import inspect
+import itertools
+import math
 import os
 from typing import Any, ClassVar
 
@@ -26,6 +28,12 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl_ood.checkpoint import CheckpointError, load_tensors, save_tensors
 from torchrl_ood.data import TransitionKeys, Transitions, as_key, read_transitions
 from torchrl_ood.thresholds import compute_threshold
+
+
+@functools.lru_cache(maxsize=16)
+def _sub_env_index(n: int) -> torch.Tensor:
+    """``arange(n)``, the ``episode`` of one step of n sub-envs, built once per n (online scoring is per step)."""
+    return torch.arange(n)
 
 
 class NotFittedError(RuntimeError):
@@ -167,9 +175,9 @@ class OODDetector(TensorDictModuleBase):
         device = self.device
         if data.observation.device != device:
             data = Transitions(*(t.to(device) for t in data[:3]), data.episode)
-        finite = data.finite_mask()
-        if bool(finite.all()):
+        if data.all_finite():
             return data, None
+        finite = data.finite_mask()
         keep = finite.unsqueeze(-1)
         data = Transitions(*(torch.nan_to_num(t * keep, nan=0.0, posinf=0.0, neginf=0.0) for t in data[:3]),
                            data.episode)
@@ -178,10 +186,9 @@ class OODDetector(TensorDictModuleBase):
     @staticmethod
     def _guard_scores(scores: torch.Tensor, finite: torch.Tensor | None) -> torch.Tensor:
         """``scores`` as float32 on CPU, ``+inf`` where the input was non-finite or the score is NaN."""
-        scores = scores.float()
-        if finite is not None or bool(torch.isnan(scores).any()):
-            ok = ~torch.isnan(scores) if finite is None else finite & ~torch.isnan(scores)
-            scores = torch.where(ok, scores, float("inf"))
+        scores = scores.float().nan_to_num(nan=math.inf, posinf=math.inf, neginf=-math.inf)
+        if finite is not None:
+            scores = torch.where(finite, scores, math.inf)
         return scores.cpu()
 
     def _safe_score(self, data: Transitions) -> torch.Tensor:
@@ -198,8 +205,8 @@ class OODDetector(TensorDictModuleBase):
 
     @property
     def device(self) -> torch.device:
-        buffers = list(self.buffers()) + list(self.parameters())
-        return buffers[0].device if buffers else torch.device("cpu")
+        tensor = next(itertools.chain(self.buffers(), self.parameters()), None)  # the first one: read per step
+        return torch.device("cpu") if tensor is None else tensor.device
 
     def score(self, transitions: TensorDictBase) -> torch.Tensor:
         """Anomaly score of every transition, shape ``transitions.batch_size`` (float32, higher = more OOD)."""
@@ -241,7 +248,7 @@ class OODDetector(TensorDictModuleBase):
         batch = observation.shape[:-1]
         n = batch.numel()
         data = Transitions(observation.reshape(n, -1).float(), action.reshape(n, -1).float(),
-                           next_observation.reshape(n, -1).float(), torch.arange(n))
+                           next_observation.reshape(n, -1).float(), _sub_env_index(n))
         data, finite = self._finite_inputs(data)
         with torch.no_grad():
             scores, state = self._score_step(data, state)

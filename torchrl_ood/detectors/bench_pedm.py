@@ -5,7 +5,8 @@
 1. batched scoring throughput (N = 4096 HalfCheetah-sized transitions, B = 5, 4 × 200 hidden, K = 200), also as a
    share of this CPU's fp32 matmul rate, and against a naive scorer that draws fresh normals per transition;
 2. the online overhead of ``OODTransform``: ``env.rollout(1000)`` on HalfCheetah-v5 with vs without it, same
-   policy (the shipped TD3 actor when there is one);
+   policy (the shipped TD3 actor when there is one); for context also with a 1 × 16 model (the fixed per-step
+   cost) and on a SerialEnv of 8 sub-envs;
 3. ensemble training steps/s at batch 256 per member, batched ``[B, in, out]`` weights vs a Python loop over B
    separate MLPs with their own optimisers.
 
@@ -40,11 +41,11 @@ def _median_time(fn, reps: int) -> float:
     return statistics.median(times)
 
 
-def _random_detector(particles: int = 200) -> PEDM:
+def _random_detector(particles: int = 200, hidden=HIDDEN) -> PEDM:
     obs = torch.randn(4, 64, OBS)
     td = TensorDict({"observation": obs, "action": torch.rand(4, 64, ACT) * 2 - 1,
                      "next": {"observation": obs + 0.1 * torch.randn_like(obs)}}, [4, 64])
-    return PEDM.fit(td, hidden=HIDDEN, members=MEMBERS, particles=particles, max_epochs=1, progress=False)
+    return PEDM.fit(td, hidden=hidden, members=MEMBERS, particles=particles, max_epochs=1, progress=False)
 
 
 def naive_sampling_score(detector: PEDM, data: Transitions) -> torch.Tensor:
@@ -93,18 +94,24 @@ def _actor():
     return TensorDictModule(net, ["observation"], ["action"]), "untrained 256x256 TD3-shaped actor"
 
 
-def bench_online(steps: int = 1000, reps: int = 5) -> dict:
-    from torchrl.envs import TransformedEnv
+def bench_online(steps: int = 1000, reps: int = 5, hidden=HIDDEN, envs: int = 1) -> dict:
+    """``env.rollout(steps)`` on HalfCheetah-v5 with vs without OODTransform; ``envs`` > 1 batches sub-envs in a
+    SerialEnv (one detector call per step for all of them). Keys name the model and batch when not the default."""
+    from torchrl.envs import SerialEnv
 
     from torchrl_ood.envs import make_env
     from torchrl_ood.transforms.ood import OODTransform
 
-    detector = _random_detector()
+    detector = _random_detector(hidden=hidden)
     detector.threshold_ = 1.0
     actor, actor_name = _actor()
-    plain = make_env("halfcheetah", seed=0)
+
+    def env():
+        return make_env("halfcheetah", seed=0) if envs == 1 else SerialEnv(envs, lambda: make_env("halfcheetah"))
+
+    plain = env()
     # Appended to the env's own Compose: no perturbation sits in between, so no extra TransformedEnv layer.
-    monitored = make_env("halfcheetah", seed=0).append_transform(OODTransform(detector))
+    monitored = env().append_transform(OODTransform(detector))
     plain_times, monitored_times = [], []
     with torch.no_grad():
         plain.rollout(50, actor), monitored.rollout(50, actor)
@@ -112,8 +119,9 @@ def bench_online(steps: int = 1000, reps: int = 5) -> dict:
             plain_times.append(_median_time(lambda: plain.rollout(steps, actor, break_when_any_done=False), 1))
             monitored_times.append(_median_time(lambda: monitored.rollout(steps, actor, break_when_any_done=False), 1))
     base, ood = statistics.median(plain_times), statistics.median(monitored_times)
-    return {"policy": actor_name, "rollout s (plain)": base, "rollout s (with OODTransform)": ood,
-            "online overhead ratio": ood / base, "added ms per step": (ood - base) / steps * 1e3}
+    case = "" if (tuple(hidden), envs) == (HIDDEN, 1) else f" [{'x'.join(map(str, hidden))}, {envs} env]"
+    return {"policy": actor_name, f"rollout s (plain){case}": base, f"rollout s (with OODTransform){case}": ood,
+            f"online overhead ratio{case}": ood / base, f"added ms per step{case}": (ood - base) / steps * 1e3}
 
 
 class _MemberMLP(nn.Module):
@@ -183,6 +191,10 @@ def run(threads: int = 2, online_threads: int = 1) -> dict:
     results |= bench_training()
     torch.set_num_threads(online_threads)
     results |= bench_online()
+    # Context for the ratio: the fixed per-step cost (a 1 x 16 model: dispatch, not arithmetic), and the same
+    # model monitoring 8 sub-envs at once, where that cost is shared.
+    results |= bench_online(hidden=(16,))
+    results |= bench_online(steps=250, envs=8)
     for key, value in results.items():
         line = f"{key:34s} {value:12.4g}" if isinstance(value, float) else f"{key:34s} {value!s:>12}"
         if key in TARGETS:

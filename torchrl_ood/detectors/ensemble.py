@@ -58,13 +58,19 @@ class GaussianEnsemble(nn.Module):
     def layers(self) -> list[EnsembleLinear]:
         return [*self.hidden, self.head]
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor, first_layer: tuple[torch.Tensor, torch.Tensor] | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mean, log-variance) of x [B, N, in_dim] (an expanded view is fine); ``first_layer`` = (weight,
+        bias) replaces the first layer's tensors (PEDM folds its input normalisation into them)."""
         # Layers are applied through their tensors, not their modules' __call__ (this runs once per env step),
         # and activations in place when no gradient is needed.
         inplace = not torch.is_grad_enabled()
-        for layer in self.hidden:
-            x = F.silu(torch.baddbmm(layer.bias, x, layer.weight), inplace=inplace)
-        out = torch.baddbmm(self.head.bias, x, self.head.weight)
+        params = [(layer.weight, layer.bias) for layer in self.layers]
+        if first_layer is not None:
+            params[0] = first_layer
+        for weight, bias in params[:-1]:
+            x = F.silu(torch.baddbmm(bias, x, weight), inplace=inplace)
+        out = torch.baddbmm(params[-1][1], x, params[-1][0])
         if not self.probabilistic:
             return out, torch.zeros_like(out)
         mean, raw_logvar = out.split(self.out_dim, dim=-1)

@@ -27,8 +27,8 @@ from tqdm.auto import tqdm
 from torchrl_ood.data import Transitions, split_by_episode
 from torchrl_ood.detectors.base import OODDetector
 from torchrl_ood.detectors.ensemble import GaussianEnsemble
-from torchrl_ood.scores import AGGREGATIONS, SCORES, aggregate, mixture_nll, particle_errors, predictive_variance, \
-    pvalue_score
+from torchrl_ood.scores import AGGREGATIONS, SCORES, aggregate, mixture_nll, particle_bank, particle_errors, \
+    predictive_variance, pvalue_score
 
 _SCORE_CHUNK = 8192
 
@@ -124,7 +124,7 @@ class PEDM(OODDetector):
         self.register_buffer("delta_std", torch.ones(obs_dim))
         noise_gen = torch.Generator().manual_seed(self.seed + 1)
         self.register_buffer("noise", torch.randn(self.members, self.particles, obs_dim, generator=noise_gen))
-        self.register_buffer("noise_sq", self.noise.square(), persistent=False)
+        self._inference_cache = None
 
     def _inputs(self, data: Transitions) -> torch.Tensor:
         return (torch.cat([data.observation, data.action], -1) - self.input_mean) / self.input_std
@@ -132,11 +132,31 @@ class PEDM(OODDetector):
     def _targets(self, data: Transitions) -> torch.Tensor:
         return (data.next_observation - data.observation - self.delta_mean) / self.delta_std
 
+    def _inference_tensors(self) -> tuple[tuple[torch.Tensor, torch.Tensor], torch.Tensor]:
+        """First-layer (weight, bias) with the input z-scoring folded in, and the particle bank of the noise.
+
+        Scoring runs once per env step, where every small op counts: folding saves the normalisation, the bank
+        one matmul. Cached, and rebuilt whenever a tensor it derives from changes (in place or by a move).
+        """
+        first = self.net.hidden[0]
+        mean, std = self.input_mean, self.input_std
+        sources = (first.weight, first.bias, mean, std, self.noise)
+        key = tuple((t.data_ptr(), t._version) for t in sources)
+        if self._inference_cache is None or self._inference_cache[0] != key:
+            with torch.no_grad():
+                weight = first.weight / std[:, None]
+                bias = first.bias - (mean / std @ first.weight).unsqueeze(1)
+                self._inference_cache = key, (weight, bias), particle_bank(self.noise)
+        return self._inference_cache[1:]
+
+    def _predict(self, data: Transitions, first_layer: tuple[torch.Tensor, torch.Tensor]):
+        x = torch.cat([data.observation, data.action], -1)
+        mean, logvar = self.net(x.unsqueeze(0).expand(self.members, -1, -1), first_layer=first_layer)
+        return mean, logvar.exp()
+
     def predict_delta(self, data: Transitions) -> tuple[torch.Tensor, torch.Tensor]:
         """Members' predicted mean and variance of the normalised state change: [B, N, Ds] each."""
-        x = self._inputs(data)
-        mean, logvar = self.net(x.unsqueeze(0).expand(self.members, -1, -1))
-        return mean, logvar.exp()
+        return self._predict(data, self._inference_tensors()[0])
 
     # ----------------------------------------------------------------------------------------- fitting
     def _fit(self, train: Transitions, validation: Transitions | None) -> None:
@@ -208,8 +228,9 @@ class PEDM(OODDetector):
     # ----------------------------------------------------------------------------------------- scoring
     def particle_errors(self, data: Transitions) -> torch.Tensor:
         """Per-particle squared errors [B, N, K] (eq. 5), e.g. to plot the paper's Fig. 1."""
-        mean, var = self.predict_delta(data)
-        return particle_errors(mean, var, self._targets(data), self.noise, self.noise_sq)
+        first_layer, bank = self._inference_tensors()
+        mean, var = self._predict(data, first_layer)
+        return particle_errors(mean, var, self._targets(data), bank)
 
     def _score_chunk(self, data: Transitions) -> torch.Tensor:
         if self.scoring == "sampling":
@@ -231,5 +252,4 @@ class PEDM(OODDetector):
     def _load_state_tensors(self, tensors):
         self._build(self.observation_dim_, self.action_dim_)
         self.load_state_dict(tensors)
-        self.noise_sq.copy_(self.noise.square())
         self.net.eval()
