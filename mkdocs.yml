@@ -86,6 +86,7 @@ nav:
       - Sequential detection: sequential.md
   - Results:
       - Fallback results: fallback-results.md
+      - Detector speed: performance.md
   - Hardening: hardening.md
   - Design: design.md
   - Policies (model cards): policies.md
