@@ -310,7 +310,8 @@ def train(config: TD3Config, resume: bool = False) -> TD3Result:
 
     remaining_random = max(0, cfg.init_random_frames - frames)
     collector = Collector(env, explore, frames_per_batch=cfg.frames_per_batch, total_frames=-1,
-                          init_random_frames=remaining_random or None, exploration_type=ExplorationType.RANDOM)
+                          init_random_frames=remaining_random or None, exploration_type=ExplorationType.RANDOM,
+                          auto_register_policy_transforms=False)  # a feed-forward actor: no InitTracker needed
     pbar = None
     if cfg.progress:
         from tqdm import tqdm
