@@ -39,7 +39,16 @@ _HEADER_DIGEST_KEY = "torchrl_ood_sha256"  # SHA-256 of the header JSON; files w
 
 
 class CheckpointError(ValueError):
-    """A file that is not a valid torchrl-ood checkpoint of the expected kind."""
+    """A file that is not a valid torchrl-ood checkpoint of the expected kind.
+
+    Example:
+        >>> from torchrl_ood import CheckpointError, PEDM
+        >>> try:
+        ...     PEDM.load("/nonexistent/detector.safetensors")
+        ... except CheckpointError as e:
+        ...     print(type(e).__name__)
+        CheckpointError
+    """
 
 
 def _digest(tensors: dict[str, torch.Tensor]) -> str:

@@ -35,7 +35,13 @@ def as_key(key: NestedKey | Sequence[str]) -> NestedKey:
 
 @dataclass(frozen=True)
 class TransitionKeys:
-    """Where a tensordict holds s, a and s' (TorchRL's defaults)."""
+    """Where a tensordict holds s, a and s' (TorchRL's defaults).
+
+    Example:
+        >>> from torchrl_ood.data import TransitionKeys
+        >>> TransitionKeys(observation="state").as_dict()
+        {'observation': 'state', 'action': 'action', 'next_observation': ('next', 'observation')}
+    """
 
     observation: NestedKey = "observation"
     action: NestedKey = "action"
@@ -50,7 +56,15 @@ class TransitionKeys:
 
 
 class Transitions(NamedTuple):
-    """Flat float32 transitions: observation [N, Ds], action [N, Da], next_observation [N, Ds], episode [N]."""
+    """Flat float32 transitions: observation [N, Ds], action [N, Da], next_observation [N, Ds], episode [N].
+
+    Example:
+        >>> import torch
+        >>> from torchrl_ood.data import Transitions
+        >>> data = Transitions(torch.zeros(4, 3), torch.zeros(4, 1), torch.ones(4, 3), torch.tensor([0, 0, 1, 1]))
+        >>> len(data), data.all_finite(), len(data.select(data.episode == 1))
+        (4, True, 2)
+    """
 
     observation: torch.Tensor
     action: torch.Tensor

@@ -64,6 +64,12 @@ class BenchmarkConfig:
         pedm: PEDM constructor overrides for every PEDM variant (e.g. ``{"max_epochs": 2}``).
         params: constructor overrides per registry name (e.g. ``{"LSTM": {"max_epochs": 20}}``).
         k: factor of the ``k_max`` threshold rule (paper: 1.5).
+
+    Example:
+        >>> from torchrl_ood.benchmark import BenchmarkConfig
+        >>> config = BenchmarkConfig(tasks=["cartpole"], scenarios=["force"], severities=["severe"], episodes=2)
+        >>> BenchmarkConfig.from_json(config.to_json()) == config, len(config.scenario_cells("cartpole"))
+        (True, 1)
     """
 
     tasks: list[str] = field(default_factory=lambda: ["cartpole"])

@@ -43,7 +43,16 @@ def _atomic_write(path: Path, write) -> None:
 
 
 class RunStore:
-    """Reads and atomically writes the files of one benchmark run under ``root`` (see the module docstring)."""
+    """Reads and atomically writes the files of one benchmark run under ``root`` (see the module docstring).
+
+    Example:
+        >>> import tempfile
+        >>> from torchrl_ood.benchmark.store import RunStore
+        >>> store = RunStore(tempfile.mkdtemp())
+        >>> store.write_json("config.json", {"episodes": 2})
+        >>> store.read_json("config.json"), store.read_json("missing.json")
+        ({'episodes': 2}, None)
+    """
 
     def __init__(self, root: str | os.PathLike):
         self.root = Path(root)

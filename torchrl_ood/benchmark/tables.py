@@ -31,7 +31,13 @@ RULE_ROWS = (("max", "agg-max"), ("k_max", "agg-max·1.5"), ("mean", "agg-mean")
 
 @dataclass
 class Table:
-    """A titled table: ``header`` names, ``rows`` of values (str, float, None)."""
+    """A titled table: ``header`` names, ``rows`` of values (str, float, None).
+
+    Example:
+        >>> from torchrl_ood.benchmark.tables import Table
+        >>> Table("AUROC", ["detector", "cartpole"], [["PEDM", 0.956]]).csv().splitlines()
+        ['detector,cartpole', 'PEDM,0.956']
+    """
 
     title: str
     header: list

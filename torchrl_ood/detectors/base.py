@@ -37,7 +37,16 @@ def _sub_env_index(n: int) -> torch.Tensor:
 
 
 class NotFittedError(RuntimeError):
-    """A detector used before ``fit`` (or before ``calibrate`` where a threshold is needed)."""
+    """A detector used before ``fit`` (or before ``calibrate`` where a threshold is needed).
+
+    Example:
+        >>> from torchrl_ood import NotFittedError, PEDM
+        >>> try:
+        ...     PEDM().score(None)
+        ... except NotFittedError as e:
+        ...     print(type(e).__name__)
+        NotFittedError
+    """
 
 
 def _init_param_names(cls) -> list[str]:
@@ -81,6 +90,17 @@ class OODDetector(TensorDictModuleBase):
     Args:
         observation_key, action_key, next_observation_key: where transitions hold s, a, s'.
         score_key: where ``forward`` writes the score (default ``("next", "ood_score")``).
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_ood import OODDetector
+        >>> from torchrl_ood.detectors.classical import KNNDetector
+        >>> obs = torch.randn(2, 30, 3)
+        >>> td = TensorDict({"observation": obs, "action": torch.zeros(2, 30, 1), "next": {"observation": obs}}, [2, 30])
+        >>> detector = KNNDetector.fit(td).calibrate(td, rule="max")
+        >>> isinstance(detector, OODDetector), detector.predict(td).any().item()
+        (True, False)
     """
 
     _registry: ClassVar[dict[str, type["OODDetector"]]] = {}

@@ -23,7 +23,14 @@ from torch.nn import functional as F
 
 
 class EnsembleLinear(nn.Module):
-    """``B`` independent linear layers applied to inputs [B, N, in] in one batched matmul."""
+    """``B`` independent linear layers applied to inputs [B, N, in] in one batched matmul.
+
+    Example:
+        >>> import torch
+        >>> from torchrl_ood.detectors.ensemble import EnsembleLinear
+        >>> EnsembleLinear(members=5, in_dim=4, out_dim=8)(torch.randn(5, 10, 4)).shape
+        torch.Size([5, 10, 8])
+    """
 
     def __init__(self, members: int, in_dim: int, out_dim: int):
         super().__init__()
@@ -42,6 +49,14 @@ class GaussianEnsemble(nn.Module):
 
     With ``probabilistic=False`` the members are deterministic: the log-variance is the constant 0 and training
     reduces to mean squared error (the ablation of the paper's Fig. 2).
+
+    Example:
+        >>> import torch
+        >>> from torchrl_ood.detectors.ensemble import GaussianEnsemble
+        >>> net = GaussianEnsemble(in_dim=4, out_dim=3, hidden=(32,), members=5)
+        >>> loss = net.loss(torch.randn(5, 16, 4), torch.randn(5, 16, 3), weight_decay=[1e-4, 1e-4])
+        >>> loss.backward(); net.head.weight.grad.shape
+        torch.Size([5, 32, 6])
     """
 
     def __init__(self, in_dim: int, out_dim: int, hidden: Sequence[int] = (200, 200, 200, 200), members: int = 5,

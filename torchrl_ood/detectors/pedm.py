@@ -60,6 +60,17 @@ class PEDM(OODDetector):
         seed: seeds initialisation, bootstrap, shuffling, the hold-out split and the noise bank.
         progress: show a tqdm progress bar while fitting.
         **keys: ``observation_key``, ``action_key``, ``next_observation_key``, ``score_key`` (TorchRL defaults).
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_ood import PEDM
+        >>> obs = torch.randn(4, 50, 3); act = torch.randn(4, 50, 1)
+        >>> td = TensorDict({"observation": obs, "action": act, "next": {"observation": obs + 0.1 * act}}, [4, 50])
+        >>> detector = PEDM(members=3, hidden=(16,), max_epochs=2, progress=False).fit(td).calibrate(td)
+        >>> shifted = td.clone(); shifted["next", "observation"] += 5.0
+        >>> bool(detector.score(shifted).mean() > detector.score(td).mean())
+        True
     """
 
     def __init__(

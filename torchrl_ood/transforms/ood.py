@@ -55,6 +55,18 @@ class OODTransform(Transform):
         threshold: flag threshold; defaults to the detector's calibrated ``threshold_``.
         score_key, flag_key: names of the written entries (under ``"next"`` after a step).
         fail_safe: on a detector exception inside a rollout, flag the step instead of raising.
+
+    Example:
+        >>> from torchrl.envs import GymEnv
+        >>> from torchrl.envs.utils import check_env_specs
+        >>> from torchrl_ood import PEDM, OODTransform
+        >>> env = GymEnv("InvertedPendulum-v5")
+        >>> data = env.rollout(50, break_when_any_done=False).unsqueeze(0).expand(2, -1).clone()
+        >>> detector = PEDM.fit(data, hidden=(8,), max_epochs=1, progress=False).calibrate(data)
+        >>> env = env.append_transform(OODTransform(detector, threshold=1e6))
+        >>> check_env_specs(env)  # ood_score / ood_flag are declared in the observation spec
+        >>> bool(env.rollout(3, break_when_any_done=False)["next", "ood_flag"].any())
+        False
     """
 
     def __init__(self, detector: OODDetector, threshold: float | None = None, score_key: str = "ood_score",
