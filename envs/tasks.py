@@ -30,6 +30,12 @@ class Task:
         horizon: episode length used everywhere (the paper's horizon where the paper has the task).
         pedm_hidden: hidden layer widths of PEDM's members for this task (paper-parameters.md).
         pedm_weight_decay: L2 coefficients from the first to the last layer (paper-parameters.md).
+
+    Example:
+        >>> from torchrl_ood.envs import get_task
+        >>> task = get_task("halfcheetah")
+        >>> task.env_id, task.horizon, task.pedm_kwargs()["hidden"]
+        ('HalfCheetah-v5', 1000, (200, 200, 200, 200))
     """
 
     name: str
