@@ -53,6 +53,17 @@ def test_scores_higher_on_shifted_transitions(fitted_pedm, pendulum_data):
     assert shifted_scores.median() > 10 * nominal.median()
 
 
+def test_deterministic_members_score_their_prediction_error(pendulum_data):
+    det = PEDM.fit(pendulum_data, probabilistic=False, members=3, **TINY)
+    data = read_transitions(pendulum_data.reshape(-1), det.keys)
+    mean, var = det.predict_delta(data)
+    assert torch.equal(var, torch.zeros_like(var))
+    mse = (mean - det._targets(data)).square().mean(-1)  # [B, N]: each member's prediction error
+    torch.testing.assert_close(det.score(pendulum_data).reshape(-1), mse.amin(0))
+    with pytest.raises(ValueError, match="probabilistic=True"):
+        PEDM(probabilistic=False, scoring="pdf")
+
+
 def test_folded_input_layer_equals_explicit_normalisation_and_follows_weight_edits(pendulum_data):
     from torchrl_ood.scores import aggregate, particle_bank, particle_errors
 

@@ -47,8 +47,8 @@ class EnsembleLinear(nn.Module):
 class GaussianEnsemble(nn.Module):
     """``members`` Gaussian MLPs (SiLU) mapping [B, N, in_dim] to (mean, log-variance) [B, N, out_dim] each.
 
-    With ``probabilistic=False`` the members are deterministic: the log-variance is the constant 0 and training
-    reduces to mean squared error (the ablation of the paper's Fig. 2).
+    With ``probabilistic=False`` the members are deterministic (the ablation of the paper's Fig. 2): training
+    reduces to mean squared error and the log-variance is ``-inf`` (zero variance, a point prediction).
 
     Example:
         >>> import torch
@@ -86,8 +86,8 @@ class GaussianEnsemble(nn.Module):
         for weight, bias in params[:-1]:
             x = F.silu(torch.baddbmm(bias, x, weight), inplace=inplace)
         out = torch.baddbmm(params[-1][1], x, params[-1][0])
-        if not self.probabilistic:
-            return out, torch.zeros_like(out)
+        if not self.probabilistic:  # a point prediction: zero variance, so every particle is the mean
+            return out, torch.full_like(out, -math.inf)
         mean, raw_logvar = out.split(self.out_dim, dim=-1)
         logvar = self.max_logvar - F.softplus(self.max_logvar - raw_logvar)
         logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)

@@ -47,7 +47,8 @@ class PEDM(OODDetector):
         hidden: hidden layer widths (paper: 4×200 HalfCheetah, 3×200 Reacher/Pusher, 3×500 Cartpole;
             ``torchrl_ood.envs.get_task(name).pedm_kwargs()`` gives them per task).
         weight_decay: L2 coefficients ``(first, last)`` spread linearly over the layers, or one per layer.
-        probabilistic: Gaussian members (True) or deterministic ones trained by MSE (the Fig. 2 ablation).
+        probabilistic: Gaussian members (True) or deterministic ones trained by MSE (the Fig. 2 ablation); a
+            deterministic member's particles all equal its mean, so its sampling score is its prediction error.
         scoring: ``"sampling"`` (eqs. 4–6), ``"pdf"`` (mixture NLL), ``"cdf"`` (p-value), ``"variance"``.
         aggregation: for the sampling score: ``"min"`` (paper), ``"mean"``, ``"median"``, ``"max"``,
             ``"quantile"`` (with ``quantile``).
@@ -98,6 +99,9 @@ class PEDM(OODDetector):
             raise ValueError(f"unknown scoring {scoring!r}; valid: {', '.join(SCORES)}")
         if aggregation not in AGGREGATIONS:
             raise ValueError(f"unknown aggregation {aggregation!r}; valid: {', '.join(AGGREGATIONS)}")
+        if not probabilistic and scoring in ("pdf", "cdf"):
+            raise ValueError(f"scoring={scoring!r} needs a predicted variance: use probabilistic=True, or the "
+                             "'sampling' (prediction error) or 'variance' (ensemble disagreement) score")
         for name, value in (("members", members), ("particles", particles), ("batch_size", batch_size),
                             ("max_epochs", max_epochs), ("patience", patience)):
             if int(value) < 1:
