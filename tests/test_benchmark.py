@@ -1,5 +1,6 @@
 """The benchmark protocol end to end on a tiny configuration: outputs, resumability, pool / Ray = in-process."""
 import json
+import shutil
 
 import pytest
 import torch
@@ -84,6 +85,15 @@ def test_added_detector_reuses_the_shared_fit(tiny_run):
 def test_changed_protocol_is_refused(tiny_run):
     with pytest.raises(ValueError, match="episodes"):
         run_benchmark(tiny(episodes=3), tiny_run[0], progress=False)
+
+
+def test_stored_episodes_of_another_policy_are_refused(tiny_run, tmp_path):
+    out = tmp_path / "copy"
+    shutil.copytree(tiny_run[0], out)
+    record = next((out / "episodes" / "dm-cartpole").glob("*.policy.json"))
+    record.write_text(json.dumps({"policy": "random", "sha256": "0" * 64}))
+    with pytest.raises(ValueError, match="collected by the policy"):
+        run_benchmark(tiny(), out, progress=False)
 
 
 def test_registry_is_open_to_new_detectors():

@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 from torchrl_ood.benchmark.config import BenchmarkConfig
-from torchrl_ood.benchmark.episodes import conditions
+from torchrl_ood.benchmark.episodes import conditions, policy_fingerprint
 from torchrl_ood.benchmark.jobs import collect_job, fit_score_job
 from torchrl_ood.benchmark.plots import all_plots
 from torchrl_ood.benchmark.registry import get_detector_spec
@@ -47,6 +47,20 @@ def check_compatible(store: RunStore, config: BenchmarkConfig) -> None:
                          f"({', '.join(f'{f}={previous.get(f)!r}' for f in changed)}); use another --out")
 
 
+def check_policies(store: RunStore, config: BenchmarkConfig) -> None:
+    """Raise ``ValueError`` if a task's stored episodes were run by another policy than ``config.policy`` is now
+    (a re-shipped policy): new episodes would otherwise be scored beside old ones without notice."""
+    for task in config.tasks:
+        current = policy_fingerprint(task, config.policy)
+        for record in sorted((store.root / "episodes" / task).glob("*.policy.json")):
+            stored = json.loads(record.read_text())["sha256"]
+            if stored != current:
+                raise ValueError(f"{store.root}: the stored {task} episodes ({record.name}) were collected by the "
+                                 f"policy with SHA-256 {stored[:12]}…, but the {config.policy!r} policy is now "
+                                 f"{current[:12]}…; use another --out, or delete {task}'s episodes, models and "
+                                 "cells there to recollect")
+
+
 def write_reports(root: str | Path) -> dict:
     """Rebuild ``tables/*.csv``, ``tables/*.md``, ``tables.md`` and ``plots/*.png`` from the stored cells."""
     store = RunStore(root)
@@ -68,6 +82,7 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, workers: int = 1, ra
     fit_keys = list(dict.fromkeys(get_detector_spec(name).fit_key for name in config.detectors))  # names checked
     store = RunStore(out)
     check_compatible(store, config)
+    check_policies(store, config)
     store.write_json("config.json", json.loads(config.to_json()))
     config_json = config.to_json()
     started = time.perf_counter()
