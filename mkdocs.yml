@@ -90,7 +90,9 @@ nav:
   - Hardening: hardening.md
   - Design: design.md
   - Policies (model cards): policies.md
-  - Benchmark results: results.md
+  - Benchmark results:
+      - Summary and tables: results.md
+      - Per disturbance (Table 7): results-per-disturbance.md
   - API reference:
       - api/index.md
       - Top-level package: api/package.md
