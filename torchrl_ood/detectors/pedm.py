@@ -66,11 +66,12 @@ class PEDM(OODDetector):
         >>> import torch
         >>> from tensordict import TensorDict
         >>> from torchrl_ood import PEDM
-        >>> obs = torch.randn(4, 50, 3); act = torch.randn(4, 50, 1)
-        >>> td = TensorDict({"observation": obs, "action": act, "next": {"observation": obs + 0.1 * act}}, [4, 50])
-        >>> detector = PEDM(members=3, hidden=(16,), max_epochs=2, progress=False).fit(td).calibrate(td)
-        >>> shifted = td.clone(); shifted["next", "observation"] += 5.0
-        >>> bool(detector.score(shifted).mean() > detector.score(td).mean())
+        >>> _ = torch.manual_seed(0)
+        >>> s, a = torch.randn(3, 40, 2), torch.rand(3, 40, 1)
+        >>> data = TensorDict({"observation": s, "action": a, "next": {"observation": s + a}}, [3, 40])
+        >>> pedm = PEDM(members=2, hidden=(8,), max_epochs=3, scoring="cdf", progress=False).fit(data)
+        >>> faulty = data.clone(); faulty["next", "observation"] = s - a  # the action now pushes the other way
+        >>> bool(pedm.score(faulty).median() > pedm.score(data).median())
         True
     """
 
