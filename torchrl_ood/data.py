@@ -111,7 +111,11 @@ def _get(td: TensorDictBase, key: NestedKey, role: str) -> torch.Tensor:
 
 
 def read_transitions(td: TensorDictBase, keys: TransitionKeys) -> Transitions:
-    """Read and flatten (s, a, s') from ``td``; checks presence and shape agreement of the three entries."""
+    """Read and flatten (s, a, s') from ``td``; checks presence and shape agreement of the three entries.
+
+    The tensors are detached: data collected by a policy with parameters outside ``torch.no_grad()`` carries
+    its autograd graph in ``"action"``, and a detector never back-propagates into the data.
+    """
     if not isinstance(td, TensorDictBase):
         raise TypeError(f"expected a TensorDict of transitions, got {type(td).__name__}")
     batch = td.batch_size
@@ -125,9 +129,9 @@ def read_transitions(td: TensorDictBase, keys: TransitionKeys) -> Transitions:
         raise ValueError(f"observation {list(obs.shape)} and next observation {list(nxt.shape)} shapes differ")
     n = batch.numel()
     return Transitions(
-        obs.reshape(n, obs.shape[-1]).float(),
-        act.reshape(n, act.shape[-1]).float(),
-        nxt.reshape(n, nxt.shape[-1]).float(),
+        obs.detach().reshape(n, obs.shape[-1]).float(),
+        act.detach().reshape(n, act.shape[-1]).float(),
+        nxt.detach().reshape(n, nxt.shape[-1]).float(),
         episode_ids(td).reshape(n),
     )
 

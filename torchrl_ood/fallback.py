@@ -221,7 +221,13 @@ class DampingFallback(TensorDictModuleBase):
         self.register_buffer("high", high)
         self.register_buffer("half_range", torch.where(torch.isfinite(high - low), (high - low) / 2, 1.0))
         if velocity_index is None:
-            model, _ = mujoco_physics(env)  # raises TypeError for batched / non-MuJoCo envs
+            if env.batch_size:
+                raise TypeError(
+                    f"DampingFallback without velocity_index needs one MuJoCo env (it reads the joint velocities "
+                    f"qvel), but this env has batch size {list(env.batch_size)} ({type(env).__name__}): pass "
+                    "velocity_index=[...] (the observation entries of the actuated joints' velocities, e.g. [2] on "
+                    "InvertedPendulum-v5), through protect(..., fallback_kwargs={'velocity_index': [...]})")
+            model, _ = mujoco_physics(env)  # raises TypeError for non-MuJoCo envs
             if model.nu != low.numel():
                 raise ValueError(f"the env has {model.nu} MuJoCo actuators but an action of size {low.numel()}")
             dofs = []
@@ -419,14 +425,16 @@ def make_fallback(name: str, env: EnvBase, **kwargs) -> TensorDictModuleBase:
     raise ValueError(f"unknown fallback {name!r}; stock fallbacks: {', '.join(FALLBACKS)} (or pass a policy module)")
 
 
-def protect(env: EnvBase, detector, policy, fallback=None, mode: str = "latch", **kwargs):
+def protect(env: EnvBase, detector, policy, fallback=None, mode: str = "latch",
+            fallback_kwargs: dict | None = None, **kwargs):
     """Monitor ``env`` with ``detector`` and guard ``policy``: returns ``(monitored_env, FallbackPolicy)``.
 
     Appends ``OODTransform(detector)`` and ``InitTracker()`` to ``env`` (outermost, so put perturbations below:
     :func:`torchrl_ood.envs.make_env` does). ``fallback`` is a stock name (:func:`make_fallback`), a policy
     module, a callable ``env -> module``, or None for *shadow mode*: the fallback is the policy itself, so actions
-    are unchanged and ``fallback_active`` says when a fallback would have acted. ``kwargs`` go to
-    :class:`FallbackPolicy` (``n``, ``m``, ``on_switch``, ...).
+    are unchanged and ``fallback_active`` says when a fallback would have acted. ``fallback_kwargs`` go to the
+    stock fallback's class (``{"gain": 0.2, "velocity_index": [2]}`` for ``"damping"``; a batched env needs
+    ``velocity_index``), ``kwargs`` to :class:`FallbackPolicy` (``n``, ``m``, ``on_switch``, ...).
 
     Example:
         >>> from tensordict.nn import TensorDictModule
@@ -445,10 +453,13 @@ def protect(env: EnvBase, detector, policy, fallback=None, mode: str = "latch", 
     from torchrl_ood.transforms.ood import OODTransform
 
     env = env.append_transform(OODTransform(detector)).append_transform(InitTracker())
+    if fallback_kwargs and not isinstance(fallback, str):
+        raise TypeError(f"fallback_kwargs configure a stock fallback given by name ({', '.join(FALLBACKS)}); "
+                        f"got fallback={fallback!r}: build that module with its options yourself")
     if fallback is None:
         fallback = policy
     elif isinstance(fallback, str):
-        fallback = make_fallback(fallback, env)
+        fallback = make_fallback(fallback, env, **(fallback_kwargs or {}))
     elif not isinstance(fallback, TensorDictModuleBase) and callable(fallback):
         fallback = fallback(env)
     return env, FallbackPolicy(policy, fallback, mode=mode, env=env, **kwargs)

@@ -25,6 +25,8 @@ class BoundedTanhActor(nn.Module):
     """An MLP ``obs -> action`` squashed by tanh into ``[low, high]`` (per dimension).
 
     The bounds are buffers, so they travel with the weights and a loader can check them against an env.
+    Observations of another floating dtype (a raw gymnasium-MuJoCo ``GymEnv`` gives float64) are cast to the
+    weights' dtype; the action keeps that dtype (float32, the dtype of those envs' action specs).
 
     Example:
         >>> import torch
@@ -43,6 +45,7 @@ class BoundedTanhActor(nn.Module):
         self.register_buffer("high", high.clone())
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        observation = observation.to(self.low.dtype)
         return self.low + (torch.tanh(self.net(observation)) + 1.0) * 0.5 * (self.high - self.low)
 
 

@@ -14,6 +14,7 @@ Example:
 """
 from __future__ import annotations
 
+import difflib
 import functools
 import inspect
 import itertools
@@ -49,38 +50,78 @@ class NotFittedError(RuntimeError):
     """
 
 
-def _init_param_names(cls) -> list[str]:
-    """Named constructor arguments of ``cls`` and of the detector bases its ``**kwargs`` are passed on to."""
-    names: list[str] = []
+def _init_parameters(cls) -> list[inspect.Parameter]:
+    """Named constructor parameters of ``cls`` and of the detector bases its ``**kwargs`` are passed on to."""
+    found: dict[str, inspect.Parameter] = {}
     for klass in cls.__mro__:
         if not (isinstance(klass, type) and issubclass(klass, OODDetector)):
             continue
         params = inspect.signature(klass.__init__).parameters
-        names += [p for p, v in params.items() if p != "self" and v.kind not in (v.VAR_POSITIONAL, v.VAR_KEYWORD)
-                  and p not in names]
+        for name, p in params.items():
+            if name != "self" and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD):
+                found.setdefault(name, p.replace(kind=p.KEYWORD_ONLY))
         if not any(v.kind == v.VAR_KEYWORD for v in params.values()):
             break
-    return names
+    return list(found.values())
+
+
+def _init_param_names(cls) -> list[str]:
+    """Names of :func:`_init_parameters`."""
+    return [p.name for p in _init_parameters(cls)]
+
+
+def _check_options(cls, given, allowed: list[str], known: list[str], note: str = "") -> None:
+    """Raise ``TypeError`` naming the first option of ``given`` not in ``allowed`` and the closest ``known`` one."""
+    bad = [k for k in given if k not in allowed]
+    if bad:
+        close = [] if bad[0] in known else difflib.get_close_matches(bad[0], known, n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise TypeError(f"{cls.__name__}.fit() got an unexpected keyword argument {bad[0]!r}{hint} "
+                        f"(valid: {', '.join(allowed)}){note}")
 
 
 class _FitMethod:
     """``Detector.fit(data, **kw)`` builds a detector from the constructor's share of ``kw`` and fits it;
-    ``detector.fit(data, **kw)`` fits that instance. Both return the fitted detector."""
+    ``detector.fit(data, **kw)`` fits that instance. Both return the fitted detector.
+
+    The class form's signature (``help(PEDM.fit)``, ``inspect.signature``) lists the constructor options as
+    keyword-only parameters, and a misspelt option is reported against that class with the closest valid name.
+    """
 
     def __init__(self, func):
         self.func = func
         functools.update_wrapper(self, func)
+        self.fit_params = list(inspect.signature(func).parameters)[2:]  # after (self, transitions)
 
     def __get__(self, instance, owner):
+        func, fit_params = self.func, self.fit_params
         if instance is not None:
-            return functools.partial(self.func, instance)
+            cls = type(instance)
 
-        @functools.wraps(self.func)
-        def build_and_fit(transitions, **kwargs):
-            params = _init_param_names(owner)
-            init_kwargs = {k: kwargs.pop(k) for k in list(kwargs) if k in params}
-            return self.func(owner(**init_kwargs), transitions, **kwargs)
+            @functools.wraps(func)
+            def fit_instance(transitions, *args, **kwargs):
+                _check_options(cls, kwargs, fit_params, fit_params + _init_param_names(cls),
+                               f"; constructor options go to {cls.__name__}(...) or {cls.__name__}.fit(data, ...)")
+                return func(instance, transitions, *args, **kwargs)
 
+            fit_instance.__signature__ = inspect.signature(functools.partial(func, instance))
+            return fit_instance
+
+        init_params = _init_parameters(owner)
+        names = [p.name for p in init_params]
+
+        @functools.wraps(func)
+        def build_and_fit(transitions, *args, **kwargs):
+            _check_options(owner, kwargs, fit_params + names, fit_params + names)
+            init_kwargs = {k: kwargs.pop(k) for k in list(kwargs) if k in names}
+            return func(owner(**init_kwargs), transitions, *args, **kwargs)
+
+        fit_sig = list(inspect.signature(func).parameters.values())[1:]
+        build_and_fit.__signature__ = inspect.Signature(fit_sig + [p for p in init_params if p.name not in fit_params])
+        build_and_fit.__qualname__ = f"{owner.__name__}.fit"
+        build_and_fit.__doc__ = (f"{inspect.cleandoc(func.__doc__)}\n\n{owner.__name__}.fit(transitions, **options) builds "
+                                 f"{owner.__name__}(**options) and fits it: the keyword-only parameters above are "
+                                 f"the constructor's (see help({owner.__name__})).")
         return build_and_fit
 
 
@@ -241,7 +282,12 @@ class OODDetector(TensorDictModuleBase):
 
     # ----------------------------------------------------------------------------------------- thresholds
     def calibrate(self, validation: TensorDictBase, rule: str = "max", k: float = 1.5, q: float = 0.99):
-        """Set ``threshold_`` from in-distribution ``validation`` transitions by ``rule`` (see thresholds.py)."""
+        """Set ``threshold_`` from in-distribution ``validation`` transitions by ``rule``; returns ``self``.
+
+        Rules (:func:`torchrl_ood.thresholds.compute_threshold`): ``"max"`` (the largest validation score, the
+        paper's choice), ``"k_max"`` (``k`` times it), ``"mean"``, ``"quantile"`` (the ``q``-quantile: about
+        ``1 - q`` of nominal steps are flagged). ``calibration_`` records the rule and the score summary.
+        """
         scores = self.score(validation)
         self.threshold_ = compute_threshold(scores, rule, k=k, q=q)
         self.calibration_ = {"rule": rule, "k": k, "q": q, "n": int(scores.numel()),
