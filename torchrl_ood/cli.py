@@ -20,6 +20,7 @@ _COMMAND_MODULES = [
     "torchrl_ood.fallback_eval",
     "torchrl_ood.sequential_eval",
     "torchrl_ood.soak",
+    "torchrl_ood.apps.docs_pages",
 ]
 
 

@@ -1,0 +1,124 @@
+r"""``torchrl-ood docs-pages``: rewrite the generated blocks of the docs pages from the committed result data.
+
+A page marks each generated part as::
+
+    <!-- BEGIN GENERATED NAME -->
+    ...markdown written by the renderer...
+    <!-- END GENERATED NAME -->
+
+and ``docs/data/NAME.json`` holds the data: the run's ``command``, ``machine``, ``date``, ``config``, ``seeds``,
+``policies`` (policy file stem -> SHA-256 of the file used), the ``renderer`` (``"module:function"``, a function
+``render(data) -> str``) and whatever rows the renderer reads. ``--check`` rewrites nothing and fails when a page
+differs from its regeneration, when a data file lacks a required field, or when a recorded policy hash is not the
+hash of the policy shipped today (a re-shipped policy needs its pages regenerated).
+
+Example:
+    >>> import json, tempfile
+    >>> docs = Path(tempfile.mkdtemp()); (docs / "data").mkdir()
+    >>> _ = (docs / "page.md").write_text("<!-- BEGIN GENERATED demo -->\nold\n<!-- END GENERATED demo -->\n")
+    >>> run = dict(command="cmd", machine="m", date="d", config={}, seeds=[], policies={})
+    >>> _ = (docs / "data" / "demo.json").write_text(json.dumps(dict(run, renderer="json:dumps")))
+    >>> [p.name for p in stale_pages(docs, write=True)], stale_pages(docs)
+    (['page.md'], [])
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import importlib
+import json
+import re
+from collections.abc import Callable
+from pathlib import Path
+
+from torchrl_ood.trainers.loader import POLICY_DIR
+
+REQUIRED_FIELDS = ("command", "machine", "date", "config", "seeds", "policies", "renderer")
+DEFAULT_DOCS = Path(__file__).resolve().parents[2] / "docs"
+_BLOCK = re.compile(r"(<!-- BEGIN GENERATED (?P<name>[\w.-]+) -->\n)(?P<body>.*?)(<!-- END GENERATED (?P=name) -->)",
+                    re.S)
+
+
+class StaleDocsError(RuntimeError):
+    """A generated docs block differs from its data, or its data is incomplete or names an outdated policy."""
+
+
+def shipped_policy_sha256(stem: str) -> str | None:
+    """SHA-256 of ``trainers/policies/STEM.safetensors``, or None when no such policy is shipped."""
+    path = POLICY_DIR / f"{stem}.safetensors"
+    return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
+
+
+def load_data(data_dir: Path, name: str) -> dict:
+    """The result data of block ``name``, checked for the fields every result file records."""
+    path = data_dir / f"{name}.json"
+    if not path.is_file():
+        raise StaleDocsError(f"generated block {name!r} has no data file {path}")
+    data = json.loads(path.read_text())
+    missing = [f for f in REQUIRED_FIELDS if f not in data]
+    if missing:
+        raise StaleDocsError(f"{path} lacks {', '.join(missing)} (every result file records {REQUIRED_FIELDS})")
+    return data
+
+
+def outdated_policies(data: dict) -> list[str]:
+    """The recorded policies whose SHA-256 is not that of the policy file shipped under the same name."""
+    return [f"{stem} (recorded {sha[:12]}, shipped {str(shipped_policy_sha256(stem))[:12]})"
+            for stem, sha in data["policies"].items() if shipped_policy_sha256(stem) != sha]
+
+
+def _renderer(spec: str) -> Callable[[dict], str]:
+    module, _, function = spec.partition(":")
+    return getattr(importlib.import_module(module), function)
+
+
+def render_page(text: str, data_dir: Path) -> str:
+    """``text`` with every generated block rewritten from its data."""
+    def replace(match: re.Match) -> str:
+        data = load_data(data_dir, match["name"])
+        body = _renderer(data["renderer"])(data).rstrip("\n") + "\n"
+        return match.group(1) + body + match.group(4)
+
+    return _BLOCK.sub(replace, text)
+
+
+def stale_pages(docs_dir: Path, write: bool = False) -> list[Path]:
+    """Pages under ``docs_dir`` whose generated blocks differ from their regeneration (rewritten if ``write``).
+
+    Raises ``StaleDocsError`` when a block's data is missing or incomplete, or records an outdated policy.
+    """
+    data_dir = docs_dir / "data"
+    stale = []
+    for page in sorted(docs_dir.rglob("*.md")):
+        text = page.read_text()
+        for name in {m["name"] for m in _BLOCK.finditer(text)}:
+            outdated = outdated_policies(load_data(data_dir, name))
+            if outdated:
+                raise StaleDocsError(f"{page.name}: block {name!r} was produced with policies that are no longer "
+                                     f"shipped: {'; '.join(outdated)}; rerun its command and regenerate")
+        new = render_page(text, data_dir)
+        if new != text:
+            stale.append(page)
+            if write:
+                page.write_text(new)
+    return stale
+
+
+def register_cli(subparsers) -> None:
+    p = subparsers.add_parser("docs-pages", help="rewrite the generated blocks of the docs pages from docs/data/",
+                              description="Rewrite every generated block of the docs pages from its committed result "
+                                          "data (docs/data/NAME.json).")
+    p.add_argument("--docs", type=Path, default=DEFAULT_DOCS, help="docs directory (default: %(default)s)")
+    p.add_argument("--check", action="store_true", help="rewrite nothing; exit 1 when a page is stale")
+    p.set_defaults(func=_cmd)
+
+
+def _cmd(args: argparse.Namespace) -> int:
+    try:
+        stale = stale_pages(args.docs, write=not args.check)
+    except StaleDocsError as e:
+        print(f"error: {e}")
+        return 1
+    for page in stale:
+        print(f"{'stale' if args.check else 'rewrote'}: {page}")
+    return 1 if (args.check and stale) else 0
