@@ -64,6 +64,8 @@ class BenchmarkConfig:
         pedm: PEDM constructor overrides for every PEDM variant (e.g. ``{"max_epochs": 2}``).
         params: constructor overrides per registry name (e.g. ``{"LSTM": {"max_epochs": 20}}``).
         k: factor of the ``k_max`` threshold rule (paper: 1.5).
+        collect_batch: episodes stepped together as sub-envs of one ``SerialEnv`` while collecting (their seeds
+            and injection steps do not depend on it; with a random policy the drawn actions do).
 
     Example:
         >>> from torchrl_ood.benchmark import BenchmarkConfig
@@ -85,10 +87,13 @@ class BenchmarkConfig:
     pedm: dict = field(default_factory=dict)
     params: dict = field(default_factory=dict)
     k: float = 1.5
+    collect_batch: int = 10
 
     def __post_init__(self):
         for name in self.tasks:
             get_task(name)
+        if self.collect_batch < 1:
+            raise ValueError(f"collect_batch must be >= 1, got {self.collect_batch}")
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
         if self.validation_episodes() >= self.nominal_episodes:

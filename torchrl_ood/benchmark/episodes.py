@@ -22,6 +22,7 @@ Example:
 from __future__ import annotations
 
 import hashlib
+from functools import partial
 from pathlib import Path
 
 import torch
@@ -31,7 +32,7 @@ from torchrl_ood.benchmark.config import BenchmarkConfig
 from torchrl_ood.benchmark.store import RunStore
 from torchrl_ood.demo import resolve_policy
 from torchrl_ood.envs import get_task, make_env
-from torchrl_ood.evaluation import run_episode
+from torchrl_ood.evaluation import run_episodes_batched
 from torchrl_ood.transforms.perturbations import InjectionSchedule
 
 NOMINAL_FIT, NOMINAL_TEST = "nominal-fit", "nominal"
@@ -57,20 +58,24 @@ def _env_for(config: BenchmarkConfig, task: str, condition: str, seed: int):
 def collect_episodes_for(config: BenchmarkConfig, task: str, condition: str, policy) -> tuple[TensorDictBase, list]:
     """The episodes of one condition as a flat batch with ``("collector", "traj_ids")``, and their env seeds.
 
-    Nominal episodes get an all-False ``("next", "ood_label")``, so every stored batch has the same keys.
+    Episodes run ``config.collect_batch`` at a time as sub-envs of one ``SerialEnv`` (one policy call per step),
+    each with its own seed and injection schedule. Nominal episodes get an all-False ``("next", "ood_label")``, so
+    every stored batch has the same keys.
     """
     count = config.nominal_episodes if condition == NOMINAL_FIT else config.episodes
     horizon = get_task(task).horizon
-    runs, seeds = [], []
-    for index in range(count):
-        seed = config.episode_seed(task, condition, index)
-        torch.manual_seed(seed)  # random actions (policy None) draw from torch's global generator
-        episode = run_episode(_env_for(config, task, condition, seed), policy, horizon)
-        if ("next", "ood_label") not in episode.keys(True):
-            episode.set(("next", "ood_label"), torch.zeros(*episode.batch_size, 1, dtype=torch.bool))
-        episode.set(("collector", "traj_ids"), torch.full(episode.batch_size, index, dtype=torch.long))
-        runs.append(episode.select(*_KEEP))
-        seeds.append(seed)
+    seeds = [config.episode_seed(task, condition, index) for index in range(count)]
+    runs = []
+    for start in range(0, count, config.collect_batch):
+        chunk = seeds[start:start + config.collect_batch]
+        torch.manual_seed(chunk[0])  # random actions (policy None) draw from torch's global generator
+        episodes = run_episodes_batched([partial(_env_for, config, task, condition, seed) for seed in chunk],
+                                        policy, horizon)
+        for index, episode in enumerate(episodes, start):
+            if ("next", "ood_label") not in episode.keys(True):
+                episode.set(("next", "ood_label"), torch.zeros(*episode.batch_size, 1, dtype=torch.bool))
+            episode.set(("collector", "traj_ids"), torch.full(episode.batch_size, index, dtype=torch.long))
+            runs.append(episode.select(*_KEEP))
     return torch.cat(runs), seeds
 
 

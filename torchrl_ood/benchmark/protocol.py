@@ -32,7 +32,8 @@ from torchrl_ood.benchmark.store import RunStore
 from torchrl_ood.benchmark.tables import all_tables
 
 #: config fields the stored episodes, fits and thresholds depend on: a rerun in the same directory must keep them
-PINNED_FIELDS = ("episodes", "nominal_episodes", "validation_fraction", "policy", "seed", "pedm", "params", "k")
+PINNED_FIELDS = ("episodes", "nominal_episodes", "validation_fraction", "policy", "seed", "pedm", "params", "k",
+                 "collect_batch")
 
 
 def check_compatible(store: RunStore, config: BenchmarkConfig) -> None:
