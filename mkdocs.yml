@@ -93,6 +93,7 @@ nav:
   - Benchmark results:
       - Summary and tables: results.md
       - Per disturbance (Table 7): results-per-disturbance.md
+      - The paper's parameters: paper-parameters.md
   - API reference:
       - api/index.md
       - Top-level package: api/package.md

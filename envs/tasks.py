@@ -28,8 +28,8 @@ class Task:
         env_id: gymnasium id (``"HalfCheetah-v5"``) or dm-control ``"domain/task"`` (``"cartpole/balance"``).
         backend: ``"gym"`` or ``"dm_control"``.
         horizon: episode length used everywhere (the paper's horizon where the paper has the task).
-        pedm_hidden: hidden layer widths of PEDM's members for this task (paper-parameters.md).
-        pedm_weight_decay: L2 coefficients from the first to the last layer (paper-parameters.md).
+        pedm_hidden: hidden layer widths of PEDM's members for this task (docs/paper-parameters.md).
+        pedm_weight_decay: L2 coefficients from the first to the last layer (docs/paper-parameters.md).
 
     Example:
         >>> from torchrl_ood.envs import get_task

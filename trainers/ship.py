@@ -136,7 +136,7 @@ def write_docs(policy_dir: Path = POLICY_DIR, out: Path = DOCS) -> None:
              "Hyperparameters (all tasks): the TD3 authors' reference settings — actor and two critics 256x256 "
              "ReLU MLPs, Adam 3e-4, batch 256, γ 0.99, τ 0.005, policy delay 2, target-policy noise 0.2 clipped at "
              "0.5 and exploration noise N(0, 0.1), both as fractions of the action bound, one gradient step per "
-             "frame, replay buffer 1e6. The PEDM paper's appendix (paper-parameters.md) lists the defaults of a "
+             "frame, replay buffer 1e6. The PEDM paper's appendix ([its parameters](paper-parameters.md)) lists the defaults of a "
              "common TD3 library instead (batch 100, learning starts 100, same buffer/τ/γ/noises); we keep its "
              "τ, γ, buffer and noise values, and use batch 256 with 256x256 networks (the TD3 authors' current "
              "configuration) and a longer random warm-up (1k frames for cartpole/reacher-style short tasks, 2k–10k "
