@@ -2,7 +2,8 @@
 
 A pointer is a ``name.md`` / ``dir/name.md`` in a Python source file or on a page (a link included): it must name a
 file relative to the page's folder, to ``docs/`` or to the repository root (``docs/name.md``). Files that a
-command writes into a run directory (``tables.md``) are not pages.
+command writes into a run directory (``tables.md``) and quoted paths in code (``"page.md"``, run by the code's
+own tests) are not pointers.
 """
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ DOCS = ROOT / "docs"
 SOURCES = [p for d in ("torchrl_ood", "envs", "trainers") for p in (ROOT / d).rglob("*.py")]
 PAGES = [p for p in DOCS.rglob("*.md") if "_hooks" not in p.parts] + [ROOT / "README.md"]
 RUN_DIRECTORY_FILES = {"tables.md"}
-_POINTER = re.compile(r"(?<![\w/{}.*-])((?:[\w-]+/)*[\w-]+\.md)\b")
+_POINTER = re.compile(r"(?<![\w/{}.*'\"-])((?:[\w-]+/)*[\w-]+\.md)\b")  # not a quoted path in code
 
 
 def _missing(path: Path) -> list[str]:
