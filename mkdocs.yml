@@ -79,6 +79,7 @@ nav:
   - Quickstart: quickstart.md
   - Tutorials:
       - Monitor your own env: monitor-your-env.md
+      - Monitor a dm-control task: monitor-dm-control.md
       - Perturbations: perturbations.md
       - Fallback policies and training hooks: fallback.md
   - Detectors:

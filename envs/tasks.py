@@ -14,8 +14,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from torchrl.envs import CatTensors, Compose, DoubleToFloat, EnvBase, StepCounter, TransformedEnv
+from torchrl.envs import Compose, DMControlEnv, DoubleToFloat, EnvBase, GymEnv, StepCounter, TransformedEnv
 
+from torchrl_ood.envs.observation import observation_vector
+from torchrl_ood.envs.quiet import quiet_upstream_warnings
 from torchrl_ood.transforms.perturbations import InjectionSchedule
 
 
@@ -142,22 +144,12 @@ def make_env(
 
 
 def _make_nominal(task: Task, device: str) -> EnvBase:
-    if task.backend == "gym":
-        from torchrl.envs import GymEnv
-
-        base = GymEnv(task.env_id, max_episode_steps=task.horizon, device=device)
-        return TransformedEnv(base, DoubleToFloat(), auto_unwrap=False)
-    from torchrl.envs import DMControlEnv
-
-    domain, name = task.env_id.split("/")
-    base = DMControlEnv(domain, name, device=device)
-    obs_keys = [k for k in base.observation_spec.keys() if k != "pixels"]
-    return TransformedEnv(
-        base,
-        Compose(
-            CatTensors(in_keys=obs_keys, out_key="observation"),
-            DoubleToFloat(),
-            StepCounter(max_steps=task.horizon),
-        ),
-        auto_unwrap=False,
-    )
+    with quiet_upstream_warnings():  # two upstream messages, once per env built: see torchrl_ood.envs.quiet
+        if task.backend == "gym":
+            base = GymEnv(task.env_id, max_episode_steps=task.horizon, device=device)
+            return TransformedEnv(base, DoubleToFloat(), auto_unwrap=False)
+        domain, name = task.env_id.split("/")
+        base = DMControlEnv(domain, name, device=device)
+    env = TransformedEnv(base, observation_vector(base), auto_unwrap=False)
+    env.transform.append(StepCounter(max_steps=task.horizon))
+    return env
