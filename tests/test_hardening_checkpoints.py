@@ -2,6 +2,7 @@
 ``CheckpointError`` and execute nothing (detector files, policy files, TD3 training checkpoints); writes are atomic,
 checked by SIGKILLing a writer process mid-save over and over.
 """
+import json
 import multiprocessing
 import os
 import pickle
@@ -134,6 +135,57 @@ def test_legacy_trainer_checkpoint_without_digest_still_loads(tmp_path):
     assert load_checkpoint(tmp_path / "checkpoint.pt")["frames"] == 7
 
 
+def _rewritten(path: Path, dest: Path, edit, header_digest: bool = True) -> Path:
+    """``path`` written again with its metadata edited by ``edit(meta)``; without the header digest if asked."""
+    from safetensors.torch import save_file
+
+    from torchrl_ood import checkpoint
+
+    tensors, meta = load_tensors(path)
+    edit(meta)
+    save_tensors(dest, tensors, kind="ood-detector", metadata=meta)
+    if not header_digest:
+        data = dest.read_bytes()
+        header = json.loads(data[8 : 8 + int.from_bytes(data[:8], "little")])["__metadata__"]
+        save_file(load_tensors(dest)[0], dest, metadata={checkpoint._META_KEY: header[checkpoint._META_KEY]})
+    return dest
+
+
+def test_detector_file_without_header_digest_is_refused(tmp_path, fitted_pedm):
+    """Issue 16: a file without the header digest loaded unchecked, so an edited threshold or parameters went
+    through. Mutation caught: accepting a header without its digest (as before)."""
+    good = _saved(fitted_pedm, tmp_path / "d.safetensors")
+    bad = _rewritten(good, tmp_path / "nodigest.safetensors", lambda meta: None, header_digest=False)
+    with pytest.raises(CheckpointError, match="no header checksum"):
+        OODDetector.load(bad)
+
+
+@pytest.mark.parametrize("threshold", [float("nan"), float("inf"), "0.3", True])
+def test_edited_threshold_is_refused(tmp_path, fitted_pedm, threshold):
+    """A threshold that is not None or a finite number is refused at load (a NaN one never flags), even in a file
+    whose checksums match. Mutation caught: ``load`` taking ``meta["threshold"]`` as it is."""
+    bad = _rewritten(_saved(fitted_pedm, tmp_path / "d.safetensors"), tmp_path / "t.safetensors",
+                     lambda meta: meta.update(threshold=threshold))
+    with pytest.raises(CheckpointError, match="threshold must be None or a finite number"):
+        OODDetector.load(bad)
+    detector = OODDetector.load(_saved(fitted_pedm, tmp_path / "d.safetensors"))
+    detector.threshold_ = float("nan")
+    with pytest.raises(ValueError, match="threshold must be None or a finite number"):
+        detector.save(tmp_path / "nan.safetensors")
+
+
+@pytest.mark.parametrize("params", [{"bogus": 1}, {"members": 0}, ["not", "a", "dict"]])
+def test_edited_parameters_raise_checkpoint_error(tmp_path, fitted_pedm, params):
+    """Unknown, invalid or malformed constructor parameters are a ``CheckpointError`` naming the file (they were a
+    ``TypeError`` from the constructor). Mutation caught: calling ``klass(**params)`` outside the ``try``."""
+    def edit(meta):
+        meta["params"] = {**meta["params"], **params} if isinstance(params, dict) else params
+
+    bad = _rewritten(_saved(fitted_pedm, tmp_path / "d.safetensors"), tmp_path / "p.safetensors", edit)
+    with pytest.raises(CheckpointError, match="invalid PEDM metadata"):
+        OODDetector.load(bad)
+
+
 def test_regression_checkpoints_are_not_private_files(tmp_path, fitted_pedm):
     """Bug found here: mkstemp's 0o600 was carried over by os.replace, so shipped policy files were unreadable
     for other users of a shared install."""
@@ -185,10 +237,14 @@ def test_pickle_payloads_are_refused_and_execute_nothing(tmp_path, writer):
         with pytest.raises(CheckpointError):
             load(path)
     store = RunStore(tmp_path / "run")
-    store.episodes_path("cartpole", "nominal").parent.mkdir(parents=True)
-    torch.save(obj, store.episodes_path("cartpole", "nominal"))
-    with pytest.raises(pickle.UnpicklingError, match="Weights only load failed"):
-        store.read_episodes("cartpole", "nominal")
+    path = store.episodes_path("cartpole", "nominal")
+    path.parent.mkdir(parents=True)
+    for name in (path, path.with_suffix(".pt")):  # this version's episode file, then an earlier version's
+        with open(name, "wb") as f:
+            pickle.dump(obj, f) if writer == "pickle" else torch.save(obj, f)
+        with pytest.raises(CheckpointError):  # was pickle.UnpicklingError from torch.load before issue 21
+            store.read_episodes("cartpole", "nominal")
+        name.unlink()
     assert not marker.exists(), "a loader executed the pickle payload"
 
 

@@ -177,7 +177,7 @@ def test_sigkilled_benchmark_cli_resumes_without_recomputing(tmp_path):
     keeps every finished file byte-identical, and the last one completes the sweep with only the missing cells."""
     out = tmp_path / "run"
     store = RunStore(out)
-    assert _kill_when(_start(out), lambda: any((out / "episodes").rglob("*.pt")))
+    assert _kill_when(_start(out), lambda: any((out / "episodes").rglob("*.safetensors")))
     first = _snapshot(out)
     assert not store.cells()
     assert _kill_when(_start(out), lambda: len(list((out / "cells").rglob("*.json"))) >= 1)

@@ -95,7 +95,7 @@ def collect_condition(config: BenchmarkConfig, store: RunStore, task: str, condi
 
     The fingerprint of the policy that ran goes to ``OUT/episodes/TASK/CONDITION.policy.json``.
     """
-    if not store.episodes_path(task, condition).exists():
+    if not store.has_episodes(task, condition):
         fingerprint = policy_fingerprint(task, config.policy)
         policy, _ = resolve_policy(task, config.policy)
         data, seeds = collect_episodes_for(config, task, condition, policy)

@@ -87,7 +87,7 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, workers: int = 1, ra
     config_json = config.to_json()
     started = time.perf_counter()
     collect = [(config_json, str(store.root), task, condition) for task in config.tasks
-               for condition in conditions(config, task) if not store.episodes_path(task, condition).exists()]
+               for condition in conditions(config, task) if not store.has_episodes(task, condition)]
     run_jobs(collect_job, collect, workers, ray_address, desc="collect episodes", progress=progress)
     collected = time.perf_counter()
     fits = [(config_json, str(store.root), task, key) for key in fit_keys for task in config.tasks]

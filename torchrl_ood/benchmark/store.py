@@ -1,10 +1,12 @@
 """The run directory: collected episodes, fitted models and one JSON file per finished result cell.
 
-Every file is written to a temporary name in its folder and moved into place (``os.replace``), so an interrupted
-run leaves either the whole file or none, and a rerun skips exactly what is already there::
+Every file is written to a temporary name in its folder and moved into place (:mod:`torchrl_ood.checkpoint`), so
+an interrupted run leaves either the whole file or none, and a rerun skips exactly what is already there.
+Episodes and models are checksummed safetensors files; the ``CONDITION.pt`` episode files of earlier versions
+(``torch.save``) are still read, without unpickling anything but tensors::
 
     OUT/config.json                               the run's BenchmarkConfig
-    OUT/episodes/TASK/CONDITION.pt                episodes of one condition (nominal-fit, nominal, cell keys)
+    OUT/episodes/TASK/CONDITION.safetensors       episodes of one condition (nominal-fit, nominal, cell keys)
     OUT/episodes/TASK/CONDITION.policy.json       the SHA-256 of the policy that ran them
     OUT/models/TASK/FIT_KEY.safetensors           fitted detectors
     OUT/cells/TASK/DETECTOR/CELL.json             metrics of one (task, cell, detector), with the config
@@ -22,24 +24,13 @@ from __future__ import annotations
 
 import json
 import os
-import secrets
 from pathlib import Path
 
-import torch
 from tensordict import TensorDict, TensorDictBase
 
+from torchrl_ood.checkpoint import CheckpointError, atomic_path, load_legacy_torch, load_state, save_state
 
-def _atomic_write(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # not mkstemp: its private 0o600 would carry over to the result files through os.replace
-    tmp = str(path.parent / f".{path.name}.{secrets.token_hex(8)}.tmp")
-    os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+EPISODES_KIND = "benchmark-episodes"
 
 
 class RunStore:
@@ -60,7 +51,8 @@ class RunStore:
     # ------------------------------------------------------------------------------------------ json
     def write_json(self, relative: str, payload: dict) -> None:
         """Write ``payload`` as JSON to ``root/relative`` atomically."""
-        _atomic_write(self.root / relative, lambda tmp: Path(tmp).write_text(json.dumps(payload, indent=1)))
+        with atomic_path(self.root / relative) as tmp:
+            tmp.write_text(json.dumps(payload, indent=1))
 
     def read_json(self, relative: str) -> dict | None:
         path = self.root / relative
@@ -83,20 +75,34 @@ class RunStore:
 
     # ------------------------------------------------------------------------------------------ episodes
     def episodes_path(self, task: str, condition: str) -> Path:
-        return self.root / "episodes" / task / f"{condition}.pt"
+        return self.root / "episodes" / task / f"{condition}.safetensors"
+
+    def has_episodes(self, task: str, condition: str) -> bool:
+        """Whether the condition's episodes are stored (in this version's file or an earlier version's ``.pt``)."""
+        path = self.episodes_path(task, condition)
+        return path.exists() or path.with_suffix(".pt").exists()
 
     def write_episodes(self, task: str, condition: str, episodes: TensorDictBase, seeds: list[int]) -> None:
         """Store a flat batch of episodes (with ``("collector", "traj_ids")``) and the env seed of each episode."""
-        payload = {"data": episodes.to_dict(), "batch": episodes.numel(), "seeds": list(seeds)}
-        _atomic_write(self.episodes_path(task, condition), lambda tmp: torch.save(payload, tmp))
+        payload = {"data": episodes.to_dict(), "batch": episodes.numel(), "seeds": [int(s) for s in seeds]}
+        save_state(self.episodes_path(task, condition), payload, kind=EPISODES_KIND)
 
     def read_episodes(self, task: str, condition: str) -> tuple[TensorDictBase, list[int]]:
-        payload = torch.load(self.episodes_path(task, condition), weights_only=True)
-        return TensorDict(payload["data"], batch_size=[payload["batch"]]), payload["seeds"]
+        """The stored episodes and their seeds; :class:`~torchrl_ood.checkpoint.CheckpointError` for a bad file."""
+        path = self.episodes_path(task, condition)
+        legacy = path.with_suffix(".pt")
+        if not path.exists() and legacy.exists():
+            path, payload = legacy, load_legacy_torch(legacy)
+        else:
+            payload = load_state(path, kind=EPISODES_KIND)
+        try:
+            return TensorDict(payload["data"], batch_size=[payload["batch"]]), list(payload["seeds"])
+        except (KeyError, TypeError, RuntimeError) as e:
+            raise CheckpointError(f"{path}: not a file of stored episodes: {e}") from None
 
     # ------------------------------------------------------------------------------------------ models
     def model_path(self, task: str, fit_key: str) -> Path:
         return self.root / "models" / task / f"{fit_key}.safetensors"
 
     def save_model(self, task: str, fit_key: str, detector) -> None:
-        _atomic_write(self.model_path(task, fit_key), detector.save)
+        detector.save(self.model_path(task, fit_key))

@@ -36,6 +36,20 @@ def _sub_env_index(n: int) -> torch.Tensor:
     return torch.arange(n)
 
 
+def check_threshold(value: Any) -> float | None:
+    """``value`` as a threshold: ``None`` (not calibrated) or a finite number; ``ValueError`` otherwise.
+
+    Example:
+        >>> check_threshold(0.5), check_threshold(None)
+        (0.5, None)
+    """
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f"a threshold must be None or a finite number, got {value!r}")
+    return float(value)
+
+
 class NotFittedError(RuntimeError):
     """A detector used before ``fit`` (or before ``calibrate`` where a threshold is needed).
 
@@ -301,8 +315,12 @@ class OODDetector(TensorDictModuleBase):
         self.load_state_dict(tensors)
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write the fitted detector (weights, normalisation, threshold, keys, dims, version) to ``path``."""
+        """Write the fitted detector (weights, normalisation, threshold, keys, dims, version) to ``path``.
+
+        Raises ``ValueError`` for a threshold that is not ``None`` or a finite number (it would never flag).
+        """
         self._require_fitted()
+        check_threshold(self.threshold_)
         meta = {
             "class": type(self).__name__,
             "params": self.get_params(),
@@ -318,7 +336,7 @@ class OODDetector(TensorDictModuleBase):
         """Read a detector written by :meth:`save` (any detector class when called on ``OODDetector``)."""
         tensors, meta = load_tensors(path, kind="ood-detector")
         try:
-            name, params = meta["class"], meta["params"]
+            name, params = str(meta["class"]), meta["params"]
             obs_dim, act_dim = int(meta["observation_dim"]), int(meta["action_dim"])
         except (KeyError, TypeError, ValueError) as e:
             raise CheckpointError(f"{path}: incomplete detector metadata ({e})") from None
@@ -327,12 +345,18 @@ class OODDetector(TensorDictModuleBase):
             raise CheckpointError(f"{path}: unknown detector class {name!r}; known: {sorted(OODDetector._registry)}")
         if not issubclass(klass, cls):
             raise CheckpointError(f"{path}: holds a {name}, not a {cls.__name__}")
-        detector = klass(**params)
+        try:
+            if not isinstance(params, dict):
+                raise TypeError(f"params is a {type(params).__name__}, not a dict")
+            threshold = check_threshold(meta.get("threshold"))
+            detector = klass(**params)
+        except (TypeError, ValueError) as e:
+            raise CheckpointError(f"{path}: invalid {name} metadata: {e}") from None
         detector.observation_dim_, detector.action_dim_ = obs_dim, act_dim
         try:
             detector._load_state_tensors(tensors)
         except (RuntimeError, KeyError, ValueError) as e:
             raise CheckpointError(f"{path}: weights do not match a {name} with these parameters: {e}") from None
-        detector.threshold_ = meta.get("threshold")
+        detector.threshold_ = threshold
         detector.calibration_ = meta.get("calibration")
         return detector

@@ -34,6 +34,7 @@ from sklearn.neighbors import NearestNeighbors
 
 from torchrl_ood.data import Transitions
 from torchrl_ood.detectors.base import OODDetector
+from torchrl_ood.detectors.training import standardisation
 
 FEATURES = ("state", "transition")
 _EULER_GAMMA = 0.5772156649015329
@@ -65,9 +66,7 @@ class _ClassicalDetector(OODDetector):
 
     def _fit(self, train: Transitions, validation: Transitions | None) -> None:
         x = self._raw_features(train)
-        self.center_ = x.mean(0)
-        std = x.std(0) if x.shape[0] > 1 else torch.ones(x.shape[1], dtype=x.dtype)
-        self.scale_ = torch.where(std < 1e-6, torch.ones_like(std), std)
+        self.center_, self.scale_ = standardisation(x)
         self._fit_features(self._features(train))
 
     def _score(self, data: Transitions) -> torch.Tensor:

@@ -18,25 +18,18 @@ Example:
 """
 from __future__ import annotations
 
-import copy
 from typing import Sequence
 
 import torch
-from tqdm.auto import tqdm
 
 from torchrl_ood.data import Transitions, split_by_episode
 from torchrl_ood.detectors.base import OODDetector
 from torchrl_ood.detectors.ensemble import GaussianEnsemble
+from torchrl_ood.detectors.training import fit_device, standardisation, train_epochs
 from torchrl_ood.scores import AGGREGATIONS, SCORES, aggregate, mixture_nll, particle_bank, particle_errors, \
     predictive_variance, pvalue_score
 
 _SCORE_CHUNK = 8192
-
-
-def _guarded_std(x: torch.Tensor) -> torch.Tensor:
-    """Per-column std with constant (or near-constant) columns mapped to 1, so z-scoring never divides by ~0."""
-    std = x.std(0) if x.shape[0] > 1 else torch.ones(x.shape[1])
-    return torch.where(std < 1e-6, torch.ones_like(std), std)
 
 
 class PEDM(OODDetector):
@@ -96,6 +89,7 @@ class PEDM(OODDetector):
         **keys,
     ):
         super().__init__(**keys)
+        self.register_buffer("_device", torch.empty(0), persistent=False)  # keeps a .to(device) made before fit
         if scoring not in SCORES:
             raise ValueError(f"unknown scoring {scoring!r}; valid: {', '.join(SCORES)}")
         if aggregation not in AGGREGATIONS:
@@ -180,28 +174,20 @@ class PEDM(OODDetector):
         if validation is None:
             train, validation = split_by_episode(train, self.holdout_fraction, gen)
         weight_decay = self._layer_weight_decay()
+        device = fit_device(self)
         self._build(train.observation.shape[-1], train.action.shape[-1])
-        device = self.device
-        inputs = torch.cat([train.observation, train.action], -1)
-        deltas = train.next_observation - train.observation
-        self.input_mean.copy_(inputs.mean(0))
-        self.input_std.copy_(_guarded_std(inputs))
-        self.delta_mean.copy_(deltas.mean(0))
-        self.delta_std.copy_(_guarded_std(deltas))
+        self.input_mean, self.input_std = standardisation(torch.cat([train.observation, train.action], -1))
+        self.delta_mean, self.delta_std = standardisation(train.next_observation - train.observation)
         x, y = self._inputs(train).to(device), self._targets(train).to(device)
         x_val, y_val = self._inputs(validation).to(device), self._targets(validation).to(device)
+        self.to(device)
 
         n, members = x.shape[0], self.members
         rows = (torch.randint(n, (members, n), generator=gen) if self.bootstrap
                 else torch.arange(n).expand(members, n)).to(device)
         optimizer = torch.optim.Adam(self.net.parameters(), lr=self.learning_rate, fused=device.type == "cpu")
-        best_mse = torch.full((members,), float("inf"))
-        best_params = copy.deepcopy(dict(self.net.named_parameters()))
-        stale = 0
-        self.history_ = []
-        bar = tqdm(range(self.max_epochs), desc="PEDM fit", disable=not self.progress, leave=False)
-        for epoch in bar:
-            self.net.train()
+
+        def epoch(_: int) -> float:
             order = rows.gather(1, torch.argsort(torch.rand(members, n, generator=gen), dim=1).to(device))
             total = 0.0
             for start in range(0, n, self.batch_size):
@@ -211,25 +197,11 @@ class PEDM(OODDetector):
                 loss.backward()
                 optimizer.step()
                 total += loss.item() * batch.shape[1]
-            val_mse = self._member_mse(x_val, y_val)
-            improved = val_mse < best_mse * (1 - 1e-4)
-            if improved.any():
-                stale = 0
-                best_mse = torch.where(improved, val_mse, best_mse)
-                with torch.no_grad():
-                    for name, param in self.net.named_parameters():
-                        best_params[name][improved] = param[improved]
-            else:
-                stale += 1
-            self.history_.append({"epoch": epoch, "train_loss": total / n, "val_mse": val_mse.tolist()})
-            bar.set_postfix(loss=f"{total / n:.3f}", val_mse=f"{float(val_mse.mean()):.4f}")
-            if stale >= self.patience:
-                break
-        with torch.no_grad():
-            for name, param in self.net.named_parameters():
-                param.copy_(best_params[name])
-        self.net.eval()
-        self.validation_mse_ = best_mse.tolist()
+            return total / n
+
+        self.history_, self.validation_mse_ = train_epochs(
+            self.net, epoch, lambda: self._member_mse(x_val, y_val), self.max_epochs, self.patience,
+            desc="PEDM fit", progress=self.progress, val_name="val_mse")
 
     @torch.no_grad()
     def _member_mse(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:

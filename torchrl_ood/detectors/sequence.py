@@ -25,20 +25,14 @@ Example:
 """
 from __future__ import annotations
 
-import copy
 import math
 
 import torch
 from torch import nn
-from tqdm.auto import tqdm
 
 from torchrl_ood.data import Transitions, split_by_episode
 from torchrl_ood.detectors.base import OODDetector
-
-
-def _guarded_std(x: torch.Tensor) -> torch.Tensor:
-    std = x.std(0) if x.shape[0] > 1 else torch.ones(x.shape[1])
-    return torch.where(std < 1e-6, torch.ones_like(std), std)
+from torchrl_ood.detectors.training import fit_device, standardisation, train_epochs
 
 
 class _Episodes:
@@ -80,6 +74,7 @@ class _SequenceDetector(OODDetector):
                  bptt_steps: int | None = 100, max_epochs: int = 100, patience: int = 20, grad_clip: float = 1.0,
                  holdout_fraction: float = 0.1, seed: int = 0, progress: bool = True, **keys):
         super().__init__(**keys)
+        self.register_buffer("_device", torch.empty(0), persistent=False)  # keeps a .to(device) made before fit
         for name, value in (("batch_episodes", batch_episodes), ("max_epochs", max_epochs), ("patience", patience)):
             if int(value) < 1:
                 raise ValueError(f"{name} must be >= 1, got {value}")
@@ -138,32 +133,24 @@ class _SequenceDetector(OODDetector):
         gen = torch.Generator().manual_seed(self.seed)
         if validation is None:
             train, validation = split_by_episode(train, self.holdout_fraction, gen)
+        device = fit_device(self)
         self._build(train.observation.shape[-1], train.action.shape[-1])
-        inputs, deltas = self._raw_inputs(train), train.next_observation - train.observation
-        self.input_mean.copy_(inputs.mean(0))
-        self.input_std.copy_(_guarded_std(inputs))
-        self.delta_mean.copy_(deltas.mean(0))
-        self.delta_std.copy_(_guarded_std(deltas))
+        self.input_mean, self.input_std = standardisation(self._raw_inputs(train))
+        self.delta_mean, self.delta_std = standardisation(train.next_observation - train.observation)
         layout, x, y = self._padded(train)
-        mask = layout.mask()
         val_layout, x_val, y_val = self._padded(validation)
-        val_mask = val_layout.mask()
-        device = self.device
+        self.to(device)
         x, y, x_val, y_val = x.to(device), y.to(device), x_val.to(device), y_val.to(device)
-        mask, val_mask = mask.to(device), val_mask.to(device)
-
+        mask, val_mask = layout.mask().to(device), val_layout.mask().to(device)
         optimizer = torch.optim.Adam(self.net.parameters(), lr=self.learning_rate)
-        best, best_state, stale = float("inf"), copy.deepcopy(self.net.state_dict()), 0
-        self.history_ = []
         n_episodes = x.shape[0]
-        bar = tqdm(range(self.max_epochs), desc=f"{type(self).__name__} fit", disable=not self.progress, leave=False)
-        for epoch in bar:
-            self.net.train()
+
+        def epoch(i: int) -> float:
             order = torch.randperm(n_episodes, generator=gen)
-            progress = epoch / max(1, self.max_epochs - 1)
+            progress = i / max(1, self.max_epochs - 1)
             total, counted = 0.0, 0
             with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(self.seed + 1 + epoch)  # dropout and the losses' own sampling
+                torch.manual_seed(self.seed + 1 + i)  # dropout and the losses' own sampling
                 for start in range(0, n_episodes, self.batch_episodes):
                     rows = order[start : start + self.batch_episodes].to(device)
                     steps = int(mask[rows].sum(-1).max())
@@ -180,20 +167,13 @@ class _SequenceDetector(OODDetector):
                         optimizer.step()
                         n_valid = int(mask[rows, window].sum())
                         total, counted = total + loss.item() * n_valid, counted + n_valid
-            self.net.eval()
-            with torch.no_grad():
-                val_loss = float(self._loss(x_val, y_val, val_mask, None, self.init_state(torch.Size([len(x_val)])))[0])
-            self.history_.append({"epoch": epoch, "train_loss": total / counted, "val_loss": val_loss})
-            bar.set_postfix(loss=f"{total / counted:.4f}", val=f"{val_loss:.4f}")
-            if val_loss < best * (1 - 1e-4):
-                best, best_state, stale = val_loss, copy.deepcopy(self.net.state_dict()), 0
-            else:
-                stale += 1
-                if stale >= self.patience:
-                    break
-        self.net.load_state_dict(best_state)
-        self.net.eval()
-        self.validation_loss_ = best
+            return total / counted
+
+        def validate() -> float:
+            return float(self._loss(x_val, y_val, val_mask, None, self.init_state(torch.Size([len(x_val)])))[0])
+
+        self.history_, self.validation_loss_ = train_epochs(self.net, epoch, validate, self.max_epochs, self.patience,
+                                                            desc=f"{type(self).__name__} fit", progress=self.progress)
 
     # ----------------------------------------------------------------------------------------- scoring
     def _score(self, data: Transitions) -> torch.Tensor:

@@ -66,7 +66,7 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_ood.data import Transitions, episode_ids
-from torchrl_ood.detectors.base import NotFittedError, OODDetector
+from torchrl_ood.detectors.base import NotFittedError, OODDetector, check_threshold
 
 STATISTICS = ("cusum", "ewma", "window")
 STANDARDISATIONS = ("global", "step")
@@ -304,6 +304,6 @@ def _base_from_spec(spec: dict) -> tuple[OODDetector, tuple[int, int] | None]:
     except KeyError as e:
         raise ValueError(f"base spec lacks {e} or names an unknown detector class; known: "
                          f"{sorted(OODDetector._registry)}") from None
-    base.threshold_, base.calibration_ = spec.get("threshold"), spec.get("calibration")
+    base.threshold_, base.calibration_ = check_threshold(spec.get("threshold")), spec.get("calibration")
     dims = spec.get("observation_dim"), spec.get("action_dim")
     return base, (None if None in dims else (int(dims[0]), int(dims[1])))
