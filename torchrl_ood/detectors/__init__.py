@@ -1,5 +1,5 @@
 """OOD detectors: PEDM and the baselines, all sharing the :class:`OODDetector` contract."""
-from torchrl_ood.detectors.base import NotFittedError, OODDetector
+from torchrl_ood.detectors.base import SCORE_TOLERANCE, NotFittedError, OODDetector
 from torchrl_ood.detectors.baselines import BASELINES
 from torchrl_ood.detectors.classical import GaussianDetector, GMMDetector, IsolationForestDetector, KNNDetector
 from torchrl_ood.detectors.pedm import PEDM
@@ -7,4 +7,4 @@ from torchrl_ood.detectors.sequence import LSTMDetector, RIQNDetector
 from torchrl_ood.detectors.sequential import SequentialDetector
 
 __all__ = ["BASELINES", "GaussianDetector", "GMMDetector", "IsolationForestDetector", "KNNDetector", "LSTMDetector",
-           "NotFittedError", "OODDetector", "PEDM", "RIQNDetector", "SequentialDetector"]
+           "NotFittedError", "OODDetector", "PEDM", "RIQNDetector", "SCORE_TOLERANCE", "SequentialDetector"]

@@ -7,6 +7,11 @@ Detectors follow scikit-learn's conventions: constructor arguments are stored un
 
 Non-finite inputs never reach a subclass: their transitions get the score ``+inf`` (and so the flag True).
 
+Online and offline scores agree within :data:`SCORE_TOLERANCE`, not bit for bit: a transition scored alone inside
+a rollout (``score_step``, one row) and the same transition scored with its episode (``score``, many rows) run
+through different float32 matrix kernels that sum in different orders. Flags can therefore differ only for a
+transition whose score lies within that tolerance of the threshold.
+
 Example:
     >>> from torchrl_ood import PEDM
     >>> PEDM.fit  # doctest: +ELLIPSIS
@@ -28,6 +33,19 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl_ood.checkpoint import CheckpointError, load_tensors, save_tensors
 from torchrl_ood.data import TransitionKeys, Transitions, as_key, read_transitions
 from torchrl_ood.thresholds import compute_threshold
+
+
+#: How far a detector's online score (``OODTransform`` in a rollout) may lie from its offline score of the same
+#: transition (``detector.score`` on the stored rollout), for every detector of the package, as ``torch.isclose``
+#: arguments: ``|online - offline| <= atol + rtol * |offline|``. Why not zero: float32 rounding. Online, each step
+#: is a one-row matrix product; offline, the rows of a whole rollout go through one batched product, whose kernel
+#: sums in another order, so every layer can differ by a few units in the last place (float32 eps: 1.2e-7).
+#: Measured on 1000-step HalfCheetah-v5 rollouts and 200-step InvertedPendulum-v5 ones (1 thread, CPU): PEDM at
+#: most 5.4e-7 absolute, LSTM / LSTM+ 4.8e-7, RIQN 1.2e-7, a SequentialDetector's CUSUM statistic, which sums the
+#: per-step differences over an episode, 1.9e-5 at values up to 60 (relative 3e-7); the scikit-learn baselines
+#: (float64) are bit-identical. Effect on flags: a step whose score is within ``atol + rtol * |threshold|`` of the
+#: threshold may be flagged online and not offline, or the reverse; every other step gets the same flag.
+SCORE_TOLERANCE: dict[str, float] = {"rtol": 1e-5, "atol": 1e-5}
 
 
 @functools.lru_cache(maxsize=16)

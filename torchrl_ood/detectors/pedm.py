@@ -53,7 +53,7 @@ class PEDM(OODDetector):
         aggregation: for the sampling score: ``"min"`` (paper), ``"mean"``, ``"median"``, ``"max"``,
             ``"quantile"`` (with ``quantile``).
         particles: K particles per member (paper: 200); one seeded noise bank, fixed at fit, makes scores
-            deterministic and online scores equal to offline ones.
+            deterministic and online scores equal to offline ones (within ``SCORE_TOLERANCE``: float32 rounding).
         learning_rate, batch_size, max_epochs, patience: Adam training; training stops when no member's
             held-out MSE improved for ``patience`` epochs, and each member keeps its best held-out weights.
         holdout_fraction: share of episodes held out for model selection when ``fit`` gets no ``validation``.

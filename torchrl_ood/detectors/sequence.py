@@ -9,7 +9,8 @@ Offline, ``score`` groups the transitions by episode (rows of a [episodes, T] ba
 or the collector's ``("collector", "traj_ids")``) and runs each episode from a zero hidden state, in the order its
 rows appear — a time-ordered rollout or collector batch, not a shuffled replay-buffer sample. Online, inside
 :class:`~torchrl_ood.transforms.ood.OODTransform`, the hidden state is kept per sub-env and zeroed when that
-sub-env resets, so the online scores of an episode equal its offline scores. A non-finite transition scores
+sub-env resets, so the online scores of an episode equal its offline scores (within ``SCORE_TOLERANCE``, float32
+rounding). A non-finite transition scores
 ``+inf`` and enters the recurrence as zeros, identically online and offline.
 
 Example:
@@ -309,7 +310,7 @@ class RIQNDetector(_SequenceDetector):
     the observed one (a window of truncated backpropagation starts from the observed state). Scoring feeds the
     observed states. The score's quantiles are the fixed midpoints
     τ_k = (k + ½)/K (a deterministic stand-in for the paper's 8 random samples, so scores are reproducible and
-    online == offline).
+    online == offline within ``SCORE_TOLERANCE``).
 
     Args:
         hidden_size, n_cos: GRU width and cosine features (paper: 64, 128).

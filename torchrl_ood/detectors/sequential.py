@@ -20,7 +20,8 @@ settles; steps seen in fewer than 2 nominal episodes use the global values) and 
 
 The statistic is the detector's score, so it plugs into everything built on :class:`OODDetector`:
 ``OODTransform`` keeps its state per sub-env and resets it with the episode (including partial resets of
-batched envs); offline, ``score(td)`` runs over each episode in time order and equals the online values.
+batched envs); offline, ``score(td)`` runs over each episode in time order and equals the online values
+within ``SCORE_TOLERANCE`` (float32 rounding).
 
 Time order offline: episodes are found as everywhere in the package (``("collector", "traj_ids")`` or rows of
 [E, T] split at ``("next", "done")``, see :func:`torchrl_ood.data.episode_ids`), and the transitions of one
