@@ -10,7 +10,8 @@ and ``docs/data/NAME.json`` holds the data: the run's ``command``, ``machine``, 
 ``policies`` (policy file stem -> SHA-256 of the file used), the ``renderer`` (``"module:function"``, a function
 ``render(data) -> str``) and whatever rows the renderer reads. ``--check`` rewrites nothing and fails when a page
 differs from its regeneration, when a data file lacks a required field, or when a recorded policy hash is not the
-hash of the policy shipped today (a re-shipped policy needs its pages regenerated).
+hash of the policy shipped today (a re-shipped policy needs its pages regenerated). Renderers also receive
+``data["_data_dir"]`` (to read further files there) and ``data["_name"]``.
 
 Example:
     >>> import json, tempfile
@@ -75,7 +76,7 @@ def _renderer(spec: str) -> Callable[[dict], str]:
 def render_page(text: str, data_dir: Path) -> str:
     """``text`` with every generated block rewritten from its data."""
     def replace(match: re.Match) -> str:
-        data = load_data(data_dir, match["name"])
+        data = {**load_data(data_dir, match["name"]), "_data_dir": str(data_dir), "_name": match["name"]}
         body = _renderer(data["renderer"])(data).rstrip("\n") + "\n"
         return match.group(1) + body + match.group(4)
 

@@ -3,6 +3,7 @@
 Example:
     $ torchrl-ood benchmark --tasks cartpole --episodes 10 --nominal-episodes 20 --workers 2 --out runs/bench
     $ torchrl-ood benchmark --config runs/bench/config.json --out runs/bench-again   # reproduce a run
+    $ torchrl-ood benchmark --out runs/bench --export docs/data                        # commit its results
 """
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from pathlib import Path
 import torch
 
 from torchrl_ood.benchmark.config import DEFAULT_DETECTORS, BenchmarkConfig
+from torchrl_ood.benchmark.export import export_run
 from torchrl_ood.benchmark.protocol import run_benchmark, write_reports
 from torchrl_ood.envs.scenarios import SEMANTIC_SCENARIOS, SENSOR_SCENARIOS, SEVERITIES
 
@@ -40,6 +42,10 @@ def runnable_tasks(tasks: list[str] | None, policy: str) -> list[str]:
 
 def _cli(args) -> int:
     torch.set_num_threads(args.threads)
+    if args.export:
+        for path in export_run(args.out, args.export):
+            print(f"wrote {path}")
+        return 0
     if args.report_only:
         reports = write_reports(args.out)
         print("\n\n".join(t.markdown() for t in reports["tables"].values()))
@@ -96,4 +102,7 @@ def register_cli(subparsers) -> None:
     p.add_argument("--out", default="runs/benchmark")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--report-only", action="store_true", help="rebuild tables and plots from --out and exit")
+    p.add_argument("--export", metavar="DATA_DIR", default=None,
+                   help="write the finished cells of --out as DATA_DIR/benchmark/TASK.json (committed result data) "
+                        "and exit")
     p.set_defaults(func=_cli)

@@ -1,0 +1,94 @@
+"""Benchmark results as committed data: a run's cells compacted into ``docs/data/benchmark/TASK.json``.
+
+One file per task holds the run's config and its SHA-256, the policy's SHA-256, the env seeds and the SHA-256 of the
+stored episodes of every condition, and one row per (condition, detector) with every metric of the tables (the ROC
+curve thinned to ``ROC_KEEP`` points). Stored episodes stay out of git: the hashes let a test recollect a cell from
+its seeds and check it (``tests/test_benchmark_data.py``). The results pages render from these files
+(:mod:`torchrl_ood.benchmark.report`).
+
+Example:
+    >>> episodes_sha256(TensorDict({"observation": torch.zeros(2, 3)}, [2]))[:12]
+    '46d072fd319b'
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from torchrl_ood.benchmark.store import RunStore
+
+ROC_KEEP = 21
+_DROP = ("config", "seeds", "policy_sha256", "params", "fit_key")
+
+
+def episodes_sha256(data: TensorDictBase) -> str:
+    """SHA-256 over every leaf of ``data`` (keys sorted, float32 / int64 / bool bytes): equal episodes, equal hash."""
+    h = hashlib.sha256()
+    for key in sorted(data.keys(True, True), key=str):
+        value = data.get(key)
+        h.update(str(key).encode())
+        h.update(value.contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def _thin_roc(roc: dict) -> dict:
+    if len(roc.get("fpr", [])) <= ROC_KEEP:
+        return roc
+    keep = np.unique(np.linspace(0, len(roc["fpr"]) - 1, ROC_KEEP).round().astype(int))
+    return {axis: [roc[axis][i] for i in keep] for axis in ("fpr", "tpr")}
+
+
+def compact_row(cell: dict) -> dict:
+    """A stored cell without what every row of its task shares (config, seeds, policy hash), ROC thinned."""
+    row = {k: v for k, v in cell.items() if k not in _DROP}
+    if "roc" in row:
+        row["roc"] = _thin_roc(row["roc"])
+    return row
+
+
+def export_task(store: RunStore, task: str) -> dict:
+    """The committed record of ``task``'s cells in ``store`` (see the module docstring)."""
+    cells = [c for c in store.cells() if c["task"] == task]
+    if not cells:
+        raise ValueError(f"{store.root} has no finished cells of task {task!r}")
+    config = cells[0]["config"]
+    conditions = sorted({c["condition"] for c in cells} | {"nominal-fit"})
+    episodes = {}
+    for condition in conditions:
+        data, seeds = store.read_episodes(task, condition)
+        episodes[condition] = {"seeds": seeds, "sha256": episodes_sha256(data)}
+    return {
+        "task": task,
+        "config": config,
+        "config_sha256": hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest(),
+        "policy_sha256": cells[0]["policy_sha256"],
+        "episodes": episodes,
+        "rows": [compact_row(c) for c in cells],
+    }
+
+
+def export_run(root: str | Path, data_dir: str | Path) -> list[Path]:
+    """Write ``data_dir/benchmark/TASK.json`` for every task with finished cells in the run at ``root``."""
+    store = RunStore(root)
+    out = Path(data_dir) / "benchmark"
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for task in sorted({c["task"] for c in store.cells()}):
+        path = out / f"{task}.json"
+        path.write_text(json.dumps(export_task(store, task), indent=1, sort_keys=True) + "\n")
+        written.append(path)
+    return written
+
+
+def read_rows(data_dir: str | Path, tasks: list[str]) -> list[dict]:
+    """The rows of the committed tasks, each with its task's ``policy_sha256`` (what the tables read)."""
+    rows = []
+    for task in tasks:
+        record = json.loads((Path(data_dir) / "benchmark" / f"{task}.json").read_text())
+        rows += [{**row, "policy_sha256": record["policy_sha256"]} for row in record["rows"]]
+    return rows
