@@ -12,6 +12,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase, SerialEnv, TransformedEnv
+from torchrl.envs.utils import step_mdp
 
 from torchrl_ood import metrics
 from torchrl_ood.detectors.base import OODDetector
@@ -26,39 +27,40 @@ def run_episode(env: EnvBase, policy, max_steps: int | None = None) -> TensorDic
         return env.rollout(steps, policy, break_when_any_done=True)
 
 
-def run_episodes_batched(env_fns: list, policy, max_steps: int) -> list[TensorDictBase]:
-    """One episode per env factory, stepped together in a ``SerialEnv`` (one policy call per step); each [T_i].
+def run_episodes_batched(make_env_fn, env_kwargs: list[dict], policy, max_steps: int) -> list[TensorDictBase]:
+    """One episode per ``make_env_fn(**kwargs)``, stepped together in a ``SerialEnv`` (one policy call per step).
 
     Each sub-env runs from its first reset until its first done (or ``max_steps``); the batch stops once every
-    sub-env has finished its episode, and what a sub-env did after an early termination (TorchRL resets it and
-    carries on while the others finish) is cut off. Sub-envs keep the seed their factory gives them, so a batch is
-    reproduced exactly by the same factories in the same order; it is not bit-equal to one-at-a-time
+    sub-env has finished its episode; a finished sub-env is no longer stepped (TorchRL's partial steps, ``"_step"``)
+    and its entries after its last step are cut off. Each sub-env keeps the seed its kwargs give it, so a batch is
+    reproduced exactly by the same kwargs in the same order; it is not bit-equal to one-at-a-time
     :func:`run_episode` calls, because a batched policy call rounds differently in float32 and the dynamics
     amplify that.
 
     Example:
-        >>> from functools import partial
-        >>> runs = run_episodes_batched([partial(make_env, "cartpole", seed=s) for s in (0, 1)], None, 50)
+        >>> runs = run_episodes_batched(make_env, [dict(task="cartpole", seed=s) for s in (0, 1)], None, 50)
         >>> [int(r.batch_size[0]) <= 50 for r in runs]
         [True, True]
     """
-    batched = SerialEnv(len(env_fns), env_fns)
-    steps, finished = [], torch.zeros(len(env_fns), dtype=torch.bool)
+    n = len(env_kwargs)
+    batched = SerialEnv(n, make_env_fn, create_env_kwargs=env_kwargs)  # one function: its specs are read once
+    steps, finished = [], torch.zeros(n, dtype=torch.bool)
     with torch.no_grad():
         td = batched.reset()
         for _ in range(max_steps):
             td = policy(td) if policy is not None else batched.rand_action(td)
-            td, next_td = batched.step_and_maybe_reset(td)
-            steps.append(td)
-            finished |= td["next", "done"].reshape(len(env_fns))
+            td.set("_step", ~finished)  # finished sub-envs are not stepped (TorchRL's partial steps)
+            td = batched.step(td)
+            steps.append(td.exclude("_step"))
+            finished = finished | td["next", "done"].reshape(n)
             if finished.all():
                 break
-            td = next_td
+            td = step_mdp(td)
     batched.close()
     rollout = torch.stack(steps, dim=1)
-    done = rollout["next", "done"].reshape(len(env_fns), -1)
+    done = rollout["next", "done"].reshape(n, -1)
     length = torch.where(done.any(-1), done.float().argmax(-1) + 1, torch.tensor(len(steps)))
-    return [rollout[i, : int(length[i])] for i in range(len(env_fns))]
+    return [rollout[i, : int(length[i])] for i in range(n)]
 
 
 def collect_episodes(env: EnvBase, policy, episodes: int, max_steps: int | None = None) -> TensorDictBase:

@@ -22,7 +22,6 @@ Example:
 from __future__ import annotations
 
 import hashlib
-from functools import partial
 from pathlib import Path
 
 import torch
@@ -69,8 +68,8 @@ def collect_episodes_for(config: BenchmarkConfig, task: str, condition: str, pol
     for start in range(0, count, config.collect_batch):
         chunk = seeds[start:start + config.collect_batch]
         torch.manual_seed(chunk[0])  # random actions (policy None) draw from torch's global generator
-        episodes = run_episodes_batched([partial(_env_for, config, task, condition, seed) for seed in chunk],
-                                        policy, horizon)
+        kwargs = [dict(config=config, task=task, condition=condition, seed=seed) for seed in chunk]
+        episodes = run_episodes_batched(_env_for, kwargs, policy, horizon)
         for index, episode in enumerate(episodes, start):
             if ("next", "ood_label") not in episode.keys(True):
                 episode.set(("next", "ood_label"), torch.zeros(*episode.batch_size, 1, dtype=torch.bool))
