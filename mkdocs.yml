@@ -93,11 +93,13 @@ nav:
   - Benchmark results:
       - Summary and tables: results.md
       - Per disturbance (Table 7): results-per-disturbance.md
+      - DEXTER and time-correlated noise: dexter.md
   - API reference:
       - api/index.md
       - Top-level package: api/package.md
       - Detectors: api/detectors.md
       - Baselines: api/classical.md
+      - DEXTER and the episode baseline: api/dexter.md
       - Sequential detection: api/sequential.md
       - OOD transform: api/ood-transform.md
       - Perturbations: api/perturbations.md

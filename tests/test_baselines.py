@@ -10,7 +10,7 @@ from conftest import pendulum_rollouts
 from torchrl_ood import BASELINES, CheckpointError, OODDetector, OODTransform
 from torchrl_ood.checkpoint import load_tensors, save_tensors
 from torchrl_ood.data import read_transitions
-from torchrl_ood.detectors.classical import GMMDetector, IsolationForestDetector, KNNDetector, _average_path_length
+from torchrl_ood.detectors.classical import GMMDetector, IsolationForestDetector, KNNDetector, average_path_length
 
 # Small versions of every baseline: same classes and scores, fewer components / trees / layers / epochs.
 TINY = {
@@ -167,7 +167,7 @@ def test_isolation_depth_matches_scikit_learn(fitted, held_out):
     x = det._features(read_transitions(held_out, det.keys))
     forest = IsolationForest(n_estimators=det.n_estimators, random_state=det.seed).fit(
         det._features(read_transitions(pendulum_rollouts(6), det.keys)))
-    c = float(_average_path_length(torch.tensor([forest.max_samples_])))
+    c = float(average_path_length(torch.tensor([forest.max_samples_])))
     np.testing.assert_allclose(det._score_features(x), np.log2(-forest.score_samples(x)) * c, rtol=1e-10)
 
 

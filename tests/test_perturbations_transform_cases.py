@@ -1,4 +1,5 @@
-"""TorchRL's transform test pattern (the eleven cases) for one action, one physics and one sensor perturbation."""
+"""TorchRL's transform test pattern (the eleven cases) for one action, one physics and one sensor perturbation, and
+the two AR-noise transforms (observation: sensor-like; state: physics-like)."""
 import functools
 
 import pytest
@@ -9,7 +10,8 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.envs import Compose, ParallelEnv, SerialEnv, StepCounter, TransformedEnv, check_env_specs
 
 from torchrl_ood.envs import make_env
-from torchrl_ood.transforms import ActionOffset, BodyMassFactor, InjectionSchedule, SensorNoise
+from torchrl_ood.transforms import ActionOffset, ARObservationNoise, ARStateNoise, BodyMassFactor, InjectionSchedule, \
+    SensorNoise
 
 torch.set_num_threads(1)
 
@@ -17,8 +19,12 @@ MAKERS = {
     "action": lambda: ActionOffset(0.2, schedule=InjectionSchedule(step=2)),
     "physics": lambda: BodyMassFactor(1.5, schedule=InjectionSchedule(step=2)),
     "sensor": lambda: SensorNoise(0.0, 0.5, seed=0, schedule=InjectionSchedule(step=2)),
+    "ar_observation": lambda: ARObservationNoise((0.95,), 0.1, seed=0, schedule=InjectionSchedule(step=2)),
+    "ar_state": lambda: ARStateNoise((0.95,), 0.01, seed=0, schedule=InjectionSchedule(step=2)),
 }
 KINDS = list(MAKERS)
+PHYSICS = {"physics", "ar_state"}  # bound to one MuJoCo env
+CHANGED_DIMS = {"sensor": 1, "ar_observation": 4}  # observation dims (of 4) a sensor-like transform corrupts
 base = functools.partial(make_env, "cartpole")
 
 
@@ -54,7 +60,7 @@ def test_parallel_env_of_transformed(kind):
 
 @pytest.mark.parametrize("kind", KINDS)
 def test_transformed_serial_env(kind):
-    if kind == "physics":
+    if kind in PHYSICS:
         with pytest.raises(TypeError, match="inside each worker's env factory"):
             TransformedEnv(SerialEnv(2, base), MAKERS[kind]())
         return
@@ -64,17 +70,18 @@ def test_transformed_serial_env(kind):
     assert label.tolist() == [[False, False, True, True]] * 2
 
 
-def test_transformed_parallel_env_physics_is_a_clear_error():
+@pytest.mark.parametrize("kind", sorted(PHYSICS))
+def test_transformed_parallel_env_physics_is_a_clear_error(kind):
     env = ParallelEnv(2, base)
     try:
         with pytest.raises(TypeError, match="inside each worker's env factory"):
-            TransformedEnv(env, MAKERS["physics"]())
+            TransformedEnv(env, MAKERS[kind]())
     finally:
         env.close(raise_if_closed=False)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kind", ["action", "sensor"])
+@pytest.mark.parametrize("kind", ["action", "sensor", "ar_observation"])
 def test_transformed_parallel_env(kind):
     env = TransformedEnv(ParallelEnv(2, base), MAKERS[kind]())
     try:
@@ -87,7 +94,7 @@ def test_transformed_parallel_env(kind):
 def test_no_env(kind):
     t = MAKERS[kind]()
     td = TensorDict({"observation": torch.ones(3, 4), "action": torch.zeros(3, 1)}, [3])
-    if kind == "physics":
+    if kind in PHYSICS:
         with pytest.raises(RuntimeError, match="TransformedEnv over a GymEnv / DMControlEnv"):
             t._reset(td, td.clone())
         return
@@ -98,7 +105,7 @@ def test_no_env(kind):
     if kind == "action":
         assert torch.allclose(t.inv(td)["action"], torch.full((3, 1), 0.2))
     else:
-        assert (nxt["observation"] != 1).sum() == 3  # one dim of 4 (a third, rounded) per row
+        assert (nxt["observation"] != 1).sum() == 3 * CHANGED_DIMS[kind]  # per row: a third of 4 dims, rounded, or all
 
 
 @pytest.mark.parametrize("kind", KINDS)

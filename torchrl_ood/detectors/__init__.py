@@ -2,9 +2,11 @@
 from torchrl_ood.detectors.base import NotFittedError, OODDetector
 from torchrl_ood.detectors.baselines import BASELINES
 from torchrl_ood.detectors.classical import GaussianDetector, GMMDetector, IsolationForestDetector, KNNDetector
+from torchrl_ood.detectors.dexter import DEXTER, DEXTERCusum
+from torchrl_ood.detectors.episode_summary import EpisodeMeanRBF
 from torchrl_ood.detectors.pedm import PEDM
 from torchrl_ood.detectors.sequence import LSTMDetector, RIQNDetector
 from torchrl_ood.detectors.sequential import SequentialDetector
 
-__all__ = ["BASELINES", "GaussianDetector", "GMMDetector", "IsolationForestDetector", "KNNDetector", "LSTMDetector",
+__all__ = ["BASELINES", "DEXTER", "DEXTERCusum", "EpisodeMeanRBF", "GaussianDetector", "GMMDetector", "IsolationForestDetector", "KNNDetector", "LSTMDetector",
            "NotFittedError", "OODDetector", "PEDM", "RIQNDetector", "SequentialDetector"]

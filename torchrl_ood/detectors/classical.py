@@ -267,12 +267,78 @@ class KNNDetector(_ClassicalDetector):
         self._fit_features(points.numpy())
 
 
-def _average_path_length(n: torch.Tensor) -> torch.Tensor:
+def average_path_length(n: torch.Tensor) -> torch.Tensor:
     """c(n): the mean path length of an unsuccessful search in a binary search tree of n points (iForest paper)."""
     n = n.double()
     harmonic = torch.log(torch.clamp(n - 1, min=1)) + _EULER_GAMMA
     c = 2 * harmonic - 2 * (n - 1) / n
     return torch.where(n <= 1, 0.0, torch.where(n == 2, 1.0, c))
+
+
+def forest_tensors(forest: IsolationForest) -> dict[str, torch.Tensor]:
+    """The node arrays of a fitted scikit-learn ``IsolationForest`` as tensors (see :func:`forest_depth`).
+
+    Keys: ``feature``, ``threshold``, ``left``, ``right``, ``leaf_depth`` per node of all trees, ``roots`` per tree.
+    A leaf points to itself and lets everything through, so a fixed number of descents reaches it.
+    """
+    features, thresholds, lefts, rights, depths, roots = [], [], [], [], [], []
+    offset = 0
+    for tree, columns in zip(forest.estimators_, forest.estimators_features_):
+        t = tree.tree_
+        left, right = torch.from_numpy(t.children_left).long(), torch.from_numpy(t.children_right).long()
+        index = torch.arange(t.node_count)
+        leaf = left < 0
+        parents = index[~leaf]
+        node_depth = torch.zeros(t.node_count, dtype=torch.float64)
+        for _ in range(t.max_depth):  # each pass settles one more level
+            node_depth[left[parents]] = node_depth[right[parents]] = node_depth[parents] + 1
+        features.append(torch.where(leaf, 0, torch.from_numpy(columns)[torch.from_numpy(t.feature).clamp(min=0)]))
+        thresholds.append(torch.where(leaf, math.inf, torch.from_numpy(t.threshold)))
+        lefts.append(torch.where(leaf, index, left) + offset)
+        rights.append(torch.where(leaf, index, right) + offset)
+        depths.append(node_depth + average_path_length(torch.from_numpy(t.n_node_samples)))
+        roots.append(offset)
+        offset += t.node_count
+    return {"feature": torch.cat(features), "threshold": torch.cat(thresholds).double(),
+            "left": torch.cat(lefts), "right": torch.cat(rights), "leaf_depth": torch.cat(depths),
+            "roots": torch.tensor(roots)}
+
+
+def forest_depth(trees: dict[str, torch.Tensor], x: np.ndarray) -> np.ndarray:
+    """Mean isolation depth E[h(x)] of each row of ``x`` [N, D] over the trees of :func:`forest_tensors` (scikit-learn's:
+    edges from the root to the leaf plus c(leaf size)); ``score_samples = -2 ** (-E[h] / c(max_samples))``."""
+    x = torch.from_numpy(x)
+    out = []
+    for start in range(0, x.shape[0], _TREE_CHUNK):
+        xb = x[start : start + _TREE_CHUNK]
+        node = trees["roots"].expand(xb.shape[0], -1)
+        rows = torch.arange(xb.shape[0]).unsqueeze(-1)
+        while True:
+            go_left = xb[rows, trees["feature"][node]] <= trees["threshold"][node]
+            child = torch.where(go_left, trees["left"][node], trees["right"][node])
+            if torch.equal(child, node):
+                break
+            node = child
+        out.append(trees["leaf_depth"][node].mean(-1))
+    return torch.cat(out).numpy()
+
+
+FOREST_KEYS = ("feature", "threshold", "left", "right", "leaf_depth", "roots")
+
+
+def load_forest_tensors(trees: dict[str, torch.Tensor], n_estimators: int, n_features: int) -> dict[str, torch.Tensor]:
+    """Check stored :func:`forest_tensors` (``ValueError`` naming the problem) and return them with their dtypes."""
+    n_nodes = trees["feature"].numel()
+    ints = ("feature", "left", "right", "roots")
+    if any(trees[k].dim() != 1 for k in FOREST_KEYS) \
+            or any(trees[k].numel() != n_nodes for k in ("threshold", "left", "right", "leaf_depth")) \
+            or trees["roots"].numel() != n_estimators \
+            or any(trees[k].dtype != torch.int64 for k in ints) \
+            or int(trees["feature"].max()) >= n_features \
+            or bool(((trees["left"] < 0) | (trees["left"] >= n_nodes) | (trees["right"] < 0)
+                     | (trees["right"] >= n_nodes)).any()):
+        raise ValueError("inconsistent tree arrays")
+    return {k: v if k in ints else v.double() for k, v in trees.items()}
 
 
 class IsolationForestDetector(_ClassicalDetector):
@@ -304,8 +370,6 @@ class IsolationForestDetector(_ClassicalDetector):
         torch.Size([10])
     """
 
-    _TREE_KEYS = ("feature", "threshold", "left", "right", "leaf_depth", "roots")
-
     def __init__(self, n_estimators: int = 100, max_samples: int | float | str = "auto", seed: int = 0,
                  features: str = "state", **keys):
         super().__init__(features=features, **keys)
@@ -317,58 +381,14 @@ class IsolationForestDetector(_ClassicalDetector):
     def _fit_features(self, x: np.ndarray) -> None:
         forest = IsolationForest(n_estimators=self.n_estimators, max_samples=self.max_samples,
                                  random_state=self.seed).fit(x)
-        features, thresholds, lefts, rights, depths, roots = [], [], [], [], [], []
-        offset = 0
-        for tree, columns in zip(forest.estimators_, forest.estimators_features_):
-            t = tree.tree_
-            left, right = torch.from_numpy(t.children_left).long(), torch.from_numpy(t.children_right).long()
-            index = torch.arange(t.node_count)
-            leaf = left < 0
-            parents = index[~leaf]
-            node_depth = torch.zeros(t.node_count, dtype=torch.float64)
-            for _ in range(t.max_depth):  # each pass settles one more level
-                node_depth[left[parents]] = node_depth[right[parents]] = node_depth[parents] + 1
-            features.append(torch.where(leaf, 0, torch.from_numpy(columns)[torch.from_numpy(t.feature).clamp(min=0)]))
-            # a leaf points to itself and lets everything through, so a fixed number of descents reaches it
-            thresholds.append(torch.where(leaf, math.inf, torch.from_numpy(t.threshold)))
-            lefts.append(torch.where(leaf, index, left) + offset)
-            rights.append(torch.where(leaf, index, right) + offset)
-            depths.append(node_depth + _average_path_length(torch.from_numpy(t.n_node_samples)))
-            roots.append(offset)
-            offset += t.node_count
-        self.trees_ = {"feature": torch.cat(features), "threshold": torch.cat(thresholds).double(),
-                       "left": torch.cat(lefts), "right": torch.cat(rights), "leaf_depth": torch.cat(depths),
-                       "roots": torch.tensor(roots)}
+        self.trees_ = forest_tensors(forest)
 
     def _score_features(self, x: np.ndarray) -> np.ndarray:
-        trees, x = self.trees_, torch.from_numpy(x)
-        out = []
-        for start in range(0, x.shape[0], _TREE_CHUNK):
-            xb = x[start : start + _TREE_CHUNK]
-            node = trees["roots"].expand(xb.shape[0], -1)
-            rows = torch.arange(xb.shape[0]).unsqueeze(-1)
-            while True:
-                go_left = xb[rows, trees["feature"][node]] <= trees["threshold"][node]
-                child = torch.where(go_left, trees["left"][node], trees["right"][node])
-                if torch.equal(child, node):
-                    break
-                node = child
-            out.append(-trees["leaf_depth"][node].mean(-1))
-        return torch.cat(out).numpy()
+        return -forest_depth(self.trees_, x)
 
     def _model_tensors(self) -> dict[str, torch.Tensor]:
         return {f"trees.{k}": v for k, v in self.trees_.items()}
 
     def _load_model_tensors(self, tensors: dict[str, torch.Tensor]) -> None:
-        trees = {k: tensors[f"trees.{k}"] for k in self._TREE_KEYS}
-        n_nodes = trees["feature"].numel()
-        ints = ("feature", "left", "right", "roots")
-        if any(trees[k].dim() != 1 for k in self._TREE_KEYS) \
-                or any(trees[k].numel() != n_nodes for k in ("threshold", "left", "right", "leaf_depth")) \
-                or trees["roots"].numel() != self.n_estimators \
-                or any(trees[k].dtype != torch.int64 for k in ints) \
-                or int(trees["feature"].max()) >= len(self.center_) \
-                or bool(((trees["left"] < 0) | (trees["left"] >= n_nodes) | (trees["right"] < 0)
-                         | (trees["right"] >= n_nodes)).any()):
-            raise ValueError("inconsistent tree arrays")
-        self.trees_ = {k: v if k in ints else v.double() for k, v in trees.items()}
+        self.trees_ = load_forest_tensors({k: tensors[f"trees.{k}"] for k in FOREST_KEYS}, self.n_estimators,
+                                          len(self.center_))

@@ -144,7 +144,7 @@ class SequentialDetector(OODDetector):
                                  "then fit the SequentialDetector on other nominal episodes")
         sets = [train] if validation is None else [train, validation]
         scores = torch.cat([self.base._safe_score(d) for d in sets]).double()
-        steps = torch.cat([_episode_steps(d.episode)[1] for d in sets])
+        steps = torch.cat([episode_steps(d.episode)[1] for d in sets])
         if not torch.isfinite(scores).all():
             raise ValueError(f"{int((~torch.isfinite(scores)).sum())} nominal per-step scores are NaN/Inf")
         if self.log_scores and bool((scores < 0).any()):
@@ -195,7 +195,7 @@ class SequentialDetector(OODDetector):
     # ----------------------------------------------------------------------------------------- offline
     def _safe_score(self, data: Transitions) -> torch.Tensor:
         """The statistic of every transition, each episode (``data.episode``) run in its rows' order."""
-        episode, step = _episode_steps(data.episode)
+        episode, step = episode_steps(data.episode)
         z = self._standardise(self.base._safe_score(data), step)
         padded = torch.zeros(int(episode.max()) + 1 if len(step) else 0, int(step.max()) + 1 if len(step) else 0)
         padded[episode, step] = z
@@ -285,7 +285,7 @@ class SequentialDetector(OODDetector):
         self._pending_base_dims = None
 
 
-def _episode_steps(episode: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def episode_steps(episode: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Each row's episode as 0..E-1 and its step within that episode (the episode's rows are in time order)."""
     _, episode = torch.unique(episode, return_inverse=True)
     order = torch.argsort(episode, stable=True)

@@ -1,4 +1,5 @@
 """TorchRL transforms: OOD monitoring and perturbations."""
+from torchrl_ood.transforms.ar_noise import ARObservationNoise, ARProcess, ARStateNoise
 from torchrl_ood.transforms.ood import OODTransform
 from torchrl_ood.transforms.perturbations import (
     ActionFactor,
@@ -33,4 +34,7 @@ __all__ = [
     "SensorCalibration",
     "SensorDrift",
     "mujoco_physics",
+    "ARObservationNoise",
+    "ARStateNoise",
+    "ARProcess",
 ]
