@@ -237,9 +237,7 @@ def package_modules() -> list[str]:
 
 
 # Docstring examples that fail today (their owners are told); xfail, not strict, so a fix shows up as XPASS.
-KNOWN_DOCTEST_FAILURES: dict[str, str] = {
-    "torchrl_ood.trainers.td3": "train() example expects 50 updates, gets 100",
-}
+KNOWN_DOCTEST_FAILURES: dict[str, str] = {}
 # Modules whose examples take more than a few seconds here (they train): run with -m slow.
 SLOW_DOCTEST_MODULES = {"torchrl_ood.trainers.td3", "torchrl_ood.trainers.bench"}
 

@@ -1,5 +1,7 @@
 """The soak benchmark as a smoke test (a few thousand steps; the real run is ``torchrl-ood soak``), and the memory
 regression it is there to catch."""
+import json
+
 import torch
 from tensordict import TensorDict
 
@@ -19,12 +21,22 @@ def test_soak_smoke_reports_windows_and_a_verdict():
     assert set(report["verdict"]) >= {"memory_ok", "speed_ok", "passed", "rss_growth_mb", "speed_ratio"}
 
 
-def test_soak_cli(tmp_path, capsys):
-    rc = main(["soak", "--steps", "800", "--envs", "2", "--window", "200", "--fit-episodes", "2", "--fit-epochs", "1",
-               "--no-progress", "--out", str(tmp_path / "soak.json")])
-    assert rc in (0, 1)  # the verdict of a run this short is noise; the report must be complete
-    assert "monitored steps" in capsys.readouterr().out
-    assert (tmp_path / "soak.json").exists()
+def test_soak_cli_exit_status_is_the_verdict(tmp_path, capsys):
+    """The exit status is 0 when the verdict passes and 1 when it fails, and the report says the same. The verdict
+    of a run this short is noise, so the tolerances decide it: unlimited (must pass) and impossible (the end speed
+    would have to be 1001 times the start's: must fail).
+
+    Mutation caught: ``soak._cli`` returning 0 (or 1) whatever the verdict, or the inverse of the verdict.
+    """
+    base = ["soak", "--steps", "400", "--envs", "2", "--window", "100", "--fit-episodes", "2", "--fit-epochs", "1",
+            "--no-progress", "--rss-tolerance-mb", "1e9"]
+    for speed_tolerance, expected_rc in (("1.0", 0), ("-1000", 1)):
+        out = tmp_path / f"soak-{expected_rc}.json"
+        rc = main([*base, "--speed-tolerance", speed_tolerance, "--out", str(out)])
+        assert rc == expected_rc
+        assert json.loads(out.read_text())["verdict"]["passed"] is (expected_rc == 0)
+        printed = capsys.readouterr().out
+        assert "monitored steps" in printed and printed.rstrip().endswith("PASS" if rc == 0 else "FAIL")
 
 
 class _AlwaysFails(OODDetector):

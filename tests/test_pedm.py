@@ -36,9 +36,24 @@ def test_seeded_fit_is_reproducible_and_seed_matters(pendulum_data):
     assert not torch.equal(a.score(pendulum_data), c.score(pendulum_data))
 
 
-def test_best_validation_weights_restored(fitted_pedm):
-    per_epoch = torch.tensor([h["val_mse"] for h in fitted_pedm.history_])
-    torch.testing.assert_close(torch.tensor(fitted_pedm.validation_mse_), per_epoch.min(0).values)
+def test_best_validation_weights_restored(pendulum_data):
+    """After fit, each member holds the weights of its best held-out epoch: re-scoring the validation set with the
+    fitted network gives each member's best recorded MSE, not its last epoch's.
+
+    Mutation caught: deleting the restore of ``best_params`` at the end of ``PEDM._fit`` (the network then keeps
+    its last epoch's weights, whose held-out MSE is worse for at least one member here: a learning rate large
+    enough that training oscillates).
+    """
+    train, validation = pendulum_data[:5], pendulum_data[5:]
+    det = PEDM.fit(train, validation, hidden=(32, 32), learning_rate=0.03, max_epochs=12, patience=12,
+                   particles=20, progress=False)
+    per_epoch = torch.tensor([h["val_mse"] for h in det.history_])  # [epochs, members]
+    best = per_epoch.min(0).values
+    torch.testing.assert_close(torch.tensor(det.validation_mse_), best)
+    assert (per_epoch[-1] > best * 1.01).any()  # the last epoch is not the best one for some member
+    data = read_transitions(validation, det.keys)
+    rescored = det._member_mse(det._inputs(data), det._targets(data))
+    torch.testing.assert_close(rescored, best, rtol=1e-5, atol=1e-7)
 
 
 def test_early_stopping_with_patience(pendulum_data):

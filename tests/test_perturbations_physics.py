@@ -84,6 +84,13 @@ def test_physics_onset_and_restore(name):
 
 
 def test_mass_scales_inertia_and_keeps_state():
+    """The mass change at the onset rescales inertia and derived constants and leaves the simulation state where
+    the physics step put it.
+
+    Mutation caught: ``_set_const_keep_state`` without its ``mj_getState`` / ``mj_setState`` bracket (so
+    ``mj_setConst`` leaves the model at its rest pose ``qpos0``): the state after the onset step then differs from
+    the observation that the env computed from the physics step, before the perturbation ran.
+    """
     mass_factor = BodyMassFactor(1.5, bodies="torso", schedule=InjectionSchedule(step=3))
     env = TransformedEnv(make_env("halfcheetah"), mass_factor, auto_unwrap=False)
     model, data = mujoco_physics(env)
@@ -91,16 +98,17 @@ def test_mass_scales_inertia_and_keeps_state():
     env.set_seed(0)
     td = env.reset()
     for _ in range(2):
-        td = env.step(td.set("action", torch.zeros(6)))["next"]
-    qpos = data.qpos.copy()
-    td = env.step(td.set("action", torch.zeros(6)))["next"]  # onset reached after this step: applied now
-    qpos_after = data.qpos.copy()
+        td = env.step(td.set("action", torch.ones(6)))["next"]
+    assert model.body_mass[model.body("torso").id] == mass[model.body("torso").id]  # not yet applied
+    td = env.step(td.set("action", torch.ones(6)))["next"]  # onset reached after this step: applied now
     torso = model.body("torso").id
     assert model.body_mass[torso] == mass[torso] * 1.5
     np.testing.assert_array_equal(model.body_inertia[torso], inertia[torso] * 1.5)
     assert model.body_subtreemass[0] > subtree[0]  # derived constants recomputed
-    assert not np.array_equal(qpos, qpos_after)
-    np.testing.assert_array_equal(data.qpos, qpos_after)  # mj_setConst did not move the current state
+    # HalfCheetah-v5's observation is (qpos[1:], qvel), computed by the env before the perturbation ran
+    state = np.concatenate([data.qpos[1:], data.qvel]).astype(np.float32)
+    assert not np.allclose(data.qpos, model.qpos0)  # the cheetah has moved away from its rest pose
+    np.testing.assert_array_equal(state, td["observation"].numpy())  # mj_setConst did not move the state
 
 
 def test_force_reapplied_every_step():

@@ -214,8 +214,8 @@ def train(config: TD3Config, resume: bool = False) -> TD3Result:
         >>> cfg = TD3Config.for_task("cartpole", total_frames=100, init_random_frames=50, frames_per_batch=50,
         ...                          batch_size=16, hidden_sizes=(8,), eval_episodes=1, progress=False,
         ...                          out_dir=tempfile.mkdtemp())
-        >>> train(cfg).updates
-        50
+        >>> train(cfg).updates  # 2 rounds of 50 frames; the first ends the random warm-up: 50 gradient steps each
+        100
     """
     from torchrl_ood.envs import get_task, make_env
 
