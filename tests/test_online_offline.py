@@ -19,7 +19,8 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import GymEnv, SerialEnv, TransformedEnv
 
-from torchrl_ood import BASELINES, PEDM, SCORE_TOLERANCE, OODDetector, OODTransform, SequentialDetector
+from torchrl_ood import BASELINES, DEXTER, PEDM, SCORE_TOLERANCE, DEXTERCusum, EpisodeMeanRBF, OODDetector, OODTransform, \
+    SequentialDetector
 
 _TINY_PEDM = dict(hidden=(32, 32), max_epochs=5, particles=50, progress=False)
 
@@ -50,6 +51,10 @@ DETECTORS: dict[str, Callable[[TensorDictBase], OODDetector]] = {
     "sequential-cusum": _sequential("cusum"),
     "sequential-ewma-step": _sequential("ewma", standardise="step"),
     "sequential-window": _sequential("window"),
+    "DEXTER": lambda data: DEXTER.fit(data, features="catch22", window=5, n_estimators=20),
+    "DEXTER_S": lambda data: DEXTER.fit(data, features="catch22", window=5, sliding=True, n_estimators=20),
+    "DEXTER+C": lambda data: DEXTERCusum(DEXTER(features="catch22", window=5, n_estimators=20)).fit(data),
+    "EpisodeMeanRBF": lambda data: EpisodeMeanRBF.fit(data, bank_size=64),
 }
 
 
