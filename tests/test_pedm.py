@@ -40,9 +40,9 @@ def test_best_validation_weights_restored(pendulum_data):
     """After fit, each member holds the weights of its best held-out epoch: re-scoring the validation set with the
     fitted network gives each member's best recorded MSE, not its last epoch's.
 
-    Mutation caught: deleting the restore of ``best_params`` at the end of ``PEDM._fit`` (the network then keeps
-    its last epoch's weights, whose held-out MSE is worse for at least one member here: a learning rate large
-    enough that training oscillates).
+    Mutation caught: deleting ``stopper.restore()`` at the end of ``detectors.training.train_epochs`` (the network
+    then keeps its last epoch's weights, whose held-out MSE is worse for at least one member here: a learning rate
+    large enough that training oscillates).
     """
     train, validation = pendulum_data[:5], pendulum_data[5:]
     det = PEDM.fit(train, validation, hidden=(32, 32), learning_rate=0.03, max_epochs=12, patience=12,
