@@ -17,7 +17,14 @@ from __future__ import annotations
 import math
 
 import torch
-from sklearn.metrics import average_precision_score, f1_score, roc_auc_score, roc_curve
+
+
+def _sklearn():
+    """``sklearn.metrics``, imported on first use: scikit-learn (with SciPy and pandas) costs about a second, and
+    ``import torchrl_ood`` must not pay it (issue 18)."""
+    import sklearn.metrics
+
+    return sklearn.metrics
 
 
 def _np(x):
@@ -38,14 +45,14 @@ def auroc(scores, labels) -> float:
     y = _np(labels).astype(bool)
     if y.all() or not y.any():
         return float("nan")
-    return float(roc_auc_score(y, _finite_scores(scores)))
+    return float(_sklearn().roc_auc_score(y, _finite_scores(scores)))
 
 
 def average_precision(scores, labels) -> float:
     y = _np(labels).astype(bool)
     if not y.any():
         return float("nan")
-    return float(average_precision_score(y, _finite_scores(scores)))
+    return float(_sklearn().average_precision_score(y, _finite_scores(scores)))
 
 
 def fpr_at_tpr(scores, labels, tpr: float = 0.95) -> float:
@@ -53,12 +60,12 @@ def fpr_at_tpr(scores, labels, tpr: float = 0.95) -> float:
     y = _np(labels).astype(bool)
     if y.all() or not y.any():
         return float("nan")
-    fpr, tprs, _ = roc_curve(y, _finite_scores(scores))
+    fpr, tprs, _ = _sklearn().roc_curve(y, _finite_scores(scores))
     return float(fpr[(tprs >= tpr).argmax()])
 
 
 def f1(flags, labels) -> float:
-    return float(f1_score(_np(labels).astype(bool), _np(flags).astype(bool), zero_division=0.0))
+    return float(_sklearn().f1_score(_np(labels).astype(bool), _np(flags).astype(bool), zero_division=0.0))
 
 
 def detection_delay(flags, onset: int) -> int | None:

@@ -26,15 +26,19 @@ from __future__ import annotations
 
 import math
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import torch
-from sklearn.ensemble import IsolationForest
-from sklearn.mixture import GaussianMixture
-from sklearn.neighbors import NearestNeighbors
 
 from torchrl_ood.data import Transitions
 from torchrl_ood.detectors.base import OODDetector
 from torchrl_ood.detectors.training import standardisation
+
+if TYPE_CHECKING:
+    from sklearn.ensemble import IsolationForest
+    from sklearn.mixture import GaussianMixture
+    from sklearn.neighbors import NearestNeighbors
 
 FEATURES = ("state", "transition")
 _EULER_GAMMA = 0.5772156649015329
@@ -164,6 +168,8 @@ class GaussianDetector(_MixtureDetector):
         self.reg_covar = float(reg_covar)
 
     def _new_mixture(self) -> GaussianMixture:
+        from sklearn.mixture import GaussianMixture  # on first use: import cost, issue 18
+
         return GaussianMixture(n_components=1, covariance_type="full", reg_covar=self.reg_covar, random_state=0)
 
 
@@ -206,6 +212,8 @@ class GMMDetector(_MixtureDetector):
         self.reg_covar, self.max_iter, self.tol, self.seed = float(reg_covar), int(max_iter), float(tol), int(seed)
 
     def _new_mixture(self) -> GaussianMixture:
+        from sklearn.mixture import GaussianMixture  # on first use: import cost, issue 18
+
         return GaussianMixture(n_components=self.n_components, covariance_type=self.covariance_type,
                                reg_covar=self.reg_covar, max_iter=self.max_iter, tol=self.tol, n_init=self.n_init,
                                random_state=self.seed)
@@ -249,6 +257,8 @@ class KNNDetector(_ClassicalDetector):
         if x.shape[0] < self.n_neighbors:
             raise ValueError(f"KNNDetector needs at least n_neighbors={self.n_neighbors} transitions, "
                              f"got {x.shape[0]}")
+        from sklearn.neighbors import NearestNeighbors  # on first use: import cost, issue 18
+
         self.points_ = torch.from_numpy(x)
         self.index_ = NearestNeighbors(n_neighbors=self.n_neighbors, algorithm=self.algorithm).fit(x)
 
@@ -378,6 +388,8 @@ class IsolationForestDetector(_ClassicalDetector):
         self.trees_: dict[str, torch.Tensor] | None = None
 
     def _fit_features(self, x: np.ndarray) -> None:
+        from sklearn.ensemble import IsolationForest  # on first use: import cost, issue 18
+
         forest = IsolationForest(n_estimators=self.n_estimators, max_samples=self.max_samples,
                                  random_state=self.seed).fit(x)
         self.trees_ = forest_tensors(forest)

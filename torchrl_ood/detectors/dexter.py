@@ -51,8 +51,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from sklearn.ensemble import IsolationForest
-from sklearn.impute import SimpleImputer
 from tensordict import TensorDict
 
 from torchrl_ood.checkpoint import atomic_writer
@@ -200,6 +198,9 @@ class DEXTER(OODDetector):
         if len(ends) < 2:
             raise ValueError(f"DEXTER needs nominal episodes of at least {self.window} steps (one window each) and "
                              f"at least 2 windows; got {len(ends)}")
+        from sklearn.ensemble import IsolationForest  # on first use: import cost, issue 18
+        from sklearn.impute import SimpleImputer
+
         values = self._features(self._windows(states, ends), cache=True)
         flat = values.reshape(len(values), -1)
         imputer = SimpleImputer(strategy="mean", keep_empty_features=True).fit(np.where(np.isfinite(flat), flat, np.nan))
