@@ -62,7 +62,8 @@ def reference(flags, inits, mode, n=1, m=1):
         if mode == "immediate":
             active = flag
         elif mode == "latch":
-            active = active or flag
+            run = run + 1 if flag and not active else 0
+            active = active or run >= n
         else:
             run = run + 1 if (flag != active) else 0
             if run >= (m if active else n):
@@ -87,6 +88,8 @@ FLAGS = [False, True, False, True, True, False, False, False, True, True, True, 
 @pytest.mark.parametrize("mode,n,m,expected_on", [
     ("immediate", 1, 1, [1, 3, 4, 8, 9, 10]),
     ("latch", 1, 1, list(range(1, 15))),
+    ("latch", 2, 1, list(range(4, 15))),  # the isolated flag at 1 does not latch (issue 18)
+    ("latch", 3, 1, list(range(10, 15))),
     ("hysteresis", 2, 3, [4, 5, 6, 9, 10, 11, 12]),
 ])
 def test_switches_at_exactly_the_expected_steps(mode, n, m, expected_on):

@@ -4,6 +4,8 @@ Own policy (a module with parameters), own env (a raw gymnasium ``GymEnv``, a ba
 ``fit`` spelling and its typos. Each test names, in its docstring, the mutation of the fix that makes it fail.
 """
 import inspect
+import json
+import math
 
 import pytest
 import torch
@@ -11,7 +13,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.envs import GymEnv, SerialEnv
 
-from torchrl_ood import PEDM, KNNDetector, protect
+from torchrl_ood import PEDM, KNNDetector, OODDetector, OODEvalHook, protect
 from torchrl_ood.envs import make_env
 from torchrl_ood.trainers import load_policy, shipped_tasks
 
@@ -91,3 +93,95 @@ def test_protect_with_damping_on_a_batched_env(linear_policy, policy_rollouts):
     assert td["fallback_active"].shape == (2, 30, 1) and td["fallback_active"].any()
     with pytest.raises(TypeError, match="fallback_kwargs configure a stock fallback"):
         protect(make_env("cartpole"), detector, linear_policy, fallback=linear_policy, fallback_kwargs={"gain": 1})
+
+
+class _FlagStep(OODDetector):
+    """Flags exactly transition ``t`` of every episode (a single false alarm); scores the step index otherwise."""
+
+    def __init__(self, t=2):
+        super().__init__()
+        self.t = t
+        self.observation_dim_, self.action_dim_, self.threshold_ = 4, 1, 0.5
+
+    def init_state(self, batch_shape):
+        return torch.zeros(batch_shape, dtype=torch.long)
+
+    def reset_state(self, state, mask):
+        return torch.where(mask, 0, state)
+
+    def _score_step(self, data, state):
+        step = state.reshape(-1)
+        return (step == self.t).float(), state + 1
+
+    def _score(self, data):
+        return torch.zeros(len(data))
+
+
+def _constant(value):
+    return TensorDictModule(lambda o: torch.full((*o.shape[:-1], 1), value), in_keys=["observation"],
+                            out_keys=["action"])
+
+
+def test_eval_hook_early_in_training_logs_no_nan(policy_rollouts):
+    """A young policy (5-6 step cartpole episodes, onsets drawn in [2, 200) before) gets defined metrics.
+
+    Mutation caught: drawing the onsets in [2, horizon) again -> every episode ends before its onset, ``auroc`` /
+    ``flag_rate`` are NaN and ``ood/auroc_mean`` is missing."""
+    data = policy_rollouts.detach()
+    detector = PEDM.fit(data, hidden=(8,), max_epochs=2, progress=False).calibrate(data)
+    hook = OODEvalHook("cartpole", detector, every_n_frames=1, scenarios=["action_offset", "force"], episodes=2)
+    values = hook.evaluate(_constant(0.5))
+    assert values["ood/nominal/return"] < 10  # episodes of a few steps
+    assert all(math.isfinite(v) for v in values.values()), values
+    assert {"ood/action_offset/auroc", "ood/force/flag_rate", "ood/auroc_mean"} <= set(values)
+
+
+def test_eval_hook_warns_and_skips_a_scenario_without_perturbed_steps(policy_rollouts):
+    """A fixed onset after every episode's end: a ``RuntimeWarning``, and no NaN logged.
+
+    Mutation caught: logging ``summarize``'s NaN auroc / flag_rate again, or dropping the warnings."""
+    data = policy_rollouts.detach()
+    detector = PEDM.fit(data, hidden=(8,), max_epochs=2, progress=False).calibrate(data)
+    hook = OODEvalHook("cartpole", detector, every_n_frames=1, scenarios=["force"], episodes=1, injection=150)
+    with pytest.warns(RuntimeWarning, match="'force' episodes ended before the onset") as record:
+        values = hook.evaluate(_constant(0.5))
+    assert any("auroc_mean is not logged" in str(w.message) for w in record)
+    assert "ood/force/auroc" not in values and "ood/auroc_mean" not in values
+    assert all(math.isfinite(v) for v in values.values())
+
+
+def test_shadow_latch_does_not_turn_one_false_alarm_into_a_take_over():
+    """One flagged step at t=2 of a nominal 200-step episode: the hook's default latch (n=3) never takes over;
+    the plain latch (n=1) takes over 197 of 200 steps, as documented.
+
+    Mutation caught: ``FallbackPolicy``'s latch ignoring ``n`` (the pre-issue-18 latch), or the hook's default
+    back to ``n=1``: the nominal fallback rate jumps to ~0.99."""
+    balance = TensorDictModule(lambda o: (o * torch.tensor([1.0, 10.0, 1.0, 1.0])).sum(-1, keepdim=True).clamp(-3, 3),
+                               in_keys=["observation"], out_keys=["action"])
+    values = OODEvalHook("cartpole", _FlagStep(2), every_n_frames=1, scenarios=[], episodes=1).evaluate(balance)
+    assert values["ood/nominal/false_alarm_rate"] == pytest.approx(1 / 200)
+    assert values["ood/nominal/fallback_rate"] == 0.0
+    plain = OODEvalHook("cartpole", _FlagStep(2), every_n_frames=1, scenarios=[], episodes=1, n=1).evaluate(balance)
+    assert plain["ood/nominal/fallback_rate"] == pytest.approx(197 / 200)
+
+
+def test_td3_trainer_passes_the_ood_eval_options_and_a_young_policy_gets_defined_metrics(tmp_path):
+    """``train-policy --ood-eval-every ... --ood-eval-hidden 8 --ood-eval-scenarios force --ood-eval-episodes 1``.
+
+    Mutation caught: the trainer building the hook without these options (the task's 3x500 PEDM, nine scenarios:
+    the run takes minutes, the logged scenarios differ) or onsets drawn in [2, 200) (NaN ``auroc``)."""
+    from torchrl_ood.trainers import td3
+
+    out = tmp_path / "run"
+    argv = ["train-policy", "--task", "cartpole", "--frames", "100", "--hidden", "8", "--logger", "csv",
+            "--no-progress", "--out", str(out), "--ood-eval-every", "100", "--ood-eval-hidden", "8",
+            "--ood-eval-scenarios", "force", "--ood-eval-episodes", "1"]
+    assert td3.main(argv) == 0
+    config = json.loads((out / "config.json").read_text())
+    assert (config["ood_eval_hidden"], config["ood_eval_scenarios"], config["ood_eval_episodes"]) == ([8], ["force"], 1)
+    scalars = next((out / "logs").rglob("scalars"))
+    logged = {str(p.relative_to(scalars).with_suffix("")): p.read_text() for p in (scalars / "ood").rglob("*.csv")}
+    assert {"ood/force/auroc", "ood/force/flag_rate", "ood/auroc_mean", "ood/nominal/fallback_rate"} <= set(logged)
+    assert not any(k.startswith("ood/") and k.split("/")[1] not in ("nominal", "force", "auroc_mean") for k in logged)
+    values = [float(line.split(",")[-1]) for text in logged.values() for line in text.splitlines() if line.strip()]
+    assert values and all(math.isfinite(v) for v in values), logged

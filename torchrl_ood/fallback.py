@@ -8,7 +8,10 @@ and ``"fallback_switched"`` (bool [*B, 1], the sub-env changed hands at this ste
 Modes (per sub-env):
 
 - ``"immediate"``: the fallback acts on exactly the flagged steps.
-- ``"latch"``: from the first flagged step until the sub-env's episode restarts.
+- ``"latch"``: from the ``n``-th consecutive flagged step (``n = 1``: the first flag) until the sub-env's episode
+  restarts. With a per-step threshold every nominal episode long enough holds some false alarm (a 0.7 % per-step
+  rate flags 99.9 % of 1000-step episodes), so a plain latch hands most nominal episodes over: confirm with
+  ``n > 1``, or calibrate per episode.
 - ``"hysteresis"``: switch to the fallback on the ``n``-th consecutive flagged step, back to the primary on the
   ``m``-th consecutive clear step (``n = m = 1`` is ``"immediate"``).
 
@@ -270,7 +273,7 @@ class FallbackPolicy(TensorDictModuleBase):
         primary: the policy to protect (a TorchRL policy module writing ``action_key``).
         fallback: the policy that takes over (a stock fallback or any TorchRL policy).
         mode: ``"immediate"``, ``"latch"`` or ``"hysteresis"``.
-        n: hysteresis: consecutive flagged steps before switching to the fallback.
+        n: latch and hysteresis: consecutive flagged steps before switching to the fallback.
         m: hysteresis: consecutive clear steps before switching back.
         on_switch: called with the step's tensordict whenever a sub-env switches (either way); the tensordict
             holds ``"fallback_active"`` and ``"fallback_switched"`` (which sub-envs switched).
@@ -379,7 +382,8 @@ class FallbackPolicy(TensorDictModuleBase):
         if self.mode == "immediate":
             active = flag
         elif self.mode == "latch":
-            active = before | flag
+            self._run = torch.where(flag & ~before, self._run + 1, 0)
+            active = before | (self._run >= self.n)
         else:
             # count the run that could flip the state: flags while on the primary, clear steps while on the fallback
             toward = torch.where(before, ~flag, flag)

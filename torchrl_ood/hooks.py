@@ -13,6 +13,15 @@ count as step:
 With ``fallback=None`` (default) the guard runs in shadow mode: actions are the policy's own, so AUROC is the
 open-loop detection quality of the paper's protocol, and the fallback rate says how often a fallback *would*
 have taken over. With a fallback the episodes are closed-loop (the fallback's actions shape the scored states).
+The default guard is a latch confirmed by ``n=3`` consecutive flags: a plain latch (``n=1``) turns the first
+isolated false alarm of a nominal episode into a take-over of the rest of it (a 0.7 % per-step false-alarm rate
+gave an 87 % nominal fallback rate).
+
+Young policies end episodes early. With ``task=`` and no fixed ``injection``, each scenario's onsets are drawn in
+``[2, L)``, ``L`` the shortest nominal episode of this evaluation (at most the task's horizon), so perturbed
+episodes as long as the nominal ones contain perturbed steps. A scenario whose episodes still end before the
+onset has no perturbed step: its ``auroc`` and ``flag_rate`` are undefined, are not logged, and a
+``RuntimeWarning`` says so (as it does when ``auroc_mean`` has no scenario to average).
 
 The detector is a fitted :class:`~torchrl_ood.detectors.base.OODDetector`, or a callable ``nominal -> fitted
 detector`` (e.g. :func:`pedm_refitter`) that is refitted on fresh nominal episodes of the current policy at every
@@ -33,6 +42,7 @@ Example:
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Callable
 
 import torch
@@ -43,6 +53,7 @@ from torchrl_ood import metrics
 from torchrl_ood.detectors.base import OODDetector
 from torchrl_ood.evaluation import collect_episodes, run_episode, split_episodes
 from torchrl_ood.fallback import protect
+from torchrl_ood.transforms import InjectionSchedule
 
 
 def pedm_refitter(task: str, validation_episodes: int = 1, rule: str = "max", max_epochs: int = 20,
@@ -110,8 +121,8 @@ class OODEvalHook:
         policy: the policy to evaluate; may also be passed per call (or taken from the trainer's collector).
         fallback, mode, n, m: the guard (see :func:`torchrl_ood.fallback.protect`); ``fallback=None``: shadow mode.
         severity: scenario severity for ``task``.
-        injection: onset step of the perturbation for ``task`` (default: drawn per episode, the paper's protocol;
-            fix it early when episodes of a young policy are short).
+        injection: onset step of the perturbation for ``task`` (default: drawn per episode in ``[2, L)``, ``L`` the
+            shortest nominal episode of the evaluation, see the module docstring).
         fit_episodes: nominal episodes collected for a refitted detector (at least 3: PEDM holds out episodes).
         max_steps: episode length cap (default: the task's horizon).
         prefix: logged names start with ``"<prefix>/"``.
@@ -128,7 +139,7 @@ class OODEvalHook:
 
     def __init__(self, task: str | None = None, detector=None, every_n_frames: int = 10_000, scenarios=None,
                  episodes: int = 2, logger=None, *, env_factory: Callable[[str | None, int], EnvBase] | None = None,
-                 policy=None, fallback=None, mode: str = "latch", n: int = 1, m: int = 1, severity: str = "severe",
+                 policy=None, fallback=None, mode: str = "latch", n: int = 3, m: int = 1, severity: str = "severe",
                  injection: int | None = None, fit_episodes: int = 5, max_steps: int | None = None,
                  prefix: str = "ood", seed: int = 0, start_frames: int = 0):
         if detector is None:
@@ -146,8 +157,13 @@ class OODEvalHook:
             horizon = get_task(task).horizon
             if scenarios is None:
                 scenarios = [s.scenario for s in list_scenarios(task, severity=severity)]
-            def env_factory(scenario, seed):
-                return make_env(task, scenario, severity, seed=seed, injection=None if scenario is None else injection)
+            def env_factory(scenario, seed, onset_horizon=horizon):
+                onset = injection
+                if scenario is None:
+                    onset = None
+                elif onset is None:  # drawn within the episodes the current policy reaches
+                    onset = InjectionSchedule(low=2, horizon=max(3, min(horizon, onset_horizon)), seed=seed)
+                return make_env(task, scenario, severity, seed=seed, injection=onset)
 
             max_steps = max_steps or horizon
         self.task, self.detector, self.every_n_frames = task, detector, int(every_n_frames)
@@ -184,19 +200,31 @@ class OODEvalHook:
                                            self.max_steps)
                 with torch.enable_grad():
                     detector = detector(nominal)
-            values = {}
+            values, onset_horizon = {}, None
             for i, scenario in enumerate([None, *self.scenarios]):
-                env, guarded = protect(self.env_factory(scenario, seed + 1 + i), detector, policy, **self.guard)
+                extra = {} if onset_horizon is None or self.task is None else {"onset_horizon": onset_horizon}
+                env, guarded = protect(self.env_factory(scenario, seed + 1 + i, **extra), detector, policy,
+                                       **self.guard)
                 runs = [run_episode(env, guarded, self.max_steps) for _ in range(self.episodes)]
                 stats = summarize(runs)
-                name = scenario or "nominal"
-                keep = ("false_alarm_rate", "fallback_rate", "return") if scenario is None else \
-                    ("auroc", "flag_rate", "fallback_rate", "return")
-                values.update({f"{self.prefix}/{name}/{k}": stats[k] for k in keep})
-        aurocs = [values[f"{self.prefix}/{s}/auroc"] for s in self.scenarios]
+                if scenario is None:
+                    onset_horizon = min(r.numel() for r in runs)
+                    keep = ("false_alarm_rate", "fallback_rate", "return")
+                elif math.isnan(stats["flag_rate"]):
+                    warnings.warn(f"OODEvalHook at step {step}: the {scenario!r} episodes ended before the onset "
+                                  f"(episode lengths {[r.numel() for r in runs]}): no perturbed step, so its auroc "
+                                  "and flag_rate are undefined and not logged", RuntimeWarning, stacklevel=2)
+                    keep = ("fallback_rate", "return")
+                else:
+                    keep = ("auroc", "flag_rate", "fallback_rate", "return")
+                values.update({f"{self.prefix}/{scenario or 'nominal'}/{k}": stats[k] for k in keep})
+        aurocs = [values.get(f"{self.prefix}/{s}/auroc", math.nan) for s in self.scenarios]
         aurocs = [a for a in aurocs if not math.isnan(a)]
         if aurocs:
             values[f"{self.prefix}/auroc_mean"] = sum(aurocs) / len(aurocs)
+        elif self.scenarios:
+            warnings.warn(f"OODEvalHook at step {step}: no scenario has a defined auroc, {self.prefix}/auroc_mean "
+                          "is not logged", RuntimeWarning, stacklevel=2)
         if self.logger is not None:
             for key, value in values.items():
                 self.logger.log_scalar(key, value, step=step)

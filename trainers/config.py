@@ -86,6 +86,15 @@ class TD3Config:
     """Frames between two OOD evaluations of the actor (``torchrl_ood.hooks.OODEvalHook``: PEDM refitted on the
     current actor's nominal episodes, every severe scenario of the task, fallback in shadow mode), logged under
     ``ood/...``; 0 (default) = off."""
+    ood_eval_hidden: list[int] | None = None
+    """Hidden widths of the refitted PEDM (default: the task's, ``get_task(task).pedm_kwargs()``); small widths
+    keep frequent evaluations cheap."""
+    ood_eval_scenarios: list[str] | None = None
+    """Scenarios of each OOD evaluation (default: every severe scenario of the task)."""
+    ood_eval_episodes: int = 2
+    """Monitored episodes per env version (nominal and each scenario) of each OOD evaluation."""
+    ood_eval_onset: int | None = None
+    """Fixed onset step of the perturbations (default: drawn within the current policy's nominal episode length)."""
     tags: dict[str, Any] = field(default_factory=dict)
     """Free-form notes stored with the config."""
 
@@ -144,6 +153,9 @@ class TD3Config:
             raise ValueError(f"init_random_frames must be >= 0, got {self.init_random_frames}")
         if self.ood_eval_every < 0:
             raise ValueError(f"ood_eval_every must be >= 0 (0 = off), got {self.ood_eval_every}")
+        if self.ood_eval_episodes < 1 or (self.ood_eval_onset is not None and self.ood_eval_onset < 0):
+            raise ValueError(f"ood_eval_episodes must be >= 1 and ood_eval_onset >= 0, got {self.ood_eval_episodes}, "
+                             f"{self.ood_eval_onset}")
         if self.logger not in ("csv", "tensorboard", "none"):
             raise ValueError(f"logger must be 'csv', 'tensorboard' or 'none', got {self.logger!r}")
         if self.max_minutes is not None and self.max_minutes <= 0:

@@ -276,8 +276,11 @@ def train(config: TD3Config, resume: bool = False) -> TD3Result:
     if cfg.ood_eval_every:
         from torchrl_ood.hooks import OODEvalHook, pedm_refitter
 
-        ood_hook = OODEvalHook(cfg.task, pedm_refitter(cfg.task), every_n_frames=cfg.ood_eval_every, logger=logger,
-                               seed=cfg.seed + 20_000, start_frames=frames)
+        size = {} if cfg.ood_eval_hidden is None else {"hidden": tuple(cfg.ood_eval_hidden)}
+        ood_hook = OODEvalHook(cfg.task, pedm_refitter(cfg.task, **size), every_n_frames=cfg.ood_eval_every,
+                               scenarios=cfg.ood_eval_scenarios, episodes=cfg.ood_eval_episodes,
+                               injection=cfg.ood_eval_onset, logger=logger, seed=cfg.seed + 20_000,
+                               start_frames=frames)
 
     def checkpoint() -> None:
         _atomic_torch_save({
@@ -459,6 +462,8 @@ def _make_logger(cfg: TD3Config, run_dir: Path):
 def _cmd_train(args) -> int:
     overrides = {"total_frames": args.frames, "max_minutes": args.max_minutes, "seed": args.seed,
                  "num_threads": args.threads, "logger": args.logger, "ood_eval_every": args.ood_eval_every,
+                 "ood_eval_hidden": args.ood_eval_hidden, "ood_eval_scenarios": args.ood_eval_scenarios,
+                 "ood_eval_episodes": args.ood_eval_episodes, "ood_eval_onset": args.ood_eval_onset,
                  "hidden_sizes": tuple(args.hidden) if args.hidden else None}
     out = args.out or f"runs/td3-{args.task}-s{args.seed if args.seed is not None else 0}"
     saved = Path(out) / "config.json"
@@ -494,6 +499,13 @@ def register_cli(subparsers) -> None:
     p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt if present")
     p.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
     p.add_argument("--ood-eval-every", type=int, default=None, help="frames between OOD evaluations (0/unset: off)")
+    p.add_argument("--ood-eval-hidden", type=int, nargs="+", default=None, metavar="WIDTH",
+                   help="hidden widths of the refitted PEDM (default: the task's)")
+    p.add_argument("--ood-eval-scenarios", nargs="+", default=None, metavar="SCENARIO",
+                   help="scenarios of each OOD evaluation (default: every severe one of the task)")
+    p.add_argument("--ood-eval-episodes", type=int, default=None, help="episodes per env version (default 2)")
+    p.add_argument("--ood-eval-onset", type=int, default=None,
+                   help="fixed onset step (default: drawn within the policy's nominal episode length)")
     p.set_defaults(func=_cmd_train)
     try:
         from torchrl_ood.trainers import bench
