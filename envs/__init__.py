@@ -1,5 +1,6 @@
 """The task suite: tasks, horizons and perturbation scenarios (installed as ``torchrl_ood.envs``)."""
-from torchrl_ood.envs.scenarios import SCENARIOS, Scenario, get_scenario, list_scenarios
+from torchrl_ood.envs.scenarios import SCENARIOS, ARNoiseScenario, Scenario, get_ar_scenario, get_scenario, list_scenarios
 from torchrl_ood.envs.tasks import TASKS, Task, get_task, make_env
 
-__all__ = ["TASKS", "Task", "get_task", "make_env", "SCENARIOS", "Scenario", "get_scenario", "list_scenarios"]
+__all__ = ["TASKS", "Task", "get_task", "make_env", "SCENARIOS", "Scenario", "get_scenario", "list_scenarios",
+           "ARNoiseScenario", "get_ar_scenario"]

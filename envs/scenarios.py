@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from torchrl.envs import Transform
 
 from torchrl_ood.envs.tasks import get_task
+from torchrl_ood.transforms.ar_noise import ARObservationNoise, ARStateNoise
 from torchrl_ood.transforms.perturbations import (
     ActionFactor,
     ActionNoise,
@@ -177,6 +178,83 @@ def get_scenario(task: str, scenario: str, severity: str = "severe") -> Scenario
             f"unknown severity {severity!r} for {task}/{scenario}; valid severities: {', '.join(levels)}"
         )
     return SCENARIOS[task, scenario, severity]
+
+
+# ---- time-correlated noise (DEXTER's ARNO / ARNS / ARTS) ------------------------------------------------------
+AR_MODES = ("arno", "arns", "arts")
+AR_LAGS = {"lag1": (1.0, 0.0), "lag2": (0.0, 1.0)}  # times the task's phi (0.95 or -0.95)
+AR_STRENGTHS = ("light", "medium", "strong")
+# DEXTER's strengths (light, medium, strong) per task and mode, with the per-dimension scale they multiply.
+# cartpole: DEXTER's CartPole per-dimension scales, reordered to InvertedPendulum-v5's observation (x, theta, x_dot,
+#   theta_dot) and state (qpos x, theta; qvel x_dot, theta_dot); phi = +0.95 (DEXTER's discrete envs negate the
+#   configured 0.95 before ArmaProcess).
+# reacher: no per-dimension scale (DEXTER's Reacher); ARNS on the two joint angles (not the target's position);
+#   phi = -0.95 (DEXTER's continuous env passes 0.95 to ArmaProcess unchanged).
+# halfcheetah (not in DEXTER): Reacher's strengths times the nominal standard deviation of each observation
+#   dimension (shipped TD3 policy, 3 x 1000 steps, seed 0); ARNS on the 8 observed qpos coordinates (rootz, rooty and
+#   the 6 joints; rootx is not observed and moves nothing), scaled by the std of their observations; phi = +0.95.
+_CHEETAH_STD = (0.06, 0.153, 0.474, 0.318, 0.326, 0.264, 0.522, 0.328, 1.222, 0.832, 2.096, 9.442, 7.42, 10.276,
+                8.161, 16.193, 8.186)
+_AR = {
+    "cartpole": dict(phi=0.95, arno=((1.5, 5.0, 7.0), (0.1875, 0.0625, 0.125, 0.1)),
+                     arns=((1.0, 10.0, 17.5), (0.00625, 0.0015, 0.01125, 0.0125)), arts=((1.0,) * 3, (1.0,))),
+    "reacher": dict(phi=-0.95, arno=((0.4, 0.6, 2.0), (1.0,)), arns=((0.1, 0.15, 0.17), (1.0, 1.0, 0.0, 0.0))),
+    "halfcheetah": dict(phi=0.95, arno=((0.4, 0.6, 2.0), _CHEETAH_STD),
+                        arns=((0.1, 0.15, 0.17), (0.0,) + _CHEETAH_STD[:8])),
+}
+
+
+@dataclass(frozen=True)
+class ARNoiseScenario:
+    """One time-correlated-noise scenario: white noise of the strength before the onset, AR noise after it.
+
+    Attributes:
+        task, mode (``"arno"``, ``"arns"``, ``"arts"``), lag (``"lag1"``, ``"lag2"``), strength (``"light"``,
+        ``"medium"``, ``"strong"``); ``coefficients`` (phi) and ``scale`` (per dimension) of the transform.
+
+    Example:
+        >>> s = get_ar_scenario("reacher", "arno", "lag2", "light")
+        >>> s.coefficients, s.scale[:2]
+        ((0.0, -0.95), (0.4,))
+    """
+
+    task: str
+    mode: str
+    lag: str
+    strength: str
+    coefficients: tuple
+    scale: tuple
+
+    @property
+    def name(self) -> str:
+        return f"{self.mode}-{self.lag}-{self.strength}"
+
+    def build(self, schedule: InjectionSchedule | None = None, seed: int | None = None):
+        """The transform; the detectors' nominal data: ``schedule=InjectionSchedule(step=<beyond the horizon>)``."""
+        if self.mode == "arns":
+            return ARStateNoise(self.coefficients, self.scale, seed=seed, schedule=schedule)
+        return ARObservationNoise(self.coefficients, self.scale, replace=self.mode == "arts", seed=seed,
+                                  schedule=schedule)
+
+
+def get_ar_scenario(task: str, mode: str, lag: str, strength: str = "medium") -> ARNoiseScenario:
+    """The AR-noise scenario of ``task``; unknown names raise ``ValueError`` listing the valid ones.
+
+    Example:
+        >>> get_ar_scenario("halfcheetah", "arns", "lag1", "strong").scale[:3]  # 0.17 x nominal std; rootx 0
+        (0.0, 0.0102, 0.02601)
+    """
+    if task not in _AR:
+        raise ValueError(f"no AR-noise scenarios for task {task!r}; tasks: {', '.join(_AR)}")
+    for name, value, valid in (("mode", mode, [m for m in AR_MODES if m in _AR[task]]), ("lag", lag, list(AR_LAGS)),
+                               ("strength", strength, list(AR_STRENGTHS))):
+        if value not in valid:
+            raise ValueError(f"unknown {name} {value!r} for {task}; valid: {', '.join(valid)}")
+    strengths, unit = _AR[task][mode]
+    level = strengths[AR_STRENGTHS.index(strength)]
+    phi = tuple(round(_AR[task]["phi"] * c, 6) + 0.0 for c in AR_LAGS[lag])
+    phi = phi[:1] if lag == "lag1" else phi
+    return ARNoiseScenario(task, mode, lag, strength, phi, tuple(round(level * u, 6) for u in unit))
 
 
 def trajectory_deviation(scenario: Scenario, steps: int = 50, seed: int = 0) -> float:

@@ -15,6 +15,7 @@ _COMMAND_MODULES = [
     "torchrl_ood.demo",
     "torchrl_ood.detectors.bench_pedm",
     "torchrl_ood.benchmark.cli",
+    "torchrl_ood.benchmark.dexter_bench",
     "torchrl_ood.trainers.td3",
     "torchrl_ood.envs.scenarios",
     "torchrl_ood.fallback_eval",

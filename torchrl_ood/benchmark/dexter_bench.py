@@ -1,0 +1,284 @@
+"""``torchrl-ood bench-dexter``: DEXTER, DEXTER+C, the episode baseline and the package's detectors on DEXTER's
+time-correlated-noise scenarios and on the paper's severe scenarios, at a 5 % per-episode false-alarm budget.
+
+For every task and *group* (an AR-noise mode and strength, or ``clean`` for the paper's scenarios) the run collects
+with the task's shipped policy: ``fit`` nominal episodes (the detectors' training data), ``std`` nominal episodes
+(the reference mean / spread of the CUSUM detectors), ``cal`` nominal episodes (every threshold), and the test
+conditions (lag-1 / lag-2 AR noise; the five severe semantic scenarios), onsets drawn uniformly in
+[5, horizon - 5). In an AR group the nominal episodes carry white noise of the group's strength (DEXTER's
+protocol: detectors train on uncorrelated noise of the same strength). Every detector's threshold is the one that
+at most 5 % of the ``cal`` episodes ever exceed (the conformal rank of the per-episode maxima; with 20 episodes, their
+maximum). Per (condition, detector) a row records AUROC over all steps (ours, and DEXTER's way, max(AUROC,
+1 - AUROC)), the share of perturbed episodes detected at or after the onset, the median delay, the share of test
+episodes with a false alarm before the onset, and the detector's mean per-step cost online (``score_step``, one
+sub-env, one thread, measured in the same run on one ``cal`` episode).
+
+Episodes, fitted detectors, DEXTER's features and the rows are cached under the output directory, so an
+interrupted run resumes; ``--export`` writes the committed data file (``docs/data/dexter.json``) that
+:func:`render` turns into the results section of docs/dexter.md.
+
+Example:
+    >>> spec = group_spec("reacher", "arno-light")
+    >>> spec["conditions"]
+    ['arno-lag1-light', 'arno-lag2-light']
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import datetime
+import hashlib
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import TransformedEnv
+
+from torchrl_ood import metrics
+from torchrl_ood.detectors.base import OODDetector
+from torchrl_ood.detectors.classical import KNNDetector
+from torchrl_ood.detectors.dexter import DEXTER, DEXTERCusum
+from torchrl_ood.detectors.episode_summary import EpisodeMeanRBF
+from torchrl_ood.detectors.pedm import PEDM
+from torchrl_ood.detectors.sequential import SequentialDetector
+from torchrl_ood.envs import get_ar_scenario, get_task, make_env
+from torchrl_ood.evaluation import collect_episodes
+from torchrl_ood.trainers.loader import POLICY_DIR, load_policy
+from torchrl_ood.transforms import InjectionSchedule
+
+SEVERE = ("body_mass", "action_factor", "action_offset", "action_noise", "force")
+DETECTORS = ("PEDM", "PEDM+CUSUM", "KNN+", "DEXTER", "DEXTER+C", "EpisodeMeanRBF")
+FALSE_ALARM = 0.05
+_NEVER = 10**9  # an onset beyond every horizon: the nominal episodes of an AR group carry white noise only
+
+
+def group_spec(task: str, group: str) -> dict:
+    """The conditions of a group: ``"clean"`` (the paper's severe scenarios) or ``"MODE-STRENGTH"``."""
+    if group == "clean":
+        return {"conditions": [f"{s}-severe" for s in SEVERE]}
+    mode, strength = group.split("-")
+    return {"conditions": [get_ar_scenario(task, mode, lag, strength).name for lag in ("lag1", "lag2")]}
+
+
+def _env(task: str, group: str, condition: str | None, seed: int):
+    """The env of a nominal (``condition=None``) or test episode batch of ``group``."""
+    horizon = get_task(task).horizon
+    onsets = InjectionSchedule(low=5, horizon=horizon - 5, seed=seed)
+    if group == "clean":
+        if condition is None:
+            return make_env(task, seed=seed)
+        return make_env(task, condition.rsplit("-", 1)[0], "severe", seed=seed, injection=onsets)
+    mode, strength = group.split("-")
+    lag = "lag1" if condition is None else condition.split("-")[1]
+    scenario = get_ar_scenario(task, mode, lag, strength)
+    schedule = InjectionSchedule(step=_NEVER) if condition is None else onsets
+    return TransformedEnv(make_env(task, seed=seed), scenario.build(schedule, seed=seed), auto_unwrap=False)
+
+
+class _Run:
+    """Cached episodes, models and rows of one output directory."""
+
+    def __init__(self, root: Path, config: dict):
+        self.root, self.config = Path(root), config
+        self.root.mkdir(parents=True, exist_ok=True)
+
+    def episodes(self, task: str, group: str, name: str, condition: str | None, n: int, seed: int) -> TensorDictBase:
+        path = self.root / "episodes" / task / group / f"{name}.pt"
+        if path.is_file():
+            return torch.load(path, weights_only=False)
+        env = _env(task, group, condition, seed)
+        with torch.no_grad():
+            data = collect_episodes(env, load_policy(task, env=env), n, get_task(task).horizon)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        torch.save(data, path)
+        return data
+
+    def model(self, task: str, group: str, name: str, build) -> OODDetector:
+        path = self.root / "models" / task / group / f"{name}.safetensors"
+        if path.is_file():
+            return OODDetector.load(path)
+        detector = build()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        detector.save(path)
+        return detector
+
+
+def _detectors(run: _Run, task: str, group: str, fit: TensorDictBase, std: TensorDictBase) -> dict:
+    seed, cache = run.config["seed"], str(run.root / "features")
+    pedm_kwargs = {**get_task(task).pedm_kwargs(), "seed": seed, "progress": False, **run.config["pedm"]}
+    pedm = run.model(task, group, "PEDM", lambda: PEDM.fit(fit, **pedm_kwargs))
+    dexter = run.model(task, group, "DEXTER", lambda: DEXTER.fit(fit, features=run.config["features"],
+                                                                   feature_cache=cache))
+    return {
+        "PEDM": pedm,
+        "PEDM+CUSUM": run.model(task, group, "PEDM+CUSUM",
+                                lambda: SequentialDetector(copy.deepcopy(pedm), "cusum", drift=0.5).fit(std)),
+        "KNN+": run.model(task, group, "KNN+", lambda: KNNDetector.fit(fit, n_neighbors=1, features="transition")),
+        "DEXTER": dexter,
+        "DEXTER+C": run.model(task, group, "DEXTER+C", lambda: DEXTERCusum(copy.deepcopy(dexter)).fit(std)),
+        "EpisodeMeanRBF": run.model(task, group, "EpisodeMeanRBF", lambda: EpisodeMeanRBF.fit(fit, seed=seed)),
+    }
+
+
+def _per_episode(data: TensorDictBase, values: torch.Tensor) -> list[torch.Tensor]:
+    _, counts = torch.unique_consecutive(data["collector", "traj_ids"], return_counts=True)
+    return list(values.reshape(-1).split(counts.tolist()))
+
+
+def episode_threshold(maxima: torch.Tensor, rate: float = FALSE_ALARM) -> float:
+    """The smallest threshold that at most ``rate`` of new nominal episodes exceed (conformal rank of the maxima).
+
+    Example:
+        >>> episode_threshold(torch.arange(20.0))  # 20 episodes, 5 %: their maximum
+        19.0
+    """
+    n = maxima.numel()
+    rank = min(n, math.ceil((n + 1) * (1 - rate)))
+    return float(torch.sort(maxima.double()).values[rank - 1])
+
+
+def step_cost_ms(detector: OODDetector, episode: TensorDictBase) -> float:
+    """Mean wall-clock ms of ``score_step`` per step over ``episode`` (one sub-env), state carried as online."""
+    state = detector.init_state(torch.Size([1]))
+    obs, act, nxt = episode["observation"], episode["action"], episode["next", "observation"]
+    started = time.perf_counter()
+    for t in range(len(obs)):
+        _, state = detector.score_step(obs[t : t + 1], act[t : t + 1], nxt[t : t + 1], state)
+    return 1e3 * (time.perf_counter() - started) / len(obs)
+
+
+def _row(scores: list, labels: list, threshold: float) -> dict:
+    pooled_s, pooled_y = torch.cat(scores), torch.cat(labels).bool()
+    onsets = [int(y.nonzero()[0]) if y.any() else None for y in labels]
+    auroc = metrics.auroc(pooled_s, pooled_y) if pooled_y.any() and not pooled_y.all() else float("nan")
+    stats = metrics.episode_alarm_stats([s > threshold for s in scores], onsets)
+    return {"auroc": auroc, "auroc_dexter": max(auroc, 1 - auroc), "detected": stats["detected_share"],
+            "median_delay": stats["median_delay"], "false_alarm": stats["false_alarm_episodes"],
+            "episodes": len(scores), "perturbed": sum(o is not None for o in onsets)}
+
+
+def run_group(run: _Run, task: str, group: str) -> list[dict]:
+    """Rows of one (task, group); cached per condition."""
+    out_path = run.root / "rows" / task / f"{group}.json"
+    if out_path.is_file():
+        return json.loads(out_path.read_text())
+    n = dict(zip(("fit", "std", "cal", "test"), run.config["episodes"].get(task, run.config["episodes"]["default"])))
+    seed = run.config["seed"]
+    fit = run.episodes(task, group, "fit", None, n["fit"], seed)
+    std = run.episodes(task, group, "std", None, n["std"], seed + 1)
+    cal = run.episodes(task, group, "cal", None, n["cal"], seed + 2)
+    detectors = _detectors(run, task, group, fit, std)
+    thresholds = {name: episode_threshold(torch.stack([s.max() for s in _per_episode(cal, d.score(cal))]))
+                  for name, d in detectors.items()}
+    first_cal = cal[cal["collector", "traj_ids"] == cal["collector", "traj_ids"][0]]
+    costs = {name: step_cost_ms(d, first_cal) for name, d in detectors.items()}
+    rows = []
+    for i, condition in enumerate(group_spec(task, group)["conditions"]):
+        test = run.episodes(task, group, condition, condition, n["test"], seed + 10 + i)
+        labels = _per_episode(test, test["next", "ood_label"].float())
+        for name, detector in detectors.items():
+            row = _row(_per_episode(test, detector.score(test)), labels, thresholds[name])
+            rows.append({"task": task, "group": group, "condition": condition, "detector": name,
+                         "cost_ms": costs[name], **row})
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    out_path.write_text(json.dumps(rows))
+    return rows
+
+
+def policy_hashes(tasks: list[str]) -> dict:
+    return {t: hashlib.sha256((POLICY_DIR / f"{t}.safetensors").read_bytes()).hexdigest() for t in tasks}
+
+
+# ------------------------------------------------------------------------------------------------- the page
+def _fmt(value, digits=2) -> str:
+    return "–" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
+
+
+def render(data: dict) -> str:
+    """Markdown tables of a ``bench-dexter --export`` data file: one table per task and group."""
+    rows = data["rows"]
+    detectors = list(dict.fromkeys(r["detector"] for r in rows))
+    lines = [f"Run: `{data['command']}` on {data['machine']}, {data['date']}. Seeds {data['seeds']}. "
+             f"Episodes per task (fit / std / cal / test): "
+             + "; ".join(f"{t} {' / '.join(map(str, e))}" for t, e in data["config"]["episodes"].items())
+             + f". DEXTER features: {data['config']['features']}; PEDM: {data['config']['pedm']}.", ""]
+    for task, group in dict.fromkeys((r["task"], r["group"]) for r in rows):
+        sub = [r for r in rows if r["task"] == task and r["group"] == group]
+        lines += [f"**{task}, {group}** — AUROC (DEXTER's max(AUROC, 1 − AUROC)) / detected share / median delay "
+                  "(steps) at 5 % per-episode false alarms on held-out nominal episodes", "",
+                  "| condition | " + " | ".join(detectors) + " |", "|---" * (len(detectors) + 1) + "|"]
+        for condition in dict.fromkeys(r["condition"] for r in sub):
+            cells = {r["detector"]: r for r in sub if r["condition"] == condition}
+            lines.append(f"| {condition} | " + " | ".join(
+                f"{_fmt(c['auroc'])} ({_fmt(c['auroc_dexter'])}) / {_fmt(c['detected'])} / {_fmt(c['median_delay'], 0)}"
+                if (c := cells.get(d)) else "–" for d in detectors) + " |")
+        lines.append("| false alarms before onset (test) | " + " | ".join(
+            _fmt(sum(r["false_alarm"] for r in sub if r["detector"] == d) / max(1, len(group_spec(task, group)["conditions"])))
+            for d in detectors) + " |")
+        lines.append("| cost per step (ms) | " + " | ".join(
+            _fmt(next(r["cost_ms"] for r in sub if r["detector"] == d), 3) for d in detectors) + " |")
+        lines.append("")
+    return "\n".join(lines).rstrip() + "\n"
+
+
+# ------------------------------------------------------------------------------------------------- CLI
+def _cmd(args) -> int:
+    torch.set_num_threads(1)
+    args.command = args.command or "torchrl-ood " + " ".join(sys.argv[1:])
+    config = {"episodes": {"default": args.episodes, "halfcheetah": args.episodes_halfcheetah}, "seed": args.seed,
+              "features": args.features, "pedm": {"max_epochs": args.pedm_epochs}}
+    root = Path(args.out)
+    stored = root / "config.json"
+    if stored.is_file() and json.loads(stored.read_text()) != config:
+        raise SystemExit(f"{root} holds a run with another configuration ({stored}); use another --out")
+    root.mkdir(parents=True, exist_ok=True)
+    stored.write_text(json.dumps(config))
+    run = _Run(root, config)
+    for task in args.tasks:
+        for group in args.groups:
+            if group != "clean" and group.split("-")[0] not in _modes(task):
+                continue
+            rows = run_group(run, task, group)
+            print(f"{task} {group}: {len(rows)} rows", flush=True)
+    if args.export:
+        rows = [r for path in sorted((root / "rows").glob("*/*.json")) for r in json.loads(path.read_text())]
+        tasks = sorted({r["task"] for r in rows})
+        data = {"command": args.command, "machine": args.machine, "date": datetime.date.today().isoformat(),
+                "config": config, "seeds": [args.seed], "policies": policy_hashes(tasks),
+                "renderer": "torchrl_ood.benchmark.dexter_bench:render", "rows": rows}
+        Path(args.export).write_text(json.dumps(data, indent=1) + "\n")
+    return 0
+
+
+def _modes(task: str) -> list[str]:
+    modes = []
+    for mode in ("arno", "arns", "arts"):
+        try:
+            get_ar_scenario(task, mode, "lag1")
+            modes.append(mode)
+        except ValueError:
+            pass
+    return modes
+
+
+def register_cli(subparsers) -> None:
+    """Add ``torchrl-ood bench-dexter``."""
+    p = subparsers.add_parser("bench-dexter", help="DEXTER and the package's detectors on AR-noise and severe scenarios",
+                              description=__doc__.splitlines()[0])
+    p.add_argument("--out", default="/work/runs/dexter", help="cache directory (episodes, models, features, rows)")
+    p.add_argument("--tasks", nargs="+", default=["cartpole", "reacher", "halfcheetah"])
+    p.add_argument("--groups", nargs="+", default=["clean", "arno-light", "arns-light"],
+                   help="'clean' (the paper's severe scenarios) and AR groups MODE-STRENGTH")
+    p.add_argument("--episodes", nargs=4, type=int, default=[20, 10, 20, 20], metavar=("FIT", "STD", "CAL", "TEST"))
+    p.add_argument("--episodes-halfcheetah", nargs=4, type=int, default=[10, 10, 20, 10])
+    p.add_argument("--features", default="catch22", choices=["catch22", "tsfresh"])
+    p.add_argument("--pedm-epochs", type=int, default=30)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--export", help="write the docs data file (docs/data/dexter.json)")
+    p.add_argument("--machine", default="2-core shared CPU, 1 torch thread")
+    p.add_argument("--command", default="", help="the command line recorded in the data file (default: this one)")
+    p.set_defaults(func=_cmd)
