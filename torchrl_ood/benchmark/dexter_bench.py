@@ -39,6 +39,7 @@ from tensordict import TensorDictBase
 from torchrl.envs import TransformedEnv
 
 from torchrl_ood import metrics
+from torchrl_ood.checkpoint import atomic_writer
 from torchrl_ood.detectors.base import OODDetector
 from torchrl_ood.detectors.classical import KNNDetector
 from torchrl_ood.detectors.dexter import DEXTER, DEXTERCusum
@@ -94,7 +95,8 @@ class _Run:
         with torch.no_grad():
             data = collect_episodes(env, load_policy(task, env=env), n, get_task(task).horizon)
         path.parent.mkdir(parents=True, exist_ok=True)
-        torch.save(data, path)
+        with atomic_writer(path) as f:  # an interrupted run leaves no truncated file behind
+            torch.save(data, f)
         return data
 
     def model(self, task: str, group: str, name: str, build) -> OODDetector:
@@ -156,9 +158,14 @@ def _row(scores: list, labels: list, threshold: float) -> dict:
     onsets = [int(y.nonzero()[0]) if y.any() else None for y in labels]
     auroc = metrics.auroc(pooled_s, pooled_y) if pooled_y.any() and not pooled_y.all() else float("nan")
     stats = metrics.episode_alarm_stats([s > threshold for s in scores], onsets)
-    return {"auroc": auroc, "auroc_dexter": max(auroc, 1 - auroc), "detected": stats["detected_share"],
-            "median_delay": stats["median_delay"], "false_alarm": stats["false_alarm_episodes"],
-            "episodes": len(scores), "perturbed": sum(o is not None for o in onsets)}
+    row = {"auroc": auroc, "auroc_dexter": max(auroc, 1 - auroc), "detected": stats["detected_share"],
+           "median_delay": stats["median_delay"], "false_alarm": stats["false_alarm_episodes"],
+           "episodes": len(scores), "perturbed": sum(o is not None for o in onsets)}
+    return _no_nan(row)
+
+
+def _no_nan(row: dict) -> dict:
+    return {k: None if isinstance(v, float) and math.isnan(v) else v for k, v in row.items()}  # JSON has no NaN
 
 
 def run_group(run: _Run, task: str, group: str) -> list[dict]:
@@ -184,6 +191,42 @@ def run_group(run: _Run, task: str, group: str) -> list[dict]:
             row = _row(_per_episode(test, detector.score(test)), labels, thresholds[name])
             rows.append({"task": task, "group": group, "condition": condition, "detector": name,
                          "cost_ms": costs[name], **row})
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    out_path.write_text(json.dumps(rows))
+    return rows
+
+
+def tsfresh_check(run: _Run, task: str, group: str, k: int) -> list[dict]:
+    """DEXTER with tsfresh features against the catch22 variant on a fixed subsample: both fitted on the first ``k``
+    ``fit`` episodes, scored on the first ``k`` episodes of each test condition (AUROC only: ``k`` calibration
+    episodes cannot set a 5 % threshold), and the per-step cost of each on one ``cal`` episode."""
+    out_path = run.root / "rows" / task / f"{group}.tsfresh-{k}.json"
+    if out_path.is_file():
+        return json.loads(out_path.read_text())
+    n = dict(zip(("fit", "std", "cal", "test"), run.config["episodes"].get(task, run.config["episodes"]["default"])))
+    seed = run.config["seed"]
+
+    def first(data: TensorDictBase, count: int) -> TensorDictBase:
+        ids = data["collector", "traj_ids"]
+        return data[ids < ids.unique()[count - 1] + 1]
+
+    fit = first(run.episodes(task, group, "fit", None, n["fit"], seed), k)
+    cal = run.episodes(task, group, "cal", None, n["cal"], seed + 2)
+    one = cal[cal["collector", "traj_ids"] == cal["collector", "traj_ids"][0]]
+    rows = []
+    for features in ("tsfresh", "catch22"):
+        started = time.perf_counter()
+        detector = run.model(task, group, f"DEXTER-{features}-{k}", lambda: DEXTER.fit(
+            fit, features=features, feature_cache=str(run.root / "features")))
+        fit_s = time.perf_counter() - started
+        cost = step_cost_ms(detector, one)
+        for i, condition in enumerate(group_spec(task, group)["conditions"]):
+            test = first(run.episodes(task, group, condition, condition, n["test"], seed + 10 + i), k)
+            labels = torch.cat(_per_episode(test, test["next", "ood_label"].float())).bool()
+            auroc = metrics.auroc(detector.score(test).flatten(), labels)
+            rows.append({"task": task, "group": group, "condition": condition, "features": features, "episodes": k,
+                         "auroc": auroc, "auroc_dexter": max(auroc, 1 - auroc), "cost_ms": cost,
+                         "fit_s": fit_s})
     out_path.parent.mkdir(parents=True, exist_ok=True)
     out_path.write_text(json.dumps(rows))
     return rows
@@ -222,6 +265,20 @@ def render(data: dict) -> str:
         lines.append("| cost per step (ms) | " + " | ".join(
             _fmt(next(r["cost_ms"] for r in sub if r["detector"] == d), 3) for d in detectors) + " |")
         lines.append("")
+    checks = data.get("tsfresh_check", [])
+    if checks:
+        lines += ["**DEXTER's features: tsfresh (the original) against catch22**, both fitted on the same first "
+                  "episodes of each group and scored on the first episodes of each condition — AUROC (DEXTER's way) "
+                  "and per-step cost", "",
+                  "| task, condition | episodes | tsfresh AUROC | catch22 AUROC | tsfresh ms/step | catch22 ms/step |",
+                  "|---|---|---|---|---|---|"]
+        for task, condition in dict.fromkeys((r["task"], r["condition"]) for r in checks):
+            pair = {r["features"]: r for r in checks if r["task"] == task and r["condition"] == condition}
+            t, c = pair["tsfresh"], pair["catch22"]
+            lines.append(f"| {task}, {condition} | {t['episodes']} | {_fmt(t['auroc'])} ({_fmt(t['auroc_dexter'])}) "
+                         f"| {_fmt(c['auroc'])} ({_fmt(c['auroc_dexter'])}) | {_fmt(t['cost_ms'], 1)} "
+                         f"| {_fmt(c['cost_ms'], 3)} |")
+        lines.append("")
     return "\n".join(lines).rstrip() + "\n"
 
 
@@ -242,14 +299,17 @@ def _cmd(args) -> int:
         for group in args.groups:
             if group != "clean" and group.split("-")[0] not in _modes(task):
                 continue
-            rows = run_group(run, task, group)
+            rows = tsfresh_check(run, task, group, args.tsfresh) if args.tsfresh else run_group(run, task, group)
             print(f"{task} {group}: {len(rows)} rows", flush=True)
     if args.export:
-        rows = [r for path in sorted((root / "rows").glob("*/*.json")) for r in json.loads(path.read_text())]
+        paths = sorted((root / "rows").glob("*/*.json"))
+        rows = [_no_nan(r) for p in paths if ".tsfresh-" not in p.name for r in json.loads(p.read_text())]
+        checks = [r for p in paths if ".tsfresh-" in p.name for r in json.loads(p.read_text())]
         tasks = sorted({r["task"] for r in rows})
         data = {"command": args.command, "machine": args.machine, "date": datetime.date.today().isoformat(),
                 "config": config, "seeds": [args.seed], "policies": policy_hashes(tasks),
-                "renderer": "torchrl_ood.benchmark.dexter_bench:render", "rows": rows}
+                "renderer": "torchrl_ood.benchmark.dexter_bench:render", "rows": rows,
+                "tsfresh_check": checks}
         Path(args.export).write_text(json.dumps(data, indent=1) + "\n")
     return 0
 
@@ -278,6 +338,8 @@ def register_cli(subparsers) -> None:
     p.add_argument("--features", default="catch22", choices=["catch22", "tsfresh"])
     p.add_argument("--pedm-epochs", type=int, default=30)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--tsfresh", type=int, default=0, metavar="K",
+                   help="instead of the groups' rows: DEXTER with tsfresh vs catch22 on the first K episodes")
     p.add_argument("--export", help="write the docs data file (docs/data/dexter.json)")
     p.add_argument("--machine", default="2-core shared CPU, 1 torch thread")
     p.add_argument("--command", default="", help="the command line recorded in the data file (default: this one)")
