@@ -154,14 +154,16 @@ def test_non_finite_inputs_inside_a_rollout_are_flagged(fitted_pedm):
 
 
 def test_fail_safe_and_raise(fitted_pedm, monkeypatch):
+    """Catches: the fail-safe branch removed (the rollout crashes) or not flagging / not marking the step."""
     def boom(*args, **kwargs):
         raise RuntimeError("detector exploded")
 
     env = TransformedEnv(make_env(), OODTransform(fitted_pedm))
-    monkeypatch.setattr(fitted_pedm, "score_step", boom)
+    monkeypatch.setattr(fitted_pedm, "step_scorer", lambda batch: boom)  # the per-step scorer fails
     with pytest.warns(UserWarning, match="fail-safe"):
         td = env.rollout(3)
     assert td["next", "ood_flag"].all() and torch.isinf(td["next", "ood_score"]).all()
+    assert td["next", "ood_error"].all()
     assert "detector exploded" in env.transform.errors[0]
     strict = TransformedEnv(make_env(), OODTransform(fitted_pedm, fail_safe=False))
     with pytest.raises(RuntimeError, match="exploded"):

@@ -41,7 +41,7 @@ def particle_errors(mean: torch.Tensor, var: torch.Tensor, target: torch.Tensor,
     ``bank`` is :func:`particle_bank` of the noise ``e`` [B, K, D]: all K errors of a transition come out of one
     batched matmul, ``|r|^2 + [s^2, r*s] . [e^2, -2 e]``.
     """
-    residual = target.unsqueeze(0) - mean  # [B, N, D]
+    residual = target - mean  # [B, N, D] (target broadcast over the members)
     sq_norm = residual.square().sum(-1, keepdim=True)  # [B, N, 1]
     errors = torch.baddbmm(sq_norm, torch.cat([var, residual * var.sqrt()], -1), bank)
     # Rounding can push a tiny true error below zero when |r|^2 dominates; errors are non-negative by definition.

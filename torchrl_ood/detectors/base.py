@@ -5,7 +5,9 @@ Detectors follow scikit-learn's conventions: constructor arguments are stored un
 ``_fit(train, validation)`` and ``_score(transitions)``; sequence models also override the online hooks
 ``init_state`` / ``score_step`` / ``reset_state`` so that ``OODTransform`` can carry their per-sub-env state.
 
-Non-finite inputs never reach a subclass: their transitions get the score ``+inf`` (and so the flag True).
+Non-finite inputs never reach a subclass: their transitions get the score ``+inf`` (and so the flag True), as do
+NaN and ``-inf`` scores. ``step_scorer`` gives the online path without the per-call checks (``OODTransform`` does
+them once, when attached and at reset).
 
 Example:
     >>> from torchrl_ood import PEDM
@@ -19,7 +21,7 @@ import inspect
 import itertools
 import math
 import os
-from typing import Any, ClassVar
+from typing import Any, Callable, ClassVar
 
 import torch
 from tensordict import TensorDictBase
@@ -28,6 +30,10 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl_ood.checkpoint import CheckpointError, load_tensors, save_tensors
 from torchrl_ood.data import TransitionKeys, Transitions, as_key, read_transitions
 from torchrl_ood.thresholds import compute_threshold
+
+
+#: ``step(observation, action, next_observation, state) -> (scores [*batch], state)``: one env step's scores.
+StepScorer = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, Any], tuple[torch.Tensor, Any]]
 
 
 @functools.lru_cache(maxsize=16)
@@ -205,8 +211,9 @@ class OODDetector(TensorDictModuleBase):
 
     @staticmethod
     def _guard_scores(scores: torch.Tensor, finite: torch.Tensor | None) -> torch.Tensor:
-        """``scores`` as float32 on CPU, ``+inf`` where the input was non-finite or the score is NaN."""
-        scores = scores.float().nan_to_num(nan=math.inf, posinf=math.inf, neginf=-math.inf)
+        """``scores`` as float32 on CPU, ``+inf`` where the input was non-finite or the score is NaN or ``-inf``
+        (a numerical failure: no transition is more in-distribution than every other)."""
+        scores = scores.float().nan_to_num(nan=math.inf, posinf=math.inf, neginf=math.inf)
         if finite is not None:
             scores = torch.where(finite, scores, math.inf)
         return scores.cpu()
@@ -273,6 +280,37 @@ class OODDetector(TensorDictModuleBase):
         with torch.no_grad():
             scores, state = self._score_step(data, state)
         return self._guard_scores(scores, finite).reshape(batch), state
+
+    def step_scorer(self, batch_shape: torch.Size, backend: str = "torch") -> StepScorer:
+        """:meth:`score_step` prepared for ``batch_shape`` sub-envs, without its per-call checks.
+
+        Returns ``step(observation, action, next_observation, state) -> (scores [*batch], state)``, equal to
+        ``score_step`` to float32 rounding for inputs that meet its preconditions: finite, float32, on the
+        detector's device, of the fitted dims. ``OODTransform`` checks the dims when attached to an env, builds the
+        scorer at reset and checks finiteness on every step (non-finite steps go to ``score_step``), so that
+        per-step work is the arithmetic. The scorer may hold a snapshot of the detector's tensors: build a new one
+        after changing the detector. The scores are not guarded (NaN stays NaN): the caller validates them.
+
+        The default wraps ``_score_step`` (a subclass that overrides ``score_step`` gets that instead); detectors
+        with a faster single-step form override this, and may offer other ``backend`` s than ``"torch"``.
+        """
+        self._require_fitted()
+        if backend != "torch":
+            raise ValueError(f"{type(self).__name__} has only the 'torch' step scorer, got backend={backend!r}")
+        if type(self).score_step is not OODDetector.score_step:
+            return self.score_step
+        batch = torch.Size(batch_shape)
+        n = batch.numel()
+        episode, score_step = _sub_env_index(n), self._score_step
+
+        def step(observation, action, next_observation, state=None):
+            data = Transitions(observation.reshape(n, -1), action.reshape(n, -1), next_observation.reshape(n, -1),
+                               episode)
+            with torch.no_grad():
+                scores, state = score_step(data, state)
+            return scores.reshape(batch), state
+
+        return step
 
     def _score_step(self, data: Transitions, state):
         """Scores [n] of one step of n sub-envs (finite rows, ``episode`` = sub-env index) and the new state.

@@ -22,6 +22,26 @@ from torch import nn
 from torch.nn import functional as F
 
 
+def gaussian_output(x: torch.Tensor, params: Sequence[tuple[torch.Tensor, torch.Tensor]],
+                    bounds: tuple[torch.Tensor, torch.Tensor] | None, out_dim: int, inplace: bool = False
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(mean, log-variance) [B, N, out_dim] of ``x`` [B, N, in] through the layers ``params`` = [(weight, bias)].
+
+    SiLU between layers; the last layer's output is the mean and a raw log-variance soft-bounded between
+    ``bounds`` = (max_logvar, min_logvar); ``bounds=None`` is a point prediction (log-variance ``-inf``). Plain
+    tensors, no module calls: this also runs once per env step (``PEDM.step_scorer``).
+    """
+    for weight, bias in params[:-1]:
+        x = F.silu(torch.baddbmm(bias, x, weight), inplace=inplace)
+    out = torch.baddbmm(params[-1][1], x, params[-1][0])
+    if bounds is None:  # a point prediction: zero variance, so every particle is the mean
+        return out, torch.full_like(out, -math.inf)
+    max_logvar, min_logvar = bounds
+    raw_logvar = out[..., out_dim:]
+    logvar = max_logvar - F.softplus(max_logvar - raw_logvar)
+    return out[..., :out_dim], min_logvar + F.softplus(logvar - min_logvar)
+
+
 class EnsembleLinear(nn.Module):
     """``B`` independent linear layers applied to inputs [B, N, in] in one batched matmul.
 
@@ -77,21 +97,12 @@ class GaussianEnsemble(nn.Module):
                 ) -> tuple[torch.Tensor, torch.Tensor]:
         """(mean, log-variance) of x [B, N, in_dim] (an expanded view is fine); ``first_layer`` = (weight,
         bias) replaces the first layer's tensors (PEDM folds its input normalisation into them)."""
-        # Layers are applied through their tensors, not their modules' __call__ (this runs once per env step),
-        # and activations in place when no gradient is needed.
-        inplace = not torch.is_grad_enabled()
         params = [(layer.weight, layer.bias) for layer in self.layers]
         if first_layer is not None:
             params[0] = first_layer
-        for weight, bias in params[:-1]:
-            x = F.silu(torch.baddbmm(bias, x, weight), inplace=inplace)
-        out = torch.baddbmm(params[-1][1], x, params[-1][0])
-        if not self.probabilistic:  # a point prediction: zero variance, so every particle is the mean
-            return out, torch.full_like(out, -math.inf)
-        mean, raw_logvar = out.split(self.out_dim, dim=-1)
-        logvar = self.max_logvar - F.softplus(self.max_logvar - raw_logvar)
-        logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
-        return mean, logvar
+        bounds = (self.max_logvar, self.min_logvar) if self.probabilistic else None
+        # activations in place when no gradient is needed
+        return gaussian_output(x, params, bounds, self.out_dim, inplace=not torch.is_grad_enabled())
 
     def loss(self, x: torch.Tensor, target: torch.Tensor, weight_decay: Sequence[float]) -> torch.Tensor:
         """Gaussian NLL (eq. 2) summed over members + log-variance bound penalty + per-layer L2."""

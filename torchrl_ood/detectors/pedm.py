@@ -19,14 +19,15 @@ Example:
 from __future__ import annotations
 
 import copy
-from typing import Sequence
+from typing import Callable, Sequence
 
 import torch
 from tqdm.auto import tqdm
 
 from torchrl_ood.data import Transitions, split_by_episode
-from torchrl_ood.detectors.base import OODDetector
+from torchrl_ood.detectors.base import OODDetector, StepScorer
 from torchrl_ood.detectors.ensemble import GaussianEnsemble
+from torchrl_ood.detectors.pedm_step import BACKENDS, numpy_step_scorer, torch_step_scorer
 from torchrl_ood.scores import AGGREGATIONS, SCORES, aggregate, mixture_nll, particle_bank, particle_errors, \
     predictive_variance, pvalue_score
 
@@ -248,21 +249,36 @@ class PEDM(OODDetector):
         mean, var = self._predict(data, first_layer)
         return particle_errors(mean, var, self._targets(data), bank)
 
-    def _score_chunk(self, data: Transitions) -> torch.Tensor:
+    def _score_function(self, bank: torch.Tensor) -> Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]:
+        """``score(mean, var, target) -> [N]`` of this detector's ``scoring`` (``bank``: the sampling score's noise)."""
         if self.scoring == "sampling":
-            return aggregate(self.particle_errors(data), self.aggregation, self.quantile)
-        mean, var = self.predict_delta(data)
-        if self.scoring == "pdf":
-            return mixture_nll(mean, var, self._targets(data))
-        if self.scoring == "cdf":
-            return pvalue_score(mean, var, self._targets(data))
-        return predictive_variance(mean, var)
+            how, q = self.aggregation, self.quantile
+            return lambda mean, var, target: aggregate(particle_errors(mean, var, target, bank), how, q)
+        if self.scoring == "variance":
+            return lambda mean, var, target: predictive_variance(mean, var)
+        return mixture_nll if self.scoring == "pdf" else pvalue_score
+
+    def _score_chunk(self, data: Transitions) -> torch.Tensor:
+        first_layer, bank = self._inference_tensors()
+        mean, var = self._predict(data, first_layer)
+        return self._score_function(bank)(mean, var, self._targets(data))
 
     def _score(self, data: Transitions) -> torch.Tensor:
         if len(data) <= _SCORE_CHUNK:
             return self._score_chunk(data)
         chunks = [self._score_chunk(data.select(slice(i, i + _SCORE_CHUNK))) for i in range(0, len(data), _SCORE_CHUNK)]
         return torch.cat(chunks)
+
+    # ----------------------------------------------------------------------------------------- online
+    def step_scorer(self, batch_shape: torch.Size, backend: str = "torch") -> StepScorer:
+        """One env step's score from tensors prepared here (see :mod:`torchrl_ood.detectors.pedm_step`):
+        ``backend="torch"`` (about 30 tensor operations) or the optional ``"numpy"``. Equal to :meth:`score` to
+        float32 rounding; the contract is :meth:`OODDetector.step_scorer`."""
+        self._require_fitted()
+        if backend not in BACKENDS:
+            raise ValueError(f"unknown step-scorer backend {backend!r}; valid: {', '.join(BACKENDS)}")
+        builder = torch_step_scorer if backend == "torch" else numpy_step_scorer
+        return builder(self, torch.Size(batch_shape))
 
     # ----------------------------------------------------------------------------------------- persistence
     def _load_state_tensors(self, tensors):

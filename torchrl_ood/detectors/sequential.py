@@ -58,6 +58,7 @@ Example:
 """
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 from typing import Any
@@ -66,7 +67,7 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_ood.data import Transitions, episode_ids
-from torchrl_ood.detectors.base import NotFittedError, OODDetector
+from torchrl_ood.detectors.base import NotFittedError, OODDetector, StepScorer
 
 STATISTICS = ("cusum", "ewma", "window")
 STANDARDISATIONS = ("global", "step")
@@ -264,11 +265,19 @@ class SequentialDetector(OODDetector):
     def score_step(self, observation, action, next_observation, state=None):
         """Advance every sub-env's statistic by one step: returns (statistic [*batch], new state)."""
         self._require_fitted()
+        return self._advance_step(self.base.score_step, observation, action, next_observation, state)
+
+    def step_scorer(self, batch_shape: torch.Size, backend: str = "torch") -> StepScorer:
+        """:meth:`score_step` on the base detector's own lean scorer (see :meth:`OODDetector.step_scorer`)."""
+        self._require_fitted()
+        return functools.partial(self._advance_step, self.base.step_scorer(batch_shape, backend))
+
+    def _advance_step(self, base_step: StepScorer, observation, action, next_observation, state):
         if state is None:
             state = self.init_state(observation.shape[:-1])
         base_state, own, steps = state
-        scores, base_state = self.base.score_step(observation, action, next_observation, base_state)
-        statistic, own = self._advance(own, self._standardise(scores, steps))
+        scores, base_state = base_step(observation, action, next_observation, base_state)
+        statistic, own = self._advance(own, self._standardise(self._guard_scores(scores, None), steps))
         return self._guard_scores(statistic, None), (base_state, own, steps + 1)
 
     # ----------------------------------------------------------------------------------------- persistence

@@ -14,10 +14,23 @@ the perturbed action)::
 
 so the detector scores the policy's own action, as the paper prescribes.
 
-Safety inside a rollout: a transition with NaN/Inf in s, a or s' scores ``+inf`` and is flagged. With
-``fail_safe=True`` (default) an exception raised by the detector is not propagated: the step scores ``+inf``, is
-flagged, the error is kept in ``errors`` (the most recent 100; ``error_count`` counts all of them, so a detector
-failing on every step of a long run costs no memory) and warned about once; ``fail_safe=False`` re-raises.
+Attaching the transform to an env checks that the env has the detector's observation, next-observation and action
+entries with the fitted dims (a ``ValueError`` naming the key otherwise), so a mismatch fails before the first step.
+
+Per step the transform runs the detector's :meth:`~torchrl_ood.detectors.base.OODDetector.step_scorer`, built at
+every reset (changes to the detector take effect at the next reset): the model's arithmetic plus one finiteness
+check of the inputs and one of the scores, everything else hoisted to construction and reset.
+
+Safety inside a rollout: a transition with NaN/Inf in s, a or s' scores ``+inf`` and is flagged. A detector
+*failure* is an exception from the detector (scoring, ``step_scorer``, ``init_state`` or ``reset_state``) or an
+invalid score: NaN, ``-inf``, a shape other than the batch's, a non-floating dtype (floating dtypes such as float64
+are valid and cast to float32). With ``fail_safe=True`` (default) a failure is not propagated: the step scores
+``+inf``, is flagged and marked in ``("next", "ood_error")`` (bool [*batch, 1], True only on such steps), the error
+is kept in ``errors`` (the most recent 100; ``error_count`` counts all of them) and warned about once. A failed
+``init_state``/``reset_state`` leaves the affected sub-envs failing until their next successful reset.
+``fail_safe=False`` raises instead. The ``ood_error`` entry is what makes failures visible where this object is
+not: inside ``ParallelEnv`` workers, whose transform copies (and their ``error_count``) live in other processes,
+``rollout["next", "ood_error"].sum()`` counts the failed steps in the parent.
 
 Example:
     >>> from torchrl.envs import GymEnv
@@ -42,19 +55,23 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import Transform
 
 from torchrl_ood.data import as_key
-from torchrl_ood.detectors.base import NotFittedError, OODDetector
+from torchrl_ood.detectors.base import NotFittedError, OODDetector, StepScorer
 
 _KEPT_ERRORS = 100  # detector errors kept in OODTransform.errors (the most recent ones)
+_F32 = torch.float32
 
 
 class OODTransform(Transform):
-    """Writes ``ood_score`` and ``ood_flag`` for every step (see the module docstring).
+    """Writes ``ood_score``, ``ood_flag`` and ``ood_error`` for every step (see the module docstring).
 
     Args:
         detector: a fitted :class:`~torchrl_ood.detectors.base.OODDetector` (PEDM or a baseline).
         threshold: flag threshold; defaults to the detector's calibrated ``threshold_``.
         score_key, flag_key: names of the written entries (under ``"next"`` after a step).
-        fail_safe: on a detector exception inside a rollout, flag the step instead of raising.
+        error_key: name of the detector-failure entry (``None``: not written).
+        fail_safe: on a detector failure inside a rollout, flag the step instead of raising.
+        step_backend: the detector's per-step scorer: ``"torch"``, or ``"numpy"`` where the detector offers it
+            (PEDM on CPU: faster per step, see :mod:`torchrl_ood.detectors.pedm_step`).
 
     Example:
         >>> from torchrl.envs import GymEnv
@@ -64,13 +81,15 @@ class OODTransform(Transform):
         >>> data = env.rollout(50, break_when_any_done=False).unsqueeze(0).expand(2, -1).clone()
         >>> detector = PEDM.fit(data, hidden=(8,), max_epochs=1, progress=False).calibrate(data)
         >>> env = env.append_transform(OODTransform(detector, threshold=1e6))
-        >>> check_env_specs(env)  # ood_score / ood_flag are declared in the observation spec
-        >>> bool(env.rollout(3, break_when_any_done=False)["next", "ood_flag"].any())
-        False
+        >>> check_env_specs(env)  # ood_score / ood_flag / ood_error are declared in the observation spec
+        >>> td = env.rollout(3, break_when_any_done=False)
+        >>> bool(td["next", "ood_flag"].any()), bool(td["next", "ood_error"].any())
+        (False, False)
     """
 
     def __init__(self, detector: OODDetector, threshold: float | None = None, score_key: str = "ood_score",
-                 flag_key: str = "ood_flag", fail_safe: bool = True):
+                 flag_key: str = "ood_flag", error_key: str | None = "ood_error", fail_safe: bool = True,
+                 step_backend: str = "torch"):
         if not isinstance(detector, OODDetector):
             raise TypeError(f"detector must be an OODDetector (PEDM or a baseline), got {type(detector).__name__}")
         if not detector.is_fitted:
@@ -79,60 +98,141 @@ class OODTransform(Transform):
         if threshold is None:
             raise NotFittedError("the detector has no threshold: call detector.calibrate(validation, rule=...) "
                                  "or pass threshold=")
-        if not math.isfinite(threshold):  # score > NaN or > inf is never True: not even NaN inputs would be flagged
-            raise ValueError(f"the threshold must be finite, got {threshold}")
+        detector.step_scorer(torch.Size([]), step_backend)  # an unsupported backend fails here, not in a rollout
         keys = detector.keys
-        super().__init__(in_keys=[keys.observation, keys.action], out_keys=[score_key, flag_key])
+        out_keys = [score_key, flag_key] + ([] if error_key is None else [error_key])
+        super().__init__(in_keys=[keys.observation, keys.action], out_keys=out_keys)
         self.detector = detector
         self.threshold = threshold
-        self.score_key, self.flag_key, self.fail_safe = score_key, flag_key, fail_safe
+        self.score_key, self.flag_key, self.error_key, self.fail_safe = score_key, flag_key, error_key, fail_safe
+        self.step_backend = step_backend
         # where s' sits inside the step's "next" tensordict, resolved once rather than on every step
         nxt = keys.next_observation
+        self._obs_key, self._action_key = keys.observation, keys.action
         self._next_key = as_key(nxt[1:]) if isinstance(nxt, tuple) and nxt[0] == "next" else nxt
         self.errors: deque[str] = deque(maxlen=_KEPT_ERRORS)
         self.error_count = 0
+        self._scorer: StepScorer | None = None  # built at reset (or at the first step without one)
+        self._device = detector.device  # where the scorer wants its inputs (read at reset)
         self._state = None
+        self._state_ready = False  # init_state succeeded since the last failure
+        self._failed: torch.Tensor | None = None  # [*batch] sub-envs whose detector state could not be set up
+
+    @property
+    def threshold(self) -> float:
+        return self._threshold
+
+    @threshold.setter
+    def threshold(self, value: float) -> None:
+        if not math.isfinite(value):  # score > NaN or > inf is never True: not even NaN inputs would be flagged
+            raise ValueError(f"the threshold must be finite, got {value}")
+        self._threshold = float(value)
+        # compared with the score on every step (a CPU 0-dim tensor also compares with scores on another device)
+        self._threshold_tensor = torch.tensor(self._threshold)
 
     # ----------------------------------------------------------------------------------------- online
-    def _score_step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> torch.Tensor:
-        keys = self.detector.keys
-        obs, action = tensordict.get(keys.observation), tensordict.get(keys.action)
-        next_obs = next_tensordict.get(self._next_key)
-        try:
-            score, self._state = self.detector.score_step(obs, action, next_obs, self._state)
-        except Exception as e:  # noqa: BLE001 - a monitor inside a rollout must not crash the rollout
-            if not self.fail_safe:
-                raise
-            if not self.error_count:
-                warnings.warn(f"OODTransform: the detector raised {e!r}; flagging the step (fail-safe)")
-            self.error_count += 1
-            self.errors.append(repr(e))
-            score = torch.full(obs.shape[:-1], float("inf"))
-        return score.to(next_obs.device)
-
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        score = self._score_step(tensordict, next_tensordict).unsqueeze(-1)
+        score, error = self._score_step(tensordict.get(self._obs_key), tensordict.get(self._action_key),
+                                        next_tensordict.get(self._next_key))
         next_tensordict.set(self.score_key, score)
-        next_tensordict.set(self.flag_key, score > self.threshold)
+        next_tensordict.set(self.flag_key, torch.gt(score, self._threshold_tensor))
+        if self.error_key is not None:
+            next_tensordict.set(self.error_key, error)
         return next_tensordict
+
+    def _score_step(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor):
+        """(score [*batch, 1] float32, failure mask [*batch, 1]) of one step, on the observation's device."""
+        batch = obs.shape[:-1]
+        try:
+            if self._scorer is None:
+                self._scorer, self._device = self.detector.step_scorer(batch, self.step_backend), self.detector.device
+            inputs = (obs, action, next_obs)
+            if obs.dtype is not _F32 or action.dtype is not _F32 or next_obs.dtype is not _F32 \
+                    or obs.device != self._device:
+                inputs = tuple(t.to(self._device, _F32) for t in inputs)
+            if math.isfinite(torch.cat(inputs, -1).sum().item()):
+                score, state = self._scorer(*inputs, self._state)
+            else:  # the checked path: +inf for the transitions with NaN/Inf in s, a or s'
+                score, state = self.detector.score_step(*inputs, self._state)
+            if state is not self._state:  # (a module attribute: set only when it changes, e.g. not for None)
+                self._state = state
+            score, failed = self._checked(score, batch, obs.device)
+        except Exception as e:  # noqa: BLE001 - a monitor inside a rollout must not crash the rollout
+            self._fail(e)
+            return (torch.full((*batch, 1), math.inf, device=obs.device),
+                    torch.ones(*batch, 1, dtype=torch.bool, device=obs.device))
+        if self._failed is not None:
+            self._fail(RuntimeError(f"no detector state for {int(self._failed.sum())} sub-env(s) since "
+                                    f"{self.errors[-1] if self.errors else 'a failed reset'}"))
+            failed = self._failed.to(obs.device) if failed is None else failed | self._failed.to(obs.device)
+            score = score.masked_fill(failed, math.inf)
+        if failed is None:
+            return score.unsqueeze(-1), torch.zeros(*batch, 1, dtype=torch.bool, device=obs.device)
+        return score.unsqueeze(-1), failed.unsqueeze(-1)
+
+    def _checked(self, score, batch: torch.Size, device: torch.device):
+        """``score`` as float32 [*batch] on ``device`` and the mask of NaN/-inf scores (None when there are none,
+        found by one reduction); raises on a wrong shape or a non-floating dtype."""
+        if not isinstance(score, torch.Tensor) or score.shape != batch:
+            shape = list(score.shape) if isinstance(score, torch.Tensor) else type(score).__name__
+            raise ValueError(f"the detector returned scores of shape {shape} for a batch of shape {list(batch)}")
+        if score.dtype is not _F32:
+            if not score.dtype.is_floating_point:
+                raise TypeError(f"the detector returned {score.dtype} scores; scores must be floating point")
+            score = score.float()
+        if score.device != device:
+            score = score.to(device)
+        total = score.sum().item()  # NaN if any score is NaN (or -inf beside +inf), -inf if any is -inf
+        if total == total and total != -math.inf:
+            return score, None
+        invalid = torch.isnan(score) | torch.isneginf(score)
+        self._fail(ValueError(f"the detector returned NaN or -inf for {int(invalid.sum())} of {invalid.numel()} "
+                              "sub-env(s)"))
+        return score.masked_fill(invalid, math.inf), invalid
+
+    def _fail(self, error: Exception) -> None:
+        """Record a detector failure (or raise it when not ``fail_safe``)."""
+        if not self.fail_safe:
+            raise error
+        if not self.error_count:
+            warnings.warn(f"OODTransform: detector failure {error!r}; flagging the step (fail-safe)")
+        self.error_count += 1
+        self.errors.append(repr(error))
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         batch = tensordict_reset.batch_size
         device = tensordict_reset.device
-        score = torch.zeros(*batch, 1, device=device)
-        flag = torch.zeros(*batch, 1, dtype=torch.bool, device=device)
+        entries = {self.score_key: torch.zeros(*batch, 1, device=device),
+                   self.flag_key: torch.zeros(*batch, 1, dtype=torch.bool, device=device)}
+        if self.error_key is not None:
+            entries[self.error_key] = torch.zeros(*batch, 1, dtype=torch.bool, device=device)
         mask = None if tensordict is None else tensordict.get("_reset", None)
         if mask is not None and self.score_key in tensordict.keys():
             mask = mask.reshape(*batch, 1)
-            score = torch.where(mask, score, tensordict.get(self.score_key))
-            flag = torch.where(mask, flag, tensordict.get(self.flag_key))
-        if self._state is None or mask is None:
-            self._state = self.detector.init_state(batch)
-        else:
-            self._state = self.detector.reset_state(self._state, mask.reshape(batch))
-        tensordict_reset.set(self.score_key, score)
-        tensordict_reset.set(self.flag_key, flag)
+            entries = {key: torch.where(mask, value, tensordict.get(key, value)) for key, value in entries.items()}
+        self._reset_detector(batch, None if mask is None else mask.reshape(batch))
+        for key, value in entries.items():
+            tensordict_reset.set(key, value)
         return tensordict_reset
+
+    def _reset_detector(self, batch: torch.Size, mask: torch.Tensor | None) -> None:
+        """Build the step scorer and (re)set the detector's state of the sub-envs in ``mask`` (all if None)."""
+        try:
+            self._scorer, self._device = self.detector.step_scorer(batch, self.step_backend), self.detector.device
+            if mask is None or not self._state_ready:
+                self._state = self.detector.init_state(batch)
+            else:
+                self._state = self.detector.reset_state(self._state, mask)
+        except Exception as e:  # noqa: BLE001 - see _score_step
+            self._fail(e)
+            self._state, self._state_ready = None, False
+            self._failed = torch.ones(batch, dtype=torch.bool)
+            return
+        self._state_ready = True
+        if self._failed is not None:  # the sub-envs reset now have a valid state again
+            self._failed = None if mask is None else self._failed & ~mask.cpu()
+            if self._failed is not None and not self._failed.any():
+                self._failed = None
 
     # ----------------------------------------------------------------------------------------- offline
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -146,23 +246,40 @@ class OODTransform(Transform):
         return tensordict  # the transform only reads; nothing to invert
 
     # ----------------------------------------------------------------------------------------- specs
+    def set_container(self, container) -> None:
+        """Attach to an env (or a Compose) and check at once that the env has the detector's keys and dims."""
+        super().set_container(container)
+        parent = self.parent
+        if parent is not None:
+            self._check_entries(parent.full_observation_spec, parent.full_action_spec)
+
+    def _check_entries(self, observation_spec: Composite | None, action_spec: Composite | None) -> None:
+        """Raise ``ValueError`` naming the key when the env lacks an entry the detector reads or its dim differs."""
+        keys = self.detector.keys
+        checks = []
+        if observation_spec is not None:
+            checks += [("observation", keys.observation, observation_spec, self.detector.observation_dim_),
+                       ("next-observation", self._next_key, observation_spec, self.detector.observation_dim_)]
+        if action_spec is not None:
+            checks.append(("action", keys.action, action_spec, self.detector.action_dim_))
+        for role, key, spec, dim in checks:
+            if key not in spec.keys(True):
+                raise ValueError(f"OODTransform: the env has no {role} entry {key!r} for the detector; "
+                                 f"its keys: {sorted(map(str, spec.keys(True, True)))}")
+            shape = spec[key].shape
+            if len(shape) == 0 or shape[-1] != dim:
+                raise ValueError(f"OODTransform: {type(self.detector).__name__} was fitted on {role} dim {dim}, "
+                                 f"but the env's {role} entry {key!r} has shape {list(shape)}")
+
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        obs_key = self.detector.keys.observation
-        if obs_key not in observation_spec.keys(True):
-            raise ValueError(f"OODTransform: the env has no observation entry {obs_key!r} for the detector; "
-                             f"observation keys: {sorted(map(str, observation_spec.keys(True, True)))}")
-        self.detector.check_compatible(observation_shape=observation_spec[obs_key].shape)
+        self._check_entries(observation_spec, None)
         shape = (*observation_spec.shape, 1)
         device = observation_spec.device
         observation_spec[self.score_key] = Unbounded(shape=shape, dtype=torch.float32, device=device)
-        observation_spec[self.flag_key] = Categorical(2, shape=shape, dtype=torch.bool, device=device)
+        for key in self.out_keys[1:]:
+            observation_spec[key] = Categorical(2, shape=shape, dtype=torch.bool, device=device)
         return observation_spec
 
     def transform_input_spec(self, input_spec: Composite) -> Composite:
-        action_key = self.detector.keys.action
-        action_spec = input_spec["full_action_spec"]
-        if action_key not in action_spec.keys(True):
-            raise ValueError(f"OODTransform: the env has no action entry {action_key!r}; action keys: "
-                             f"{sorted(map(str, action_spec.keys(True, True)))}")
-        self.detector.check_compatible(action_shape=action_spec[action_key].shape)
+        self._check_entries(None, input_spec["full_action_spec"])
         return input_spec
