@@ -11,10 +11,11 @@ from torchrl.envs import GymEnv, ParallelEnv, SerialEnv, StepCounter, Transforme
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_ood import PEDM, OODDetector, OODTransform
+from torchrl_ood.detectors.base import SCORE_TOLERANCE
 from torchrl_ood.detectors.sequential import SequentialDetector
 
 # float32 rounding: the single-step matmuls sum in another order than the batched ones
-RTOL, ATOL = 1e-5, 1e-6
+RTOL, ATOL = SCORE_TOLERANCE["rtol"], SCORE_TOLERANCE["atol"]
 
 
 def make_env():

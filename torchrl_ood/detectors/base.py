@@ -9,6 +9,11 @@ Non-finite inputs never reach a subclass: their transitions get the score ``+inf
 NaN and ``-inf`` scores. ``step_scorer`` gives the online path without the per-call checks (``OODTransform`` does
 them once, when attached and at reset).
 
+Online and offline scores agree within :data:`SCORE_TOLERANCE`, not bit for bit: a transition scored alone inside
+a rollout (``score_step``, one row) and the same transition scored with its episode (``score``, many rows) run
+through different float32 matrix kernels that sum in different orders. Flags can therefore differ only for a
+transition whose score lies within that tolerance of the threshold.
+
 Example:
     >>> from torchrl_ood import PEDM
     >>> PEDM.fit  # doctest: +ELLIPSIS
@@ -16,6 +21,7 @@ Example:
 """
 from __future__ import annotations
 
+import difflib
 import functools
 import inspect
 import itertools
@@ -34,6 +40,18 @@ from torchrl_ood.thresholds import compute_threshold
 
 #: ``step(observation, action, next_observation, state) -> (scores [*batch], state)``: one env step's scores.
 StepScorer = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, Any], tuple[torch.Tensor, Any]]
+
+#: How far a detector's online score (``OODTransform`` in a rollout) may lie from its offline score of the same
+#: transition (``detector.score`` on the stored rollout), for every detector of the package, as ``torch.isclose``
+#: arguments: ``|online - offline| <= atol + rtol * |offline|``. Why not zero: float32 rounding. Online, each step
+#: is a one-row matrix product; offline, the rows of a whole rollout go through one batched product, whose kernel
+#: sums in another order, so every layer can differ by a few units in the last place (float32 eps: 1.2e-7).
+#: Measured on 1000-step HalfCheetah-v5 rollouts and 200-step InvertedPendulum-v5 ones (1 thread, CPU): PEDM at
+#: most 5.4e-7 absolute, LSTM / LSTM+ 4.8e-7, RIQN 1.2e-7, a SequentialDetector's CUSUM statistic, which sums the
+#: per-step differences over an episode, 1.9e-5 at values up to 60 (relative 3e-7); the scikit-learn baselines
+#: (float64) are bit-identical. Effect on flags: a step whose score is within ``atol + rtol * |threshold|`` of the
+#: threshold may be flagged online and not offline, or the reverse; every other step gets the same flag.
+SCORE_TOLERANCE: dict[str, float] = {"rtol": 1e-5, "atol": 1e-5}
 
 
 @functools.lru_cache(maxsize=16)
@@ -55,38 +73,78 @@ class NotFittedError(RuntimeError):
     """
 
 
-def _init_param_names(cls) -> list[str]:
-    """Named constructor arguments of ``cls`` and of the detector bases its ``**kwargs`` are passed on to."""
-    names: list[str] = []
+def _init_parameters(cls) -> list[inspect.Parameter]:
+    """Named constructor parameters of ``cls`` and of the detector bases its ``**kwargs`` are passed on to."""
+    found: dict[str, inspect.Parameter] = {}
     for klass in cls.__mro__:
         if not (isinstance(klass, type) and issubclass(klass, OODDetector)):
             continue
         params = inspect.signature(klass.__init__).parameters
-        names += [p for p, v in params.items() if p != "self" and v.kind not in (v.VAR_POSITIONAL, v.VAR_KEYWORD)
-                  and p not in names]
+        for name, p in params.items():
+            if name != "self" and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD):
+                found.setdefault(name, p.replace(kind=p.KEYWORD_ONLY))
         if not any(v.kind == v.VAR_KEYWORD for v in params.values()):
             break
-    return names
+    return list(found.values())
+
+
+def _init_param_names(cls) -> list[str]:
+    """Names of :func:`_init_parameters`."""
+    return [p.name for p in _init_parameters(cls)]
+
+
+def _check_options(cls, given, allowed: list[str], known: list[str], note: str = "") -> None:
+    """Raise ``TypeError`` naming the first option of ``given`` not in ``allowed`` and the closest ``known`` one."""
+    bad = [k for k in given if k not in allowed]
+    if bad:
+        close = [] if bad[0] in known else difflib.get_close_matches(bad[0], known, n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise TypeError(f"{cls.__name__}.fit() got an unexpected keyword argument {bad[0]!r}{hint} "
+                        f"(valid: {', '.join(allowed)}){note}")
 
 
 class _FitMethod:
     """``Detector.fit(data, **kw)`` builds a detector from the constructor's share of ``kw`` and fits it;
-    ``detector.fit(data, **kw)`` fits that instance. Both return the fitted detector."""
+    ``detector.fit(data, **kw)`` fits that instance. Both return the fitted detector.
+
+    The class form's signature (``help(PEDM.fit)``, ``inspect.signature``) lists the constructor options as
+    keyword-only parameters, and a misspelt option is reported against that class with the closest valid name.
+    """
 
     def __init__(self, func):
         self.func = func
         functools.update_wrapper(self, func)
+        self.fit_params = list(inspect.signature(func).parameters)[2:]  # after (self, transitions)
 
     def __get__(self, instance, owner):
+        func, fit_params = self.func, self.fit_params
         if instance is not None:
-            return functools.partial(self.func, instance)
+            cls = type(instance)
 
-        @functools.wraps(self.func)
-        def build_and_fit(transitions, **kwargs):
-            params = _init_param_names(owner)
-            init_kwargs = {k: kwargs.pop(k) for k in list(kwargs) if k in params}
-            return self.func(owner(**init_kwargs), transitions, **kwargs)
+            @functools.wraps(func)
+            def fit_instance(transitions, *args, **kwargs):
+                _check_options(cls, kwargs, fit_params, fit_params + _init_param_names(cls),
+                               f"; constructor options go to {cls.__name__}(...) or {cls.__name__}.fit(data, ...)")
+                return func(instance, transitions, *args, **kwargs)
 
+            fit_instance.__signature__ = inspect.signature(functools.partial(func, instance))
+            return fit_instance
+
+        init_params = _init_parameters(owner)
+        names = [p.name for p in init_params]
+
+        @functools.wraps(func)
+        def build_and_fit(transitions, *args, **kwargs):
+            _check_options(owner, kwargs, fit_params + names, fit_params + names)
+            init_kwargs = {k: kwargs.pop(k) for k in list(kwargs) if k in names}
+            return func(owner(**init_kwargs), transitions, *args, **kwargs)
+
+        fit_sig = list(inspect.signature(func).parameters.values())[1:]
+        build_and_fit.__signature__ = inspect.Signature(fit_sig + [p for p in init_params if p.name not in fit_params])
+        build_and_fit.__qualname__ = f"{owner.__name__}.fit"
+        build_and_fit.__doc__ = (f"{inspect.cleandoc(func.__doc__)}\n\n{owner.__name__}.fit(transitions, **options) builds "
+                                 f"{owner.__name__}(**options) and fits it: the keyword-only parameters above are "
+                                 f"the constructor's (see help({owner.__name__})).")
         return build_and_fit
 
 
@@ -248,7 +306,12 @@ class OODDetector(TensorDictModuleBase):
 
     # ----------------------------------------------------------------------------------------- thresholds
     def calibrate(self, validation: TensorDictBase, rule: str = "max", k: float = 1.5, q: float = 0.99):
-        """Set ``threshold_`` from in-distribution ``validation`` transitions by ``rule`` (see thresholds.py)."""
+        """Set ``threshold_`` from in-distribution ``validation`` transitions by ``rule``; returns ``self``.
+
+        Rules (:func:`torchrl_ood.thresholds.compute_threshold`): ``"max"`` (the largest validation score, the
+        paper's choice), ``"k_max"`` (``k`` times it), ``"mean"``, ``"quantile"`` (the ``q``-quantile: about
+        ``1 - q`` of nominal steps are flagged). ``calibration_`` records the rule and the score summary.
+        """
         scores = self.score(validation)
         self.threshold_ = compute_threshold(scores, rule, k=k, q=q)
         self.calibration_ = {"rule": rule, "k": k, "q": q, "n": int(scores.numel()),
