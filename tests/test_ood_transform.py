@@ -159,7 +159,7 @@ def test_fail_safe_and_raise(fitted_pedm, monkeypatch):
         raise RuntimeError("detector exploded")
 
     env = TransformedEnv(make_env(), OODTransform(fitted_pedm))
-    monkeypatch.setattr(fitted_pedm, "step_scorer", lambda batch: boom)  # the per-step scorer fails
+    monkeypatch.setattr(fitted_pedm, "step_scorer", lambda batch, backend="torch": boom)  # the per-step scorer fails
     with pytest.warns(UserWarning, match="fail-safe"):
         td = env.rollout(3)
     assert td["next", "ood_flag"].all() and torch.isinf(td["next", "ood_score"]).all()
