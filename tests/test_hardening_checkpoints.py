@@ -2,6 +2,8 @@
 ``CheckpointError`` and execute nothing (detector files, policy files, TD3 training checkpoints); writes are atomic,
 checked by SIGKILLing a writer process mid-save over and over.
 """
+import hashlib
+import io
 import json
 import multiprocessing
 import os
@@ -18,12 +20,20 @@ from hypothesis import strategies as st
 
 from torchrl_ood import PEDM, CheckpointError, OODDetector
 from torchrl_ood.benchmark.store import RunStore
-from torchrl_ood.checkpoint import load_tensors, save_tensors
+from torchrl_ood.checkpoint import load_tensors, save_state, save_tensors
 from torchrl_ood.envs import make_env
 from torchrl_ood.trainers import load_policy
 from torchrl_ood.trainers.config import TD3Config
 from torchrl_ood.trainers.networks import build_actor
-from torchrl_ood.trainers.td3 import _atomic_torch_save, export_actor, load_checkpoint
+from torchrl_ood.trainers.td3 import export_actor, load_checkpoint
+
+def _legacy_torch_save(obj, path: Path) -> None:
+    """The TD3 checkpoint writer before issue 21 (torch.save + marker + SHA-256 of the zip), to test reading it."""
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    body = buffer.getvalue()
+    path.write_bytes(body + b"TORCHRL-OOD-SHA256" + hashlib.sha256(body).digest())
+
 
 FLIPS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
@@ -36,17 +46,19 @@ def files(tmp_path_factory, fitted_pedm):
     fitted_pedm.save(root / "detector.safetensors")
     actor = build_actor(4, 1, (8,), torch.tensor([-3.0]), torch.tensor([3.0]))
     export_actor(root / "actor.safetensors", actor.state_dict(), TD3Config(hidden_sizes=(8,)), 4, 1)
-    _atomic_torch_save({"kind": "td3-training", "frames": 1234, "actor": actor.state_dict(),
-                        "buffer": {"observation": torch.randn(500, 4)}}, root / "checkpoint.pt")
+    state = {"frames": 1234, "actor": actor.state_dict(), "buffer": {"observation": torch.randn(500, 4)}}
+    save_state(root / "checkpoint.safetensors", state, kind="td3-training")
+    _legacy_torch_save({"kind": "td3-training", **state}, root / "checkpoint.pt")
     env = make_env("cartpole")
     return {
         "detector": (root / "detector.safetensors", OODDetector.load),
         "policy": (root / "actor.safetensors", lambda p: load_policy(path=p, env=env)),
-        "trainer": (root / "checkpoint.pt", load_checkpoint),
+        "trainer": (root / "checkpoint.safetensors", load_checkpoint),
+        "trainer-legacy": (root / "checkpoint.pt", load_checkpoint),
     }
 
 
-KINDS = ["detector", "policy", "trainer"]
+KINDS = ["detector", "policy", "trainer", "trainer-legacy"]
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -121,7 +133,7 @@ def test_regression_metadata_bit_flip_changed_the_threshold_silently(tmp_path, f
 def test_regression_trainer_checkpoint_bit_flip_loaded_silently(tmp_path):
     """Bug found here: torch's zip reader checks no CRC, so a flipped weight bit resumed a run with wrong weights."""
     path = tmp_path / "checkpoint.pt"
-    _atomic_torch_save({"kind": "td3-training", "w": torch.zeros(256)}, path)
+    _legacy_torch_save({"kind": "td3-training", "w": torch.zeros(256)}, path)
     data = bytearray(path.read_bytes())
     data[data.index(bytes(64)) + 8] ^= 0x40  # a bit inside the zeros of "w"
     path.write_bytes(bytes(data))
@@ -229,7 +241,8 @@ def test_pickle_payloads_are_refused_and_execute_nothing(tmp_path, writer):
     obj = {"kind": "td3-training", "evil": _Payload(marker), "w": torch.ones(2)}
     env = make_env("cartpole")
     loaders = {"detector.safetensors": OODDetector.load, "actor.safetensors": lambda p: load_policy(path=p, env=env),
-               "checkpoint.pt": load_checkpoint, "raw.safetensors": load_tensors}
+               "checkpoint.pt": load_checkpoint, "checkpoint.safetensors": load_checkpoint,
+               "raw.safetensors": load_tensors}
     for name, load in loaders.items():
         path = tmp_path / name
         with open(path, "wb") as f:
@@ -261,7 +274,7 @@ def _write_forever(kind: str, path: str, ready) -> None:
         if kind == "tensors":
             save_tensors(path, tensors, kind="kill-test", metadata={"i": i})
         else:
-            _atomic_torch_save({"kind": "td3-training", "i": i, **tensors}, Path(path))
+            save_state(path, {"i": i, **tensors}, kind="td3-training")
         ready.set()
 
 
@@ -284,13 +297,13 @@ def test_sigkilled_writer_never_leaves_a_broken_checkpoint(tmp_path, kind, monke
     """SIGKILL a writer that keeps saving over a good file, 12 times (half at random times, half just after it
     opened its temporary file): the file always loads intact, and the temporary files a killed write leaves behind
     are never taken for a checkpoint."""
-    name = "model.safetensors" if kind == "tensors" else "checkpoint.pt"
+    name = "model.safetensors" if kind == "tensors" else "checkpoint.safetensors"
     path = tmp_path / name
     if kind == "tensors":
         save_tensors(path, {"w": torch.zeros(_BIG), "v": torch.zeros(1000, dtype=torch.long)}, "kill-test", {"i": 0})
     else:
-        _atomic_torch_save({"kind": "td3-training", "i": 0, "w": torch.zeros(_BIG),
-                            "v": torch.zeros(1000, dtype=torch.long)}, path)
+        save_state(path, {"i": 0, "w": torch.zeros(_BIG), "v": torch.zeros(1000, dtype=torch.long)},
+                   kind="td3-training")
     ctx = multiprocessing.get_context("fork")
     rng = random.Random(0)
     kills = mid_write = 0
@@ -318,8 +331,7 @@ def test_sigkilled_writer_never_leaves_a_broken_checkpoint(tmp_path, kind, monke
     assert mid_write >= 3, f"only {mid_write} of {kills} kills landed mid-write"
     assert all(p.name.startswith(f".{name}.") and p.name.endswith(".tmp") for p in leftovers)
     # what globs for checkpoints never picks a leftover: shipped policies, run-store cells
-    assert sorted(p.name for p in tmp_path.glob("*.safetensors")) == ([name] if kind == "tensors" else [])
-    assert sorted(p.name for p in tmp_path.glob("*.pt")) == ([name] if kind == "trainer" else [])
+    assert sorted(p.name for p in tmp_path.glob("*.safetensors")) == [name]
     if kind == "tensors":
         import torchrl_ood.trainers.loader as loader
 

@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import json
+import shutil
+from pathlib import Path
 
 import pytest
 import torch
@@ -28,13 +30,13 @@ def test_smoke_train_writes_checkpoint_and_resumes(tmp_path):
     assert (tmp_path / "config.json").is_file() and (tmp_path / "result.json").is_file()
     assert json.loads((tmp_path / "config.json").read_text())["hidden_sizes"] == [8]
     assert any((tmp_path / "logs").rglob("*.csv"))
-    state = load_checkpoint(tmp_path / "checkpoint.pt")
+    state = load_checkpoint(tmp_path / "checkpoint.safetensors")
     assert state["frames"] == 200 and state["updates"] == 200
     assert next(iter(state["buffer"].values())).shape[0] == 200
 
     res2 = train(_tiny(tmp_path, total_frames=300), resume=True)
     assert (res2.frames, res2.updates) == (300, 300)  # counters continue
-    state = load_checkpoint(tmp_path / "checkpoint.pt")
+    state = load_checkpoint(tmp_path / "checkpoint.safetensors")
     assert next(iter(state["buffer"].values())).shape[0] == 300  # replay contents restored, then extended
     assert [e["frames"] for e in res2.evals][:2] == [100, 200]  # eval history kept
     policy = load_policy("cartpole", path=res2.actor_path)
@@ -54,7 +56,7 @@ def test_crashed_run_resumes_from_last_checkpoint(tmp_path, monkeypatch):
     monkeypatch.setattr(td3_mod, "evaluate", crashing)
     with pytest.raises(RuntimeError, match="simulated crash"):
         train(_tiny(tmp_path, total_frames=400))
-    assert load_checkpoint(tmp_path / "checkpoint.pt")["frames"] == 200  # lost at most one interval
+    assert load_checkpoint(tmp_path / "checkpoint.safetensors")["frames"] == 200  # lost at most one interval
     monkeypatch.setattr(td3_mod, "evaluate", real)
     res = train(_tiny(tmp_path, total_frames=300), resume=True)
     assert res.frames == 300 and res.updates == 300
@@ -64,7 +66,7 @@ def test_max_minutes_stops_cleanly(tmp_path):
     res = train(_tiny(tmp_path, total_frames=10_000_000, max_minutes=0.05))
     assert res.stopped == "max_minutes" and res.frames < 10_000_000
     assert (tmp_path / "best_actor.safetensors").is_file()
-    assert load_checkpoint(tmp_path / "checkpoint.pt")["frames"] == res.frames
+    assert load_checkpoint(tmp_path / "checkpoint.safetensors")["frames"] == res.frames
 
 
 def test_config_errors_and_task_defaults():
@@ -76,10 +78,49 @@ def test_config_errors_and_task_defaults():
 
 
 def test_corrupted_training_checkpoint(tmp_path):
-    p = tmp_path / "checkpoint.pt"
-    p.write_bytes(b"not a checkpoint")
-    with pytest.raises(CheckpointError):
-        load_checkpoint(p)
+    for name in ("checkpoint.safetensors", "checkpoint.pt"):
+        p = tmp_path / name
+        p.write_bytes(b"not a checkpoint")
+        with pytest.raises(CheckpointError):
+            load_checkpoint(p)
+
+
+_LEGACY = Path(__file__).parent / "data" / "td3-legacy"
+
+
+def _legacy_config(out, total_frames):
+    values = json.loads((_LEGACY / "config.json").read_text())
+    return TD3Config.from_dict({**values, "out_dir": str(out), "total_frames": total_frames})
+
+
+def _close(evals, expected):
+    assert [int(e["frames"]) for e in evals] == [int(e["frames"]) for e in expected]
+    torch.testing.assert_close(torch.tensor([e["mean"] for e in evals], dtype=torch.float64),
+                               torch.tensor([e["mean"] for e in expected], dtype=torch.float64), rtol=1e-5, atol=1e-4)
+
+
+def test_same_seed_gives_the_evaluations_of_the_trainer_before_the_split(tmp_path):
+    """A fresh Reacher run (300 frames, tiny nets) evaluates exactly as the one-function ``train`` of commit
+    a05f302 did (``expected.json``, written by that code). Mutation caught (checked): dropping the policy delay;
+    any change to the seeding, the construction order or the update schedule changes these returns."""
+    expected = json.loads((_LEGACY / "expected.json").read_text())["fresh_300"]
+    res = train(_legacy_config(tmp_path, 300))
+    assert res.updates == expected["updates"]
+    _close(res.evals, expected["evals"])
+
+
+def test_legacy_checkpoint_resumes_as_before_then_is_replaced(tmp_path):
+    """``tests/data/td3-legacy/checkpoint.pt`` was written by the torch.save trainer (commit a05f302, see its
+    ``make_fixture.py``): resuming it continues exactly as that trainer did, and from then on the run is in the
+    new format (the superseded ``checkpoint.pt`` is removed). Mutations caught: not restoring the optimizers, the
+    replay buffer or the RNG of a legacy file (the evaluations differ); leaving ``checkpoint.pt`` behind."""
+    shutil.copy(_LEGACY / "checkpoint.pt", tmp_path / "checkpoint.pt")
+    expected = json.loads((_LEGACY / "expected.json").read_text())["resumed_to_300"]
+    res = train(_legacy_config(tmp_path, 300), resume=True)
+    assert (res.frames, res.updates) == (expected["frames"], expected["updates"])
+    _close(res.evals, expected["evals"])
+    assert not (tmp_path / "checkpoint.pt").exists()
+    assert load_checkpoint(tmp_path / "checkpoint.safetensors")["frames"] == 300
 
 
 def _export_cartpole(tmp_path):

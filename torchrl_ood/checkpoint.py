@@ -27,6 +27,7 @@ import io
 import json
 import os
 import secrets
+import shutil
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -83,15 +84,20 @@ def _unshared(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike):
-    """Yield a temporary path beside ``path`` to write; on success fsync it and rename it over ``path``.
+    """Yield a temporary path to write (in a fresh folder ``.NAME.<random>.tmp`` beside ``path``); on success fsync
+    it and rename it over ``path``.
 
-    A crash or exception mid-write leaves the previous ``path`` intact (and removes the temporary file). The file
-    gets the usual permissions (``0o666`` minus the umask).
+    A crash or exception mid-write leaves the previous ``path`` intact (an exception also removes the temporary
+    folder; a killed process leaves it, and nothing reads it). The folder also holds the temporary files of
+    writers that make their own (safetensors' ``save_file`` does). The file gets the usual permissions (``0o666``
+    minus the umask).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    folder = path.parent / f".{path.name}.{secrets.token_hex(8)}.tmp"
+    folder.mkdir()
+    tmp = folder / path.name
     # not mkstemp: its files are private (0o600), and os.replace would carry that mode over to the checkpoint
-    tmp = path.parent / f".{path.name}.{secrets.token_hex(8)}.tmp"
     os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
     mode = tmp.stat().st_mode & 0o777  # 0o666 minus the umask
     try:
@@ -104,8 +110,7 @@ def atomic_path(path: str | os.PathLike):
             os.close(fd)
         os.replace(tmp, path)
     finally:
-        if tmp.exists():
-            tmp.unlink()
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 @contextlib.contextmanager

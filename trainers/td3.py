@@ -5,8 +5,9 @@ Parts: ``torchrl.collectors.Collector`` (with ``init_random_frames`` warm-up) dr
 ``LazyTensorStorage``; ``TD3Loss`` (clipped double-Q, target-policy smoothing) gives the critic and the delayed
 actor losses; ``SoftUpdate`` moves the target networks; a TorchRL logger (``CSVLogger`` by default) records
 training and evaluation scalars. Every ``checkpoint_every`` frames the complete training state (networks,
-targets, optimizers, replay contents, counters, RNG) is written atomically to ``<out_dir>/checkpoint.pt``;
-``train(cfg, resume=True)`` continues from it. ``max_minutes`` stops a run cleanly at a wall-clock deadline:
+targets, optimizers, replay contents, counters, RNG) is written atomically to
+``<out_dir>/checkpoint.safetensors`` (:func:`torchrl_ood.checkpoint.save_state`); ``train(cfg, resume=True)``
+continues from it, or from the ``checkpoint.pt`` of earlier versions. ``max_minutes`` stops a run cleanly at a wall-clock deadline:
 it evaluates, checkpoints and exports the best-evaluation actor to ``<out_dir>/best_actor.safetensors``.
 
 Example:
@@ -21,14 +22,12 @@ Example:
 """
 from __future__ import annotations
 
-import copy
-import hashlib
-import io
 import json
 import math
 import os
 import signal
-import tempfile
+import sys
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -42,15 +41,21 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.modules import AdditiveGaussianModule
 from torchrl.objectives import SoftUpdate, TD3Loss, ValueEstimators
+from torchrl.record.loggers import CSVLogger, TensorboardLogger
+from tqdm import tqdm
 
-from torchrl_ood.checkpoint import atomic_writer, save_tensors
+from torchrl_ood.checkpoint import CheckpointError, load_legacy_torch, load_state, save_state, save_tensors
+from torchrl_ood.envs import get_task, make_env
+from torchrl_ood.hooks import OODEvalHook, pedm_refitter
 from torchrl_ood.trainers.config import TD3Config
 from torchrl_ood.trainers.networks import build_actor, build_critic
 
 __all__ = ["TD3Config", "TD3Result", "train", "evaluate", "export_actor", "ACTOR_KIND", "register_cli"]
 
 ACTOR_KIND = "td3-actor"
-CHECKPOINT_NAME = "checkpoint.pt"
+TRAINING_KIND = "td3-training"
+CHECKPOINT_NAME = "checkpoint.safetensors"
+LEGACY_CHECKPOINT_NAME = "checkpoint.pt"  # torch.save, written before issue 21: read to resume, never written
 _STORED_KEYS = ("observation", "action", ("next", "observation"), ("next", "reward"), ("next", "done"),
                 ("next", "terminated"))
 
@@ -89,52 +94,31 @@ class TD3Result:
     evals: list = field(default_factory=list)
 
 
-# A checkpoint is torch.save's zip followed by this marker and the SHA-256 of the zip: torch's zip reader checks no
-# checksum, so without it a bit flip in the weights or the replay buffer would load silently.
-_DIGEST_MARKER = b"TORCHRL-OOD-SHA256"
-_ZIP_END = b"PK\x05\x06"  # a zip's end-of-central-directory record: 22 bytes from the end of a legacy checkpoint
-
-
-def _atomic_torch_save(obj: Any, path: Path) -> None:
-    with atomic_writer(path) as f:
-        torch.save(obj, f)
-        f.flush()
-        f.seek(0)
-        digest = hashlib.file_digest(f, "sha256").digest()
-        f.seek(0, os.SEEK_END)
-        f.write(_DIGEST_MARKER + digest)
-
-
 def load_checkpoint(path: str | os.PathLike) -> dict:
-    """Load a training checkpoint without executing pickle code (``torch.load(weights_only=True)``).
+    """Load a training checkpoint: ``checkpoint.safetensors``, or the ``checkpoint.pt`` of earlier versions.
 
-    Raises :class:`torchrl_ood.checkpoint.CheckpointError` for a missing, truncated or foreign file.
+    Neither executes pickle code: the first is a safetensors state file (:func:`torchrl_ood.checkpoint.load_state`),
+    the second is read with ``torch.load(weights_only=True)`` (its SHA-256 trailer checked where present) and
+    returned in the same layout. Raises :class:`torchrl_ood.checkpoint.CheckpointError` for a missing, truncated,
+    modified or foreign file.
 
     Example:
-        >>> load_checkpoint("/nonexistent/checkpoint.pt")
+        >>> load_checkpoint("/nonexistent/checkpoint.safetensors")
         Traceback (most recent call last):
         ...
-        torchrl_ood.checkpoint.CheckpointError: /nonexistent/checkpoint.pt: no such training checkpoint
+        torchrl_ood.checkpoint.CheckpointError: /nonexistent/checkpoint.safetensors: no such checkpoint file
     """
-    from torchrl_ood.checkpoint import CheckpointError
-
     path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: no such training checkpoint")
-    data = path.read_bytes()
-    if data[-22:-18] != _ZIP_END:  # not a legacy checkpoint: the SHA-256 trailer must be there and match
-        body, marker, digest = data[:-50], data[-50:-32], data[-32:]
-        if marker != _DIGEST_MARKER:
-            raise CheckpointError(f"{path}: not a torchrl-ood TD3 training checkpoint (truncated or corrupted?)")
-        if hashlib.sha256(body).digest() != digest:
-            raise CheckpointError(f"{path}: checksum mismatch, the training checkpoint was modified or corrupted")
-        data = body
-    try:
-        state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
-    except Exception as e:  # truncated zip, foreign pickle, ...
-        raise CheckpointError(f"{path}: not a readable training checkpoint (truncated or corrupted?): {e}") from None
-    if not isinstance(state, dict) or state.get("kind") != "td3-training":
+    if path.suffix != ".pt":
+        return load_state(path, kind=TRAINING_KIND)
+    state = load_legacy_torch(path)
+    if not isinstance(state, dict) or state.get("kind") != TRAINING_KIND:
         raise CheckpointError(f"{path}: not a torchrl-ood TD3 training checkpoint")
+    state = {k: v for k, v in state.items() if k != "kind"}
+    if isinstance(state.get("config"), str):
+        state["config"] = json.loads(state["config"])
+    if isinstance(state.get("evals"), torch.Tensor):  # rows (frames, mean, std) in a float64 tensor
+        state["evals"] = [{"frames": int(f), "mean": m, "std": s} for f, m, s in state["evals"].tolist()]
     return state
 
 
@@ -171,8 +155,6 @@ def export_actor(path: str | os.PathLike, actor_state: dict[str, torch.Tensor], 
         >>> p = os.path.join(tempfile.mkdtemp(), "a.safetensors")
         >>> export_actor(p, a.state_dict(), TD3Config(hidden_sizes=(8,)), 4, 1)
     """
-    from torchrl_ood.envs import get_task
-
     task = get_task(cfg.task)
     meta = {"task": cfg.task, "env_id": task.env_id, "backend": task.backend, "horizon": task.horizon,
             "obs_dim": obs_dim, "act_dim": act_dim, "hidden_sizes": list(cfg.hidden_sizes),
@@ -191,7 +173,7 @@ def _buffer_state(rb: TensorDictReplayBuffer) -> dict[str, torch.Tensor] | None:
         cursor = int(getattr(rb.writer, "_cursor", 0)) % capacity
         data = torch.cat([data[cursor:], data[:cursor]]) if cursor else data
     flat = data.flatten_keys("|")
-    # clone: a slice of the lazily allocated storage is a view, and torch.save would write the whole capacity
+    # clone: a slice of the lazily allocated storage is a view of the whole capacity
     return {k: v.clone() for k, v in flat.items()}
 
 
@@ -203,34 +185,53 @@ def _restore_buffer(rb: TensorDictReplayBuffer, state: dict[str, torch.Tensor] |
     rb.extend(td)
 
 
-def train(config: TD3Config, resume: bool = False) -> TD3Result:
-    """Train TD3 on ``config.task``; write logs, checkpoints and the best actor under ``config.out_dir``.
+@dataclass
+class _Run:
+    """Everything one training session holds: the TorchRL parts, the counters and the best actor so far."""
 
-    With ``resume=True`` and a ``checkpoint.pt`` in ``out_dir``, training continues from it (frames, updates,
-    optimizer moments, replay contents, RNG); otherwise it starts from scratch. Returns a :class:`TD3Result`.
+    cfg: TD3Config
+    run_dir: Path
+    horizon: int
+    env: Any
+    eval_env: Any
+    actor: Any
+    loss: TD3Loss
+    target_updater: SoftUpdate
+    actor_opt: torch.optim.Optimizer
+    critic_opt: torch.optim.Optimizer
+    explore: TensorDictSequential
+    rb: TensorDictReplayBuffer
+    obs_dim: int
+    act_dim: int
+    frames: int = 0
+    updates: int = 0
+    episodes: int = 0
+    wall_before: float = 0.0
+    best_return: float = -math.inf
+    best_frames: int = 0
+    best_actor: dict | None = None
+    evals: list = field(default_factory=list)
+    logger: Any = None
+    ood_hook: Any = None
+    # this session's timings: wall and thread CPU time (robust to other processes sharing the cores)
+    t_start: float = 0.0
+    collect_time: float = 0.0
+    collect_cpu: float = 0.0
+    update_time: float = 0.0
+    update_cpu: float = 0.0
+    session_frames: int = 0
+    session_updates: int = 0
+    last_return: float = float("nan")
+    running_return: float = 0.0  # of the episode in progress (episode returns from the batches, cheaper than RewardSum)
 
-    Example:
-        >>> import tempfile
-        >>> cfg = TD3Config.for_task("cartpole", total_frames=100, init_random_frames=50, frames_per_batch=50,
-        ...                          batch_size=16, hidden_sizes=(8,), eval_episodes=1, progress=False,
-        ...                          out_dir=tempfile.mkdtemp())
-        >>> train(cfg).updates
-        50
-    """
-    from torchrl_ood.envs import get_task, make_env
+    def wall(self) -> float:
+        return self.wall_before + (time.monotonic() - self.t_start)
 
-    cfg = config
-    cfg.validate()
+
+def _build(cfg: TD3Config, frames: int) -> _Run:
+    """Envs, networks, TD3 loss, optimizers, exploration and replay buffer of a run at ``frames``."""
     task = get_task(cfg.task)
-    torch.set_num_threads(cfg.num_threads)
-    run_dir = Path(cfg.out_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    ckpt_path = run_dir / CHECKPOINT_NAME
-    state = load_checkpoint(ckpt_path) if (resume and ckpt_path.is_file()) else None
-    cfg.save(run_dir / "config.json")
-
     torch.manual_seed(cfg.seed)
-    frames = 0 if state is None else int(state["frames"])
     env = make_env(task, seed=cfg.seed + frames)
     eval_env = make_env(task, seed=cfg.seed + 10_000)
     obs_dim = env.observation_spec["observation"].shape[-1]
@@ -238,7 +239,6 @@ def train(config: TD3Config, resume: bool = False) -> TD3Result:
     act_dim = act_spec.shape[-1]
     low, high = act_spec.space.low.float(), act_spec.space.high.float()
     bound = float(((high - low) / 2).max())
-
     actor = build_actor(obs_dim, act_dim, cfg.hidden_sizes, low, high)
     critic = build_critic(obs_dim, act_dim, cfg.hidden_sizes)
     loss = TD3Loss(actor, critic, action_spec=act_spec, num_qvalue_nets=2, policy_noise=cfg.policy_noise * bound,
@@ -246,148 +246,142 @@ def train(config: TD3Config, resume: bool = False) -> TD3Result:
                    delay_qvalue=True)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.gamma)
     target_updater = SoftUpdate(loss, tau=cfg.tau)
-    actor_params = list(loss.actor_network_params.flatten_keys().values())
-    critic_params = list(loss.qvalue_network_params.flatten_keys().values())
-    actor_opt = _adam(actor_params, cfg.actor_lr)
-    critic_opt = _adam(critic_params, cfg.critic_lr)
-
+    actor_opt = _adam(list(loss.actor_network_params.flatten_keys().values()), cfg.actor_lr)
+    critic_opt = _adam(list(loss.qvalue_network_params.flatten_keys().values()), cfg.critic_lr)
     noise = AdditiveGaussianModule(spec=act_spec, sigma_init=1.0, sigma_end=1.0, annealing_num_steps=1,
                                    mean=0.0, std=cfg.exploration_noise * (high - low) / 2)
-    explore = TensorDictSequential(actor, noise)
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.buffer_size), batch_size=cfg.batch_size)
+    return _Run(cfg=cfg, run_dir=Path(cfg.out_dir), horizon=task.horizon, env=env, eval_env=eval_env, actor=actor,
+                loss=loss, target_updater=target_updater, actor_opt=actor_opt, critic_opt=critic_opt,
+                explore=TensorDictSequential(actor, noise), rb=rb, obs_dim=obs_dim, act_dim=act_dim, frames=frames)
 
-    updates, episodes, wall_before = 0, 0, 0.0
-    best = {"return": -math.inf, "frames": 0, "actor": None}
-    evals: list[dict] = []
-    if state is not None:
-        loss.load_state_dict(state["loss"])
-        actor_opt.load_state_dict(state["actor_opt"])
-        critic_opt.load_state_dict(state["critic_opt"])
-        _restore_buffer(rb, state["buffer"])
-        updates, episodes = int(state["updates"]), int(state["episodes"])
-        wall_before = float(state["wall_time_s"])
-        best = {"return": float(state["best_return"]), "frames": int(state["best_frames"]),
-                "actor": state["best_actor"] or None}
-        evals = [dict(zip(("frames", "mean", "std"), row)) for row in state["evals"].tolist()]
-        torch.set_rng_state(state["torch_rng"])
 
-    logger = _make_logger(cfg, run_dir)
-    ood_hook = None
-    if cfg.ood_eval_every:
-        from torchrl_ood.hooks import OODEvalHook, pedm_refitter
+def _resume(run: _Run, state: dict) -> None:
+    """Put a checkpoint's networks, optimizer moments, replay contents, counters, evaluations and RNG into ``run``."""
+    run.loss.load_state_dict(state["loss"])
+    run.actor_opt.load_state_dict(state["actor_opt"])
+    run.critic_opt.load_state_dict(state["critic_opt"])
+    _restore_buffer(run.rb, state["buffer"])
+    run.updates, run.episodes = int(state["updates"]), int(state["episodes"])
+    run.wall_before = float(state["wall_time_s"])
+    run.best_return, run.best_frames = float(state["best_return"]), int(state["best_frames"])
+    run.best_actor = state["best_actor"] or None
+    run.evals = [dict(e) for e in state["evals"]]
+    torch.set_rng_state(state["torch_rng"])
 
-        ood_hook = OODEvalHook(cfg.task, pedm_refitter(cfg.task), every_n_frames=cfg.ood_eval_every, logger=logger,
-                               seed=cfg.seed + 20_000, start_frames=frames)
 
-    def checkpoint() -> None:
-        _atomic_torch_save({
-            "kind": "td3-training", "config": json.dumps(cfg.to_dict()), "frames": frames, "updates": updates,
-            "episodes": episodes, "wall_time_s": wall_before + (time.monotonic() - t_start),
-            "loss": loss.state_dict(), "actor_opt": actor_opt.state_dict(), "critic_opt": critic_opt.state_dict(),
-            "buffer": _buffer_state(rb), "best_return": best["return"], "best_frames": best["frames"],
-            "best_actor": best["actor"] or {}, "torch_rng": torch.get_rng_state(),
-            "evals": torch.tensor([[e["frames"], e["mean"], e["std"]] for e in evals], dtype=torch.float64)
-            .reshape(-1, 3),
-        }, ckpt_path)
+def _checkpoint(run: _Run) -> None:
+    """Write the complete training state to ``checkpoint.safetensors`` (atomically); a superseded legacy
+    ``checkpoint.pt`` is removed once the new file is in place, so a later resume cannot pick it."""
+    save_state(run.run_dir / CHECKPOINT_NAME, {
+        "config": run.cfg.to_dict(), "frames": run.frames, "updates": run.updates, "episodes": run.episodes,
+        "wall_time_s": run.wall(), "loss": run.loss.state_dict(), "actor_opt": run.actor_opt.state_dict(),
+        "critic_opt": run.critic_opt.state_dict(), "buffer": _buffer_state(run.rb), "best_return": run.best_return,
+        "best_frames": run.best_frames, "best_actor": run.best_actor or {}, "torch_rng": torch.get_rng_state(),
+        "evals": run.evals,
+    }, kind=TRAINING_KIND)
+    (run.run_dir / LEGACY_CHECKPOINT_NAME).unlink(missing_ok=True)
 
-    def run_eval(n: int) -> float:
-        mean, std, _ = evaluate(eval_env, actor, n, task.horizon)
-        evals.append({"frames": frames, "mean": mean, "std": std})
-        if mean > best["return"]:
-            best.update({"return": mean, "frames": frames,
-                         "actor": {k: v.detach().clone() for k, v in actor.state_dict().items()}})
-        if logger is not None:
-            logger.log_scalar("eval/return_mean", mean, step=frames)
-            logger.log_scalar("eval/return_std", std, step=frames)
-        return mean
 
+def _run_eval(run: _Run, n: int) -> float:
+    """Evaluate the actor over ``n`` episodes; record it, keep the best actor, log it; returns the mean return."""
+    mean, std, _ = evaluate(run.eval_env, run.actor, n, run.horizon)
+    run.evals.append({"frames": run.frames, "mean": mean, "std": std})
+    if mean > run.best_return:
+        run.best_return, run.best_frames = mean, run.frames
+        run.best_actor = {k: v.detach().clone() for k, v in run.actor.state_dict().items()}
+    if run.logger is not None:
+        run.logger.log_scalar("eval/return_mean", mean, step=run.frames)
+        run.logger.log_scalar("eval/return_std", std, step=run.frames)
+    return mean
+
+
+def _step(run: _Run, batch: TensorDict) -> None:
+    """One round after its batch (flat) is stored: count frames, track episode returns, the TD3 gradient steps."""
+    cfg = run.cfg
+    run.frames += batch.numel()
+    run.session_frames += batch.numel()
+    finished = []
+    for r, d in zip(batch["next", "reward"].reshape(-1).tolist(), batch["next", "done"].reshape(-1).tolist()):
+        run.running_return += r
+        if d:
+            finished.append(run.running_return)
+            run.running_return = 0.0
+    if finished:
+        run.episodes += len(finished)
+        run.last_return = sum(finished) / len(finished)
+        if run.logger is not None:
+            run.logger.log_scalar("train/episode_return", run.last_return, step=run.frames)
+    if run.frames < cfg.init_random_frames or len(run.rb) < cfg.batch_size:
+        return
+    steps = max(1, int(round(cfg.frames_per_batch * cfg.update_to_data)))
+    t_u, t_uc = time.monotonic(), time.thread_time()
+    for _ in range(steps):
+        sample = run.rb.sample()
+        q_loss, _ = run.loss.value_loss(sample)
+        run.critic_opt.zero_grad(set_to_none=True)
+        q_loss.backward()
+        run.critic_opt.step()
+        run.updates += 1
+        if run.updates % cfg.policy_delay == 0:
+            a_loss, _ = run.loss.actor_loss(sample)
+            run.actor_opt.zero_grad(set_to_none=True)
+            a_loss.backward()
+            run.actor_opt.step()
+            run.target_updater.step()
+    run.update_time += time.monotonic() - t_u
+    run.update_cpu += time.thread_time() - t_uc
+    run.session_updates += steps
+    if run.logger is not None and run.updates % (10 * steps) < steps:
+        run.logger.log_scalar("train/loss_qvalue", float(q_loss.detach()), step=run.frames)
+
+
+def _loop(run: _Run) -> str:
+    """Collect and train until ``total_frames``, the ``max_minutes`` deadline or SIGTERM; returns which stopped it.
+
+    Evaluates every ``eval_every`` frames and checkpoints every ``checkpoint_every`` frames (not at the stop:
+    :func:`_finish` does).
+    """
+    cfg = run.cfg
     stop_signal = {"hit": False}
 
     def _on_signal(signum, frame):  # finish the current round, then checkpoint and export
         stop_signal["hit"] = True
 
     old_handler = signal.signal(signal.SIGTERM, _on_signal) if _is_main_thread() else None
-
-    remaining_random = max(0, cfg.init_random_frames - frames)
-    collector = Collector(env, explore, frames_per_batch=cfg.frames_per_batch, total_frames=-1,
+    remaining_random = max(0, cfg.init_random_frames - run.frames)
+    collector = Collector(run.env, run.explore, frames_per_batch=cfg.frames_per_batch, total_frames=-1,
                           init_random_frames=remaining_random or None, exploration_type=ExplorationType.RANDOM,
                           auto_register_policy_transforms=False)  # a feed-forward actor: no InitTracker needed
-    pbar = None
-    if cfg.progress:
-        from tqdm import tqdm
-
-        import sys
-
-        interval = 0.5 if sys.stderr.isatty() else 60.0  # log files get one line a minute
-        pbar = tqdm(total=cfg.total_frames, initial=frames, desc=f"td3 {cfg.task}", unit="fr", smoothing=0.05,
-                    mininterval=interval, maxinterval=max(interval, 10.0))
-
-    t_start = time.monotonic()
-    deadline = None if cfg.max_minutes is None else t_start + 60.0 * cfg.max_minutes
-    collect_time, update_time, session_frames, session_updates = 0.0, 0.0, 0, 0
-    collect_cpu, update_cpu = 0.0, 0.0  # thread CPU time: robust to other processes sharing the cores
-    next_eval = (frames // cfg.eval_every + 1) * cfg.eval_every
-    next_ckpt = (frames // cfg.checkpoint_every + 1) * cfg.checkpoint_every
-    last_return, running_return = float("nan"), 0.0  # episode returns from the batches (cheaper than RewardSum)
+    pbar = _progress_bar(cfg, run.frames)
+    run.t_start = time.monotonic()
+    deadline = None if cfg.max_minutes is None else run.t_start + 60.0 * cfg.max_minutes
+    next_eval = (run.frames // cfg.eval_every + 1) * cfg.eval_every
+    next_ckpt = (run.frames // cfg.checkpoint_every + 1) * cfg.checkpoint_every
     stopped = "total_frames"
-    steps_per_round = max(1, int(round(cfg.frames_per_batch * cfg.update_to_data)))
     try:
         t_c, t_cc = time.monotonic(), time.thread_time()
         for batch in collector:
             batch = batch.reshape(-1)
-            n_new = batch.numel()
-            rb.extend(batch.select(*_STORED_KEYS))
-            collect_time += time.monotonic() - t_c
-            collect_cpu += time.thread_time() - t_cc
-            frames += n_new
-            session_frames += n_new
-            done = batch["next", "done"].squeeze(-1)
-            finished_returns = []
-            for r, d in zip(batch["next", "reward"].reshape(-1).tolist(), done.tolist()):
-                running_return += r
-                if d:
-                    finished_returns.append(running_return)
-                    running_return = 0.0
-            if finished_returns:
-                episodes += len(finished_returns)
-                last_return = sum(finished_returns) / len(finished_returns)
-                if logger is not None:
-                    logger.log_scalar("train/episode_return", last_return, step=frames)
-            if frames >= cfg.init_random_frames and len(rb) >= cfg.batch_size:
-                t_u, t_uc = time.monotonic(), time.thread_time()
-                for _ in range(steps_per_round):
-                    sample = rb.sample()
-                    q_loss, _ = loss.value_loss(sample)
-                    critic_opt.zero_grad(set_to_none=True)
-                    q_loss.backward()
-                    critic_opt.step()
-                    updates += 1
-                    if updates % cfg.policy_delay == 0:
-                        a_loss, _ = loss.actor_loss(sample)
-                        actor_opt.zero_grad(set_to_none=True)
-                        a_loss.backward()
-                        actor_opt.step()
-                        target_updater.step()
-                update_time += time.monotonic() - t_u
-                update_cpu += time.thread_time() - t_uc
-                session_updates += steps_per_round
-                if logger is not None and updates % (10 * steps_per_round) < steps_per_round:
-                    logger.log_scalar("train/loss_qvalue", float(q_loss.detach()), step=frames)
-            if frames >= next_eval:
-                run_eval(cfg.eval_episodes)
+            run.rb.extend(batch.select(*_STORED_KEYS))
+            run.collect_time += time.monotonic() - t_c
+            run.collect_cpu += time.thread_time() - t_cc
+            _step(run, batch)
+            if run.frames >= next_eval:
+                _run_eval(run, cfg.eval_episodes)
                 next_eval += cfg.eval_every
-            if ood_hook is not None:
-                ood_hook(frames, actor)
+            if run.ood_hook is not None:
+                run.ood_hook(run.frames, run.actor)
             now = time.monotonic()
             out_of_time = deadline is not None and now >= deadline
-            finished = frames >= cfg.total_frames
-            if frames >= next_ckpt and not (finished or out_of_time or stop_signal["hit"]):
-                checkpoint()
+            finished = run.frames >= cfg.total_frames
+            if run.frames >= next_ckpt and not (finished or out_of_time or stop_signal["hit"]):
+                _checkpoint(run)
                 next_ckpt += cfg.checkpoint_every
             if pbar is not None:
-                pbar.update(n_new)
-                pbar.set_postfix(ret=f"{last_return:.1f}", best_eval=f"{best['return']:.1f}",
-                                 fps=f"{session_frames / max(now - t_start, 1e-9):.0f}", refresh=False)
+                pbar.update(batch.numel())
+                pbar.set_postfix(ret=f"{run.last_return:.1f}", best_eval=f"{run.best_return:.1f}",
+                                 fps=f"{run.session_frames / max(now - run.t_start, 1e-9):.0f}", refresh=False)
             if finished or out_of_time or stop_signal["hit"]:
                 stopped = "total_frames" if finished else ("max_minutes" if out_of_time else "signal")
                 break
@@ -398,35 +392,77 @@ def train(config: TD3Config, resume: bool = False) -> TD3Result:
             pbar.close()
         if old_handler is not None:
             signal.signal(signal.SIGTERM, old_handler)
+    return stopped
 
+
+def _finish(run: _Run, stopped: str) -> TD3Result:
+    """Final evaluation, checkpoint, best and final actor exports, ``result.json``; returns the result."""
     t_loop_end = time.monotonic()
-    final_mean = run_eval(cfg.eval_episodes) if frames > 0 else float("nan")
-    checkpoint()
-    wall = wall_before + (time.monotonic() - t_start)
-    actor_path = run_dir / "best_actor.safetensors"
-    best_state = best["actor"] or actor.state_dict()
-    export_actor(actor_path, best_state, cfg, obs_dim, act_dim,
-                 {"frames": best["frames"], "total_frames_trained": frames, "eval_return_mean": best["return"],
-                  "wall_time_s": wall, "num_threads": cfg.num_threads})
-    export_actor(run_dir / "final_actor.safetensors", actor.state_dict(), cfg, obs_dim, act_dim,
-                 {"frames": frames, "eval_return_mean": final_mean, "wall_time_s": wall,
-                  "num_threads": cfg.num_threads})
+    final_mean = _run_eval(run, run.cfg.eval_episodes) if run.frames > 0 else float("nan")
+    _checkpoint(run)
+    wall = run.wall()
+    actor_path = run.run_dir / "best_actor.safetensors"
+    export_actor(actor_path, run.best_actor or run.actor.state_dict(), run.cfg, run.obs_dim, run.act_dim,
+                 {"frames": run.best_frames, "total_frames_trained": run.frames, "eval_return_mean": run.best_return,
+                  "wall_time_s": wall, "num_threads": run.cfg.num_threads})
+    export_actor(run.run_dir / "final_actor.safetensors", run.actor.state_dict(), run.cfg, run.obs_dim, run.act_dim,
+                 {"frames": run.frames, "eval_return_mean": final_mean, "wall_time_s": wall,
+                  "num_threads": run.cfg.num_threads})
+
+    def per(total: float, count: float, scale: float = 1.0) -> float:
+        return scale * total / count if count > 0 else float("nan")
+
     result = TD3Result(
-        run_dir=str(run_dir), frames=frames, updates=updates, wall_time_s=wall, best_eval_return=best["return"],
-        best_eval_frames=best["frames"], final_eval_return=final_mean, actor_path=str(actor_path), stopped=stopped,
-        update_ms=1000.0 * update_time / session_updates if session_updates else float("nan"),
-        collect_fps=session_frames / collect_time if collect_time > 0 else float("nan"),
-        update_cpu_ms=1000.0 * update_cpu / session_updates if session_updates else float("nan"),
-        collect_cpu_fps=session_frames / collect_cpu if collect_cpu > 0 else float("nan"),
-        train_fps=session_frames / max(t_loop_end - t_start, 1e-9), evals=evals,
+        run_dir=str(run.run_dir), frames=run.frames, updates=run.updates, wall_time_s=wall,
+        best_eval_return=run.best_return, best_eval_frames=run.best_frames, final_eval_return=final_mean,
+        actor_path=str(actor_path), stopped=stopped, update_ms=per(run.update_time, run.session_updates, 1000.0),
+        collect_fps=per(run.session_frames, run.collect_time),
+        update_cpu_ms=per(run.update_cpu, run.session_updates, 1000.0),
+        collect_cpu_fps=per(run.session_frames, run.collect_cpu),
+        train_fps=run.session_frames / max(t_loop_end - run.t_start, 1e-9), evals=run.evals,
     )
-    (run_dir / "result.json").write_text(json.dumps(asdict(result), indent=2) + "\n")
-    if logger is not None and hasattr(logger, "experiment") and hasattr(logger.experiment, "close"):
+    (run.run_dir / "result.json").write_text(json.dumps(asdict(result), indent=2) + "\n")
+    if run.logger is not None and hasattr(run.logger, "experiment") and hasattr(run.logger.experiment, "close"):
         try:
-            logger.experiment.close()
+            run.logger.experiment.close()
         except Exception:
             pass
     return result
+
+
+def train(config: TD3Config, resume: bool = False) -> TD3Result:
+    """Train TD3 on ``config.task``; write logs, checkpoints and the best actor under ``config.out_dir``.
+
+    With ``resume=True`` and a ``checkpoint.safetensors`` (or an earlier version's ``checkpoint.pt``) in
+    ``out_dir``, training continues from it (frames, updates, optimizer moments, replay contents, RNG); otherwise
+    it starts from scratch. Returns a :class:`TD3Result`.
+
+    Example:
+        >>> import tempfile
+        >>> cfg = TD3Config.for_task("cartpole", total_frames=100, init_random_frames=50, frames_per_batch=50,
+        ...                          batch_size=16, hidden_sizes=(8,), eval_episodes=1, progress=False,
+        ...                          out_dir=tempfile.mkdtemp())
+        >>> train(cfg).updates
+        50
+    """
+    cfg = config
+    cfg.validate()
+    torch.set_num_threads(cfg.num_threads)
+    run_dir = Path(cfg.out_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    state = None
+    if resume:
+        path = next((run_dir / n for n in (CHECKPOINT_NAME, LEGACY_CHECKPOINT_NAME) if (run_dir / n).is_file()), None)
+        state = None if path is None else load_checkpoint(path)
+    cfg.save(run_dir / "config.json")
+    run = _build(cfg, 0 if state is None else int(state["frames"]))
+    if state is not None:
+        _resume(run, state)
+    run.logger = _make_logger(cfg, run_dir)
+    if cfg.ood_eval_every:
+        run.ood_hook = OODEvalHook(cfg.task, pedm_refitter(cfg.task), every_n_frames=cfg.ood_eval_every,
+                                   logger=run.logger, seed=cfg.seed + 20_000, start_frames=run.frames)
+    return _finish(run, _loop(run))
 
 
 def _adam(params, lr: float) -> torch.optim.Optimizer:
@@ -438,20 +474,22 @@ def _adam(params, lr: float) -> torch.optim.Optimizer:
 
 
 def _is_main_thread() -> bool:
-    import threading
-
     return threading.current_thread() is threading.main_thread()
+
+
+def _progress_bar(cfg: TD3Config, frames: int):
+    if not cfg.progress:
+        return None
+    interval = 0.5 if sys.stderr.isatty() else 60.0  # log files get one line a minute
+    return tqdm(total=cfg.total_frames, initial=frames, desc=f"td3 {cfg.task}", unit="fr", smoothing=0.05,
+                mininterval=interval, maxinterval=max(interval, 10.0))
 
 
 def _make_logger(cfg: TD3Config, run_dir: Path):
     if cfg.logger == "none":
         return None
     if cfg.logger == "tensorboard":
-        from torchrl.record.loggers import TensorboardLogger
-
         return TensorboardLogger(exp_name="td3", log_dir=str(run_dir / "logs"))
-    from torchrl.record.loggers import CSVLogger
-
     return CSVLogger(exp_name="td3", log_dir=str(run_dir / "logs"))
 
 
