@@ -81,7 +81,7 @@ class TD3Config:
     progress: bool = True
     """Show a tqdm progress bar (frames, last return, frames/s)."""
     out_dir: str = "runs/td3"
-    """Run directory: ``config.json``, ``checkpoint.pt``, ``best_actor.safetensors``, logs."""
+    """Run directory: ``config.json``, ``checkpoint.safetensors``, ``best_actor.safetensors``, logs."""
     ood_eval_every: int = 0
     """Frames between two OOD evaluations of the actor (``torchrl_ood.hooks.OODEvalHook``: PEDM refitted on the
     current actor's nominal episodes, every severe scenario of the task, fallback in shadow mode), logged under

@@ -146,7 +146,7 @@ def write_docs(policy_dir: Path = POLICY_DIR, out: Path = DOCS) -> None:
              "run's best-periodic-evaluation and final actors.", "",
              "Train your own: `torchrl-ood train-policy --task halfcheetah --max-minutes 60 --out runs/hc` "
              "(or `python -m torchrl_ood.trainers.td3 train-policy ...`, or `torchrl_ood.trainers.train(TD3Config"
-             ".for_task(...))`); `--resume` continues a stopped or killed run from `runs/hc/checkpoint.pt`; "
+             ".for_task(...))`); `--resume` continues a stopped or killed run from `runs/hc/checkpoint.safetensors`; "
              "`python -m torchrl_ood.trainers.ship --task halfcheetah --run runs/hc` evaluates it and writes the "
              "policy file and card. Benchmark: `torchrl-ood bench-trainer --task halfcheetah`.", "",
              "| task | env | horizon | frames | wall time | eval return (10 ep.) | solved (threshold) | published TD3 "
