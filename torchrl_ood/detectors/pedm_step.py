@@ -31,7 +31,6 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 import torch
-from scipy.special import expit
 from torch.nn import functional as F
 
 from torchrl_ood.detectors.ensemble import gaussian_output
@@ -106,6 +105,7 @@ def numpy_step_scorer(pedm: PEDM, batch: torch.Size):
     bounds = None if p.bounds is None else tuple(b.numpy() for b in p.bounds)
     delta_mean, delta_std, bank = p.delta_mean.numpy(), p.delta_std.numpy(), p.bank.numpy()
     reduce, shape = NUMPY_AGGREGATIONS.get(pedm.aggregation), tuple(batch)
+    from scipy.special import expit  # SciPy loads with the numpy backend only, once per scorer: import cost, issue 18
 
     def forward(observation, action):
         """Members' (mean, var) [B, n, D] (the same layers as ``gaussian_output``)."""
