@@ -4,7 +4,9 @@ from torchrl_ood.detectors.baselines import BASELINES
 from torchrl_ood.detectors.classical import GaussianDetector, GMMDetector, IsolationForestDetector, KNNDetector
 from torchrl_ood.detectors.pedm import PEDM
 from torchrl_ood.detectors.sequence import LSTMDetector, RIQNDetector
+from torchrl_ood.detectors.residual import ResidualDetector
 from torchrl_ood.detectors.sequential import SequentialDetector
 
 __all__ = ["BASELINES", "GaussianDetector", "GMMDetector", "IsolationForestDetector", "KNNDetector", "LSTMDetector",
-           "NotFittedError", "OODDetector", "PEDM", "RIQNDetector", "SequentialDetector"]
+           "NotFittedError", "OODDetector", "PEDM", "ResidualDetector", "RIQNDetector",
+           "SequentialDetector"]

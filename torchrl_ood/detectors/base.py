@@ -282,6 +282,21 @@ class OODDetector(TensorDictModuleBase):
         """
         return self._score(data), state
 
+    # ----------------------------------------------------------------------------------------- attribution
+    @property
+    def supports_attribution(self) -> bool:
+        """True for detectors that say which observation dimensions drive the score (``attribute``,
+        ``state_attribution``); ``OODTransform`` then writes ``("next", "ood_attribution")``."""
+        return False
+
+    def attribute(self, transitions: TensorDictBase) -> torch.Tensor:
+        """Each observation dimension's share of the score: [*batch, observation_dim] (if supported)."""
+        raise NotImplementedError(f"{type(self).__name__} does not attribute its score to observation dimensions")
+
+    def state_attribution(self, state) -> torch.Tensor:
+        """The attribution [*batch, observation_dim] of the step that produced the online ``state``."""
+        raise NotImplementedError(f"{type(self).__name__} does not attribute its score to observation dimensions")
+
     # ----------------------------------------------------------------------------------------- compatibility
     def check_compatible(self, observation_shape: torch.Size | None = None, action_shape: torch.Size | None = None):
         """Raise ``ValueError`` naming expected and actual dims if an env's specs do not match this detector."""

@@ -59,21 +59,19 @@ Example:
 from __future__ import annotations
 
 import math
-import warnings
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase
 
-from torchrl_ood.data import Transitions, episode_ids
+from torchrl_ood.data import Transitions
 from torchrl_ood.detectors.base import NotFittedError, OODDetector
+from torchrl_ood.detectors.episodic import EpisodeCalibration
 
 STATISTICS = ("cusum", "ewma", "window")
 STANDARDISATIONS = ("global", "step")
-EPISODE_RULE = "episode_false_alarm"
 
 
-class SequentialDetector(OODDetector):
+class SequentialDetector(EpisodeCalibration, OODDetector):
     """CUSUM / EWMA / sliding-window mean over a fitted per-step detector's standardised log-scores.
 
     Args:
@@ -103,7 +101,7 @@ class SequentialDetector(OODDetector):
                  window: int = 10, log_scores: bool = True, eps: float = 1e-8, standardise: str = "global"):
         pending_dims = None
         if isinstance(base, dict):
-            base, pending_dims = _base_from_spec(base)
+            base, pending_dims = base_from_spec(base)
         if not isinstance(base, OODDetector):
             raise TypeError(f"base must be a per-step OODDetector (PEDM or a baseline), got {type(base).__name__}")
         super().__init__(base.observation_key, base.action_key, base.next_observation_key, base.score_key)
@@ -129,10 +127,7 @@ class SequentialDetector(OODDetector):
     # ----------------------------------------------------------------------------------------- parameters
     def get_params(self) -> dict[str, Any]:
         """Constructor arguments, JSON-friendly: ``base`` is given as its spec (class, params, dims, threshold)."""
-        b = self.base
-        spec = {"class": type(b).__name__, "params": b.get_params(), "observation_dim": b.observation_dim_,
-                "action_dim": b.action_dim_, "threshold": b.threshold_, "calibration": b.calibration_}
-        return {"base": spec, "statistic": self.statistic, "drift": self.drift, "alpha": self.alpha,
+        return {"base": base_spec(self.base), "statistic": self.statistic, "drift": self.drift, "alpha": self.alpha,
                 "window": self.window, "log_scores": self.log_scores, "eps": self.eps,
                 "standardise": self.standardise}
 
@@ -144,7 +139,7 @@ class SequentialDetector(OODDetector):
                                  "then fit the SequentialDetector on other nominal episodes")
         sets = [train] if validation is None else [train, validation]
         scores = torch.cat([self.base._safe_score(d) for d in sets]).double()
-        steps = torch.cat([_episode_steps(d.episode)[1] for d in sets])
+        steps = torch.cat([episode_steps(d.episode)[1] for d in sets])
         if not torch.isfinite(scores).all():
             raise ValueError(f"{int((~torch.isfinite(scores)).sum())} nominal per-step scores are NaN/Inf")
         if self.log_scores and bool((scores < 0).any()):
@@ -195,7 +190,7 @@ class SequentialDetector(OODDetector):
     # ----------------------------------------------------------------------------------------- offline
     def _safe_score(self, data: Transitions) -> torch.Tensor:
         """The statistic of every transition, each episode (``data.episode``) run in its rows' order."""
-        episode, step = _episode_steps(data.episode)
+        episode, step = episode_steps(data.episode)
         z = self._standardise(self.base._safe_score(data), step)
         padded = torch.zeros(int(episode.max()) + 1 if len(step) else 0, int(step.max()) + 1 if len(step) else 0)
         padded[episode, step] = z
@@ -204,49 +199,6 @@ class SequentialDetector(OODDetector):
         for t in range(padded.shape[1]):
             out[:, t], state = self._advance(state, padded[:, t])
         return self._guard_scores(out[episode, step], None)
-
-    def episode_maxima(self, transitions: TensorDictBase) -> torch.Tensor:
-        """The maximum of the statistic over each episode of ``transitions`` ([n_episodes], in episode-id order)."""
-        scores = self.score(transitions).flatten()
-        _, episode = torch.unique(episode_ids(transitions).flatten(), return_inverse=True)
-        maxima = torch.full((int(episode.max()) + 1 if episode.numel() else 0,), -math.inf)
-        return maxima.scatter_reduce(0, episode, scores, reduce="amax")
-
-    # ----------------------------------------------------------------------------------------- thresholds
-    def calibrate(self, validation: TensorDictBase, rule: str = EPISODE_RULE, target: float = 0.05,
-                  k: float = 1.5, q: float = 0.99):
-        """Set ``threshold_`` from nominal episodes ``validation``.
-
-        ``rule="episode_false_alarm"`` (default): at most a ``target`` share of nominal episodes ever exceed the
-        threshold (see the module docstring); ``calibration_`` records the episodes used and the rate they
-        give. Other rules (``"max"``, ``"quantile"``, ...) act on the per-step values of the statistic as for
-        any detector.
-        """
-        if rule != EPISODE_RULE:
-            return super().calibrate(validation, rule, k=k, q=q)
-        if not 0.0 < target < 1.0:
-            raise ValueError(f"target must be a false-alarm probability in (0, 1), got {target}")
-        maxima = self.episode_maxima(validation).double()
-        n = maxima.numel()
-        if n == 0:
-            raise ValueError("cannot calibrate on zero nominal episodes")
-        if not torch.isfinite(maxima).all():
-            raise ValueError(f"{int((~torch.isfinite(maxima)).sum())} of {n} nominal episodes reach a NaN/Inf "
-                             "statistic: the calibration data holds non-finite values or is not nominal")
-        rank = math.ceil((n + 1) * (1.0 - target))
-        if rank > n:
-            warnings.warn(f"{n} nominal episodes cannot guarantee a false-alarm rate of {target:g} per episode "
-                          f"(needs at least {math.ceil(1.0 / target) - 1}); using the largest episode maximum")
-        self.threshold_ = float(torch.sort(maxima).values[min(rank, n) - 1])
-        self.calibration_ = {"rule": rule, "target": target, "episodes": n,
-                             "false_alarm_rate": float((maxima > self.threshold_).double().mean())}
-        return self
-
-    def false_alarm_rate(self, nominal: TensorDictBase) -> float:
-        """Share of the nominal episodes in ``nominal`` whose statistic ever exceeds ``threshold_``."""
-        if self.threshold_ is None:
-            raise NotFittedError("no threshold: call calibrate(nominal, rule='episode_false_alarm') first")
-        return float((self.episode_maxima(nominal) > self.threshold_).double().mean())
 
     # ----------------------------------------------------------------------------------------- online
     def init_state(self, batch_shape: torch.Size):
@@ -285,7 +237,7 @@ class SequentialDetector(OODDetector):
         self._pending_base_dims = None
 
 
-def _episode_steps(episode: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def episode_steps(episode: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Each row's episode as 0..E-1 and its step within that episode (the episode's rows are in time order)."""
     _, episode = torch.unique(episode, return_inverse=True)
     order = torch.argsort(episode, stable=True)
@@ -296,7 +248,13 @@ def _episode_steps(episode: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return episode, step
 
 
-def _base_from_spec(spec: dict) -> tuple[OODDetector, tuple[int, int] | None]:
+def base_spec(base: OODDetector) -> dict:
+    """A wrapped base detector as JSON-friendly metadata (class, parameters, dims, threshold), for checkpoints."""
+    return {"class": type(base).__name__, "params": base.get_params(), "observation_dim": base.observation_dim_,
+            "action_dim": base.action_dim_, "threshold": base.threshold_, "calibration": base.calibration_}
+
+
+def base_from_spec(spec: dict) -> tuple[OODDetector, tuple[int, int] | None]:
     """The (unweighted) base detector described by ``spec`` and its fitted dims, restored by ``_load_state_tensors``."""
     try:
         klass = OODDetector._registry[spec["class"]]

@@ -2,7 +2,10 @@
 
 On each step the transform reads the root ``"observation"`` (s_t), the root ``"action"`` (a_t) and the next
 ``"observation"`` (s_{t+1}), asks its detector for a score and writes ``("next", "ood_score")`` (float32
-[*batch, 1]) and ``("next", "ood_flag")`` (bool [*batch, 1], score > threshold). ``step_mdp`` moves both to the
+[*batch, 1]) and ``("next", "ood_flag")`` (bool [*batch, 1], score > threshold). A detector that attributes its
+score to observation dimensions (``detector.supports_attribution``, e.g. :class:`ResidualDetector`) also gets
+``("next", "ood_attribution")`` (float32 [*batch, observation_dim], each dimension's share); only then is the
+entry declared in the spec. ``step_mdp`` moves both to the
 root, where a fallback policy reads the flag at t+1. Reset writes the neutral values 0 / False (only for the
 sub-envs being reset, in a partial reset) and resets the detector's per-sub-env state.
 
@@ -54,6 +57,7 @@ class OODTransform(Transform):
         detector: a fitted :class:`~torchrl_ood.detectors.base.OODDetector` (PEDM or a baseline).
         threshold: flag threshold; defaults to the detector's calibrated ``threshold_``.
         score_key, flag_key: names of the written entries (under ``"next"`` after a step).
+        attribution_key: name of the attribution entry, written only for detectors that support it.
         fail_safe: on a detector exception inside a rollout, flag the step instead of raising.
 
     Example:
@@ -70,7 +74,7 @@ class OODTransform(Transform):
     """
 
     def __init__(self, detector: OODDetector, threshold: float | None = None, score_key: str = "ood_score",
-                 flag_key: str = "ood_flag", fail_safe: bool = True):
+                 flag_key: str = "ood_flag", fail_safe: bool = True, attribution_key: str = "ood_attribution"):
         if not isinstance(detector, OODDetector):
             raise TypeError(f"detector must be an OODDetector (PEDM or a baseline), got {type(detector).__name__}")
         if not detector.is_fitted:
@@ -82,7 +86,9 @@ class OODTransform(Transform):
         if not math.isfinite(threshold):  # score > NaN or > inf is never True: not even NaN inputs would be flagged
             raise ValueError(f"the threshold must be finite, got {threshold}")
         keys = detector.keys
-        super().__init__(in_keys=[keys.observation, keys.action], out_keys=[score_key, flag_key])
+        self.attribution_key = attribution_key if detector.supports_attribution else None
+        out_keys = [score_key, flag_key] + ([attribution_key] if self.attribution_key else [])
+        super().__init__(in_keys=[keys.observation, keys.action], out_keys=out_keys)
         self.detector = detector
         self.threshold = threshold
         self.score_key, self.flag_key, self.fail_safe = score_key, flag_key, fail_safe
@@ -114,7 +120,21 @@ class OODTransform(Transform):
         score = self._score_step(tensordict, next_tensordict).unsqueeze(-1)
         next_tensordict.set(self.score_key, score)
         next_tensordict.set(self.flag_key, score > self.threshold)
+        if self.attribution_key is not None:
+            next_tensordict.set(self.attribution_key, self._attribution(score.shape[:-1]).to(score.device))
         return next_tensordict
+
+    def _attribution(self, batch: torch.Size) -> torch.Tensor:
+        """The detector's attribution of the step just scored (equal shares if the detector failed)."""
+        dim = self.detector.observation_dim_
+        try:
+            return self.detector.state_attribution(self._state).reshape(*batch, dim)
+        except Exception as e:  # noqa: BLE001 - as for the score: a monitor must not crash the rollout
+            if not self.fail_safe:
+                raise
+            self.error_count += 1
+            self.errors.append(repr(e))
+            return torch.full((*batch, dim), 1.0 / dim)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         batch = tensordict_reset.batch_size
@@ -132,6 +152,11 @@ class OODTransform(Transform):
             self._state = self.detector.reset_state(self._state, mask.reshape(batch))
         tensordict_reset.set(self.score_key, score)
         tensordict_reset.set(self.flag_key, flag)
+        if self.attribution_key is not None:
+            attribution = torch.zeros(*batch, self.detector.observation_dim_, device=device)
+            if mask is not None and self.attribution_key in tensordict.keys():
+                attribution = torch.where(mask, attribution, tensordict.get(self.attribution_key))
+            tensordict_reset.set(self.attribution_key, attribution)
         return tensordict_reset
 
     # ----------------------------------------------------------------------------------------- offline
@@ -140,6 +165,8 @@ class OODTransform(Transform):
         score = self.detector.score(tensordict).unsqueeze(-1)
         tensordict.set(("next", self.score_key), score)
         tensordict.set(("next", self.flag_key), score > self.threshold)
+        if self.attribution_key is not None:
+            tensordict.set(("next", self.attribution_key), self.detector.attribute(tensordict))
         return tensordict
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -156,6 +183,9 @@ class OODTransform(Transform):
         device = observation_spec.device
         observation_spec[self.score_key] = Unbounded(shape=shape, dtype=torch.float32, device=device)
         observation_spec[self.flag_key] = Categorical(2, shape=shape, dtype=torch.bool, device=device)
+        if self.attribution_key is not None:
+            observation_spec[self.attribution_key] = Unbounded(
+                shape=(*observation_spec.shape, self.detector.observation_dim_), dtype=torch.float32, device=device)
         return observation_spec
 
     def transform_input_spec(self, input_spec: Composite) -> Composite:

@@ -1,0 +1,331 @@
+"""Residual monitor: the *signed, whitened* prediction residual of a PEDM ensemble, accumulated over the episode.
+
+PEDM's score measures how *large* the prediction error is. A fault that makes the system calmer (a weaker
+actuator, a heavier body) lowers that error with the motion, and the score falls. The residual vector
+e = (s' - s) - prediction carries more: under such a fault the realised motion is systematically *smaller than
+predicted along the predicted motion*; under an offset it is biased in a fixed direction. Per step, from the
+ensemble's mixture mean m(s, a) and total predictive variance v (mean member variance + member disagreement) in
+PEDM's normalised units, with w = e / sqrt(v) the whitened residual:
+
+- ``"magnitude"``: (mean_i w_i^2)^(1/3) (the cube root makes a chi^2 / D nearly normal, Wilson-Hilferty),
+  two-sided: it rises under a disturbance and falls under a calmer system;
+- ``"motion"``: the projection of w on the whitened predicted motion, <w, u> / |u| with u = (predicted s' - s) / sqrt(v);
+- ``"action"``: the projection on the whitened predicted *action effect* m(s, a) - m(s, 0) (one more batched
+  forward pass): a weaker or stronger actuator scales exactly this part of the motion;
+- ``"offset"``: every w_i (one feature per state dimension): biases and drifts.
+
+Each feature is standardised by its nominal mean and standard deviation and smoothed by EWMAs
+E_t = (1 - alpha) E_{t-1} + alpha z_t (E_0 = 0) for every ``alphas``: 1 is the per-step value itself (abrupt
+faults), small alphas accumulate weak sustained evidence (a calmer system). The smoothed EWMAs see each z_t
+clipped to ``[-clip, clip]`` (Huber-style: a rare large nominal residual cannot dominate a slow statistic). The
+statistics are |E| of the scalar features and, for the offsets, one multivariate EWMA statistic per alpha: the
+root mean square over dimensions of E_i / (its nominal rms). Nominal residuals are autocorrelated and
+heavy-tailed, so theory does not say how far each statistic strays in a nominal episode: each is divided by the
+median, over the nominal episodes, of its episode maximum, so that every statistic reaches about 1 in a typical
+nominal episode and none dominates the alarm by its tail alone. The score is the largest of them: it is high
+when any signed residual statistic, at any time scale, leaves its nominal range. The threshold comes from
+:class:`~torchrl_ood.detectors.episodic.EpisodeCalibration` (per-episode false-alarm rate: the conformal order
+statistic of nominal episode maxima). Standardise and calibrate on *different* nominal episodes, neither used
+to train the ensemble: :func:`torchrl_ood.fit_monitor` does it.
+
+Attribution: with the ``"offset"`` feature, :meth:`ResidualDetector.attribute` (and ``OODTransform`` online, as
+``("next", "ood_attribution")``) gives each state dimension's share (summing to 1) of the multivariate offset
+statistic at that step (at its largest time scale): the dimensions whose residuals left their nominal range.
+
+Online use in ``OODTransform`` keeps one [features, alphas] state per sub-env, reset with the episode (partial
+resets included); offline ``score(td)`` runs each episode in time order (as :class:`SequentialDetector`) and
+equals the online values. A NaN/Inf input makes the score ``+inf`` and latches it until the episode is reset.
+
+Example:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from torchrl_ood import PEDM, ResidualDetector
+    >>> def episodes(n, seed, gain=1.0):
+    ...     g = torch.Generator().manual_seed(seed)
+    ...     obs, act = torch.randn(n, 60, 2, generator=g), torch.randn(n, 60, 1, generator=g)
+    ...     nxt = obs + gain * act + 0.05 * torch.randn(n, 60, 2, generator=g)
+    ...     return TensorDict({"observation": obs, "action": act, "next": {"observation": nxt}}, [n, 60])
+    >>> pedm = PEDM.fit(episodes(8, 0), hidden=(32,), max_epochs=30, progress=False)
+    >>> monitor = ResidualDetector(pedm).fit(episodes(10, 1)).calibrate(episodes(20, 2), target=0.05)
+    >>> bool(monitor.predict(episodes(4, 3, gain=0.5)).any(-1).all())  # the actuator lost half its gain
+    True
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+import torch
+from tensordict import TensorDictBase
+
+from torchrl_ood.data import Transitions, read_transitions
+from torchrl_ood.detectors.base import NotFittedError, OODDetector, _sub_env_index
+from torchrl_ood.detectors.episodic import EpisodeCalibration
+from torchrl_ood.detectors.pedm import PEDM
+from torchrl_ood.detectors.sequential import base_from_spec, base_spec, episode_steps
+
+FEATURES = ("magnitude", "motion", "action", "offset")
+ALPHAS = (1.0, 0.3, 0.1, 0.03, 0.01)
+_CHUNK = 8192
+_TINY = 1e-6
+
+
+class ResidualDetector(EpisodeCalibration, OODDetector):
+    """Multi-scale EWMAs of standardised signed residual features of a fitted PEDM (see the module docstring).
+
+    Args:
+        base: the fitted :class:`PEDM` whose ensemble predicts (its mean and variance only: no particles). The
+            dict form is what ``get_params`` returns and checkpoints store.
+        alphas: EWMA weights of the newest step, each in (0, 1] (1: the per-step features themselves).
+        features: any of ``"magnitude"``, ``"motion"``, ``"action"``, ``"offset"`` (in that order).
+        clip: bound on the standardised per-step features that enter the smoothed (alpha < 1) EWMAs; None: none.
+
+    Fitted attributes: ``feature_mean_``, ``feature_std_`` [F] (nominal per-step features; ``"offset"`` counts
+    one per state dimension), ``offset_rms_`` [D, A] (nominal rms of the offsets' EWMAs) and ``statistic_scale_``
+    [S, A] (median over nominal episodes of each statistic's episode maximum), A alphas; ``threshold_`` after
+    :meth:`calibrate`.
+
+    Example:
+        >>> from torchrl_ood import ResidualDetector
+        >>> ResidualDetector.fit  # doctest: +ELLIPSIS
+        <function ...>
+    """
+
+    sequential = True
+
+    def __init__(self, base: PEDM | dict, alphas: Sequence[float] = ALPHAS, features: Sequence[str] = FEATURES,
+                 clip: float | None = 2.0):
+        pending_dims = None
+        if isinstance(base, dict):
+            base, pending_dims = base_from_spec(base)
+        if not isinstance(base, PEDM):
+            raise TypeError(f"base must be a fitted PEDM (its ensemble predicts the residual), got "
+                            f"{type(base).__name__}")
+        super().__init__(base.observation_key, base.action_key, base.next_observation_key, base.score_key)
+        alphas = [float(a) for a in alphas]
+        if not alphas or not all(0.0 < a <= 1.0 for a in alphas):
+            raise ValueError(f"alphas must be a non-empty list of values in (0, 1], got {alphas}")
+        unknown = [f for f in features if f not in FEATURES]
+        if unknown or not features:
+            raise ValueError(f"unknown or no features {list(features)}; valid: {', '.join(FEATURES)}")
+        self.base = base
+        self.alphas = alphas
+        self.features = [f for f in FEATURES if f in features]
+        if clip is not None and not clip > 0:
+            raise ValueError(f"clip must be > 0 (or None), got {clip}")
+        self.clip = None if clip is None else float(clip)
+        self.feature_mean_: torch.Tensor | None = None
+        self.feature_std_: torch.Tensor | None = None
+        self.statistic_scale_: torch.Tensor | None = None
+        self.offset_rms_: torch.Tensor | None = None
+        self._pending_base_dims = pending_dims
+
+    # ----------------------------------------------------------------------------------------- parameters
+    def get_params(self) -> dict[str, Any]:
+        """Constructor arguments, JSON-friendly: ``base`` is given as its spec (class, params, dims, threshold)."""
+        return {"base": base_spec(self.base), "alphas": list(self.alphas), "features": list(self.features),
+                "clip": self.clip}
+
+    @property
+    def supports_attribution(self) -> bool:
+        return "offset" in self.features
+
+    def _require_fitted(self):
+        super()._require_fitted()
+        if self.statistic_scale_ is None:
+            raise NotFittedError("this ResidualDetector is not fitted yet: call fit(nominal transitions) first")
+
+    # ----------------------------------------------------------------------------------------- features
+    def _raw_features(self, data: Transitions) -> torch.Tensor:
+        """Per-step residual features [N, F] of finite transitions (see the module docstring)."""
+        b, n = self.base, len(data)
+        first_layer = b._inference_tensors()[0]
+        inputs = data
+        if "action" in self.features:  # the same states with zero action, in the same batched forward pass
+            inputs = Transitions(torch.cat([data.observation, data.observation]),
+                                 torch.cat([data.action, torch.zeros_like(data.action)]), None, None)
+        mean, var = b._predict(inputs, first_layer)
+        m = mean[:, :n].mean(0)
+        sd = (var[:, :n].mean(0) + mean[:, :n].var(0, unbiased=False)).sqrt().clamp_min(_TINY)
+        w = (b._targets(data) - m) / sd
+        out = []
+        if "magnitude" in self.features:
+            out.append(w.square().mean(-1).pow(1.0 / 3.0))  # Wilson-Hilferty: a chi^2 / D near normal
+        if "motion" in self.features:
+            out.append(_projection(w, (m + b.delta_mean / b.delta_std) / sd))
+        if "action" in self.features:
+            out.append(_projection(w, (m - mean[:, n:].mean(0)) / sd))
+        out = [f.unsqueeze(-1) for f in out]
+        if "offset" in self.features:
+            out.append(w)
+        return torch.cat(out, -1)
+
+    def _features(self, data: Transitions) -> torch.Tensor:
+        """Standardised features [N, F] (float32) of any transitions; +inf where s, a or s' is non-finite."""
+        data, finite = self._finite_inputs(data)
+        with torch.no_grad():
+            if len(data) <= _CHUNK:  # one env step, or a small batch
+                raw = self._raw_features(data) if len(data) else self._empty_features()
+            else:
+                raw = torch.cat([self._raw_features(data.select(slice(i, i + _CHUNK)))
+                                 for i in range(0, len(data), _CHUNK)])
+        z = raw if self.feature_mean_ is None else (raw - self.feature_mean_) / self.feature_std_
+        z = z.float().cpu().nan_to_num(nan=math.inf)
+        if finite is not None:
+            z = torch.where(finite.cpu().unsqueeze(-1), z, math.inf)
+        return z
+
+    def _empty_features(self) -> torch.Tensor:
+        width = len(self.features) + (self.observation_dim_ - 1 if "offset" in self.features else 0)
+        return torch.empty(0, width, device=self.device)
+
+    # ----------------------------------------------------------------------------------------- statistic
+    def init_state(self, batch_shape: torch.Size) -> torch.Tensor:
+        """EWMA state [*batch, F, A] of ``batch_shape`` new episodes (zeros: the nominal mean)."""
+        width = len(self.features) + (self.observation_dim_ - 1 if "offset" in self.features else 0)
+        return torch.zeros(*batch_shape, width, len(self.alphas))
+
+    def reset_state(self, state: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        if mask is None:
+            return torch.zeros_like(state)
+        return state.masked_fill(mask.reshape(state.shape[:-2]).cpu()[..., None, None], 0.0)
+
+    def _advance(self, state: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """One EWMA step: ``state`` [*b, F, A], ``z`` [*b, F] -> new state; +inf latches (never NaN)."""
+        alphas = torch.tensor(self.alphas)
+        z = z.unsqueeze(-1).expand(*z.shape, len(self.alphas))
+        if self.clip is not None:  # the smoothed statistics see bounded steps; the per-step one the raw value
+            z = torch.where(alphas < 1.0, z.clamp(-self.clip, self.clip), z)
+        state = (1.0 - alphas) * state + alphas * z
+        return torch.where(torch.isnan(state), math.inf, state)
+
+    def _n_scalar(self) -> int:
+        return len(self.features) - ("offset" in self.features)
+
+    def _raw_statistics(self, state: torch.Tensor) -> torch.Tensor:
+        """Unscaled statistics [*b, S, A]: |E| of each scalar feature, then (with ``"offset"``) the root mean
+        square over dimensions of the offsets' E_i / nominal rms_i (a multivariate EWMA, one statistic)."""
+        k = self._n_scalar()
+        stats = [state[..., :k, :].abs()]
+        if "offset" in self.features:
+            stats.append(self._offset_terms(state).mean(-2, keepdim=True).sqrt())
+        return torch.cat(stats, -2)
+
+    def _offset_terms(self, state: torch.Tensor) -> torch.Tensor:
+        """(E_i / nominal rms_i)^2 of every offset dimension: [*b, D, A]."""
+        return (state[..., self._n_scalar():, :] / self.offset_rms_).square()
+
+    def _statistics(self, state: torch.Tensor) -> torch.Tensor:
+        """Every statistic on its nominal scale: [*b, S, A]."""
+        return self._raw_statistics(state) / self.statistic_scale_
+
+    def _score_of(self, state: torch.Tensor) -> torch.Tensor:
+        return self._statistics(state).flatten(-2).amax(-1)
+
+    def _run(self, z: torch.Tensor, episode: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
+        """EWMA states [N, F, A] of every row, each episode run in time order from a zero state."""
+        episodes = int(episode.max()) + 1 if len(step) else 0
+        length = int(step.max()) + 1 if len(step) else 0
+        padded = torch.zeros(episodes, length, z.shape[-1])
+        padded[episode, step] = z
+        states = torch.empty(episodes, length, z.shape[-1], len(self.alphas))
+        state = self.init_state(torch.Size([episodes]))
+        for t in range(length):
+            state = states[:, t] = self._advance(state, padded[:, t])
+        return states[episode, step]
+
+    def _states(self, data: Transitions) -> torch.Tensor:
+        episode, step = episode_steps(data.episode)
+        return self._run(self._features(data), episode, step)
+
+    # ----------------------------------------------------------------------------------------- fitting
+    def _fit(self, train: Transitions, validation: Transitions | None) -> None:
+        """Nominal feature mean / std and EWMA scales on ``train`` (+ ``validation``): episodes PEDM never saw."""
+        if not self.base.is_fitted:
+            raise NotFittedError("the base PEDM is not fitted: fit it on nominal data first, then fit the "
+                                 "ResidualDetector on other nominal episodes")
+        if (self.base.observation_dim_, self.base.action_dim_) != (self.observation_dim_, self.action_dim_):
+            raise ValueError(f"the base PEDM was fitted on observation / action dims {self.base.observation_dim_} "
+                             f"/ {self.base.action_dim_}, these transitions have {self.observation_dim_} / "
+                             f"{self.action_dim_}")
+        data = train if validation is None else _concat(train, validation)
+        if len(data) < 2:
+            raise ValueError("need at least 2 nominal transitions to standardise the residual features")
+        self.feature_mean_ = self.feature_std_ = None
+        raw = self._features(data).double()
+        self.feature_mean_ = raw.mean(0)
+        self.feature_std_ = raw.std(0).clamp_min(_TINY)
+        episode, step = episode_steps(data.episode)
+        z = ((raw - self.feature_mean_) / self.feature_std_).float()
+        states = self._run(z, episode, step)
+        k = self._n_scalar()
+        self.offset_rms_ = states[:, k:].square().mean(0).sqrt().clamp_min(_TINY)
+        stats = self._raw_statistics(states).flatten(1)  # [N, S * A]
+        index = episode.unsqueeze(-1).expand_as(stats)
+        maxima = torch.zeros(int(episode.max()) + 1, stats.shape[1]).scatter_reduce_(0, index, stats, "amax")
+        self.statistic_scale_ = maxima.median(0).values.reshape(-1, len(self.alphas)).clamp_min(_TINY)
+
+    # ----------------------------------------------------------------------------------------- scoring
+    def _safe_score(self, data: Transitions) -> torch.Tensor:
+        """The alarm statistic of every transition, each episode (``data.episode``) run in its rows' order."""
+        return self._guard_scores(self._score_of(self._states(data)), None)
+
+    def attribute(self, transitions: TensorDictBase) -> torch.Tensor:
+        """Each state dimension's share of the alarm at every step: [*batch, observation_dim] (rows sum to 1)."""
+        self._require_fitted()
+        data = read_transitions(transitions, self.keys)
+        return self.state_attribution(self._states(data)).reshape(*transitions.batch_size, -1)
+
+    def state_attribution(self, state: torch.Tensor) -> torch.Tensor:
+        """Attribution [*batch, observation_dim] from an online state [*batch, F, A] (see the module docstring)."""
+        if not self.supports_attribution:
+            raise ValueError("attribution needs the 'offset' feature (one residual statistic per dimension)")
+        terms = self._offset_terms(state)  # [*b, D, A]: each dimension's part of the multivariate statistic
+        per_dim = terms.gather(-1, terms.sum(-2, keepdim=True).argmax(-1, keepdim=True).expand(*terms.shape[:-1], 1))
+        per_dim = per_dim.squeeze(-1).nan_to_num(nan=1.0, posinf=1.0).clamp_max(1e30)
+        latched = torch.isinf(state).flatten(-2).any(-1, keepdim=True)
+        per_dim = torch.where(latched, torch.ones_like(per_dim), per_dim)
+        total = per_dim.sum(-1, keepdim=True)
+        shares = per_dim / total.clamp_min(1e-30)
+        return torch.where(total > 0, shares, torch.full_like(shares, 1.0 / per_dim.shape[-1]))
+
+    def score_step(self, observation, action, next_observation, state=None):
+        """Advance every sub-env's EWMAs by one step: returns (score [*batch], new state [*batch, F, A])."""
+        self._require_fitted()
+        batch = observation.shape[:-1]
+        if state is None:
+            state = self.init_state(batch)
+        n = batch.numel()
+        data = Transitions(observation.reshape(n, -1).float(), action.reshape(n, -1).float(),
+                           next_observation.reshape(n, -1).float(), _sub_env_index(n))
+        state = self._advance(state.reshape(n, *state.shape[-2:]), self._features(data))
+        return self._guard_scores(self._score_of(state), None).reshape(batch), state.reshape(*batch, *state.shape[-2:])
+
+    # ----------------------------------------------------------------------------------------- persistence
+    def _state_tensors(self) -> dict[str, torch.Tensor]:
+        tensors = {f"base.{name}": t for name, t in self.base._state_tensors().items()}
+        tensors["standardisation"] = torch.stack([self.feature_mean_, self.feature_std_])
+        tensors["statistic_scale"] = self.statistic_scale_
+        if self.offset_rms_ is not None:
+            tensors["offset_rms"] = self.offset_rms_
+        return tensors
+
+    def _load_state_tensors(self, tensors: dict[str, torch.Tensor]) -> None:
+        if self._pending_base_dims is not None:
+            self.base.observation_dim_, self.base.action_dim_ = self._pending_base_dims
+        self.base._load_state_tensors({k[len("base."):]: v for k, v in tensors.items() if k.startswith("base.")})
+        self.feature_mean_, self.feature_std_ = tensors["standardisation"].double().unbind(0)
+        self.statistic_scale_ = tensors["statistic_scale"].float()
+        self.offset_rms_ = tensors.get("offset_rms")
+        self._pending_base_dims = None
+
+
+def _projection(w: torch.Tensor, direction: torch.Tensor) -> torch.Tensor:
+    """<w, direction> / |direction| per row (0 where the direction vanishes)."""
+    return (w * direction).sum(-1) / direction.norm(dim=-1).clamp_min(_TINY)
+
+
+def _concat(a: Transitions, b: Transitions) -> Transitions:
+    """Two transition sets as one, with ``b``'s episodes renumbered after ``a``'s."""
+    offset = int(a.episode.max()) + 1 if len(a) else 0
+    return Transitions(*(torch.cat([x, y]) for x, y in zip(a[:3], b[:3])), torch.cat([a.episode, b.episode + offset]))

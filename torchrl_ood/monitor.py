@@ -1,0 +1,120 @@
+"""``fit_monitor``: one call from nominal episodes to a detector that alarms at a calibrated false-alarm rate.
+
+The recipe (measured in docs/results.md, "Alarms at a calibrated budget"):
+
+1. a :class:`PEDM` ensemble is fitted on ``nominal_train`` (or ``base=`` reuses a fitted one);
+2. the nominal calibration episodes are split by episode, inside the call, into a *standardisation* part and a
+   *threshold* part, so that the statistics that standardise the features and the threshold never come from
+   the same episodes (when they do, the threshold is optimistic and held-out false alarms leak above target);
+3. a :class:`ResidualDetector` (signed whitened residual features, multi-scale EWMAs) is standardised on the
+   first part;
+4. its threshold is the conformal order statistic of the per-episode maxima on the second part
+   (``rule="episode_false_alarm"``): a new nominal episode like the calibration ones raises an alarm with
+   probability at most ``false_alarm_rate``. That needs at least ceil(1 / rate) - 1 threshold episodes (19 for
+   5 %), plus :data:`MIN_STANDARDISATION_EPISODES`; fewer raise a ``ValueError`` saying how many are needed.
+
+The returned detector goes straight into ``OODTransform`` or :func:`torchrl_ood.protect`. The false-alarm rate
+is per *episode*: calibrate on episodes as long as, and from the same policy as, the ones you will monitor.
+
+Example:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from torchrl_ood import fit_monitor
+    >>> def episodes(n, seed, gain=1.0):
+    ...     g = torch.Generator().manual_seed(seed)
+    ...     obs, act = torch.randn(n, 50, 2, generator=g), torch.randn(n, 50, 1, generator=g)
+    ...     nxt = obs + gain * act + 0.05 * torch.randn(n, 50, 2, generator=g)
+    ...     return TensorDict({"observation": obs, "action": act, "next": {"observation": nxt}}, [n, 50])
+    >>> monitor = fit_monitor(episodes(8, 0), episodes(30, 1), false_alarm_rate=0.05, hidden=(32,),
+    ...                       max_epochs=100)
+    >>> monitor.calibration_["episodes"], monitor.calibration_["standardisation_episodes"]
+    (19, 11)
+    >>> bool(monitor.predict(episodes(4, 2, gain=0.5)).any(-1).all())  # a weaker actuator is flagged
+    True
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+from tensordict import TensorDictBase
+
+from torchrl_ood.data import episode_ids
+from torchrl_ood.detectors import PEDM, ResidualDetector
+from torchrl_ood.detectors.episodic import EPISODE_RULE, required_episodes
+from torchrl_ood.detectors.residual import FEATURES
+from torchrl_ood.envs import get_task
+
+#: Nominal calibration episodes that standardise the residual features, beyond those that set the threshold.
+MIN_STANDARDISATION_EPISODES = 5
+
+
+def fit_monitor(nominal_train: TensorDictBase | None, nominal_calibration: TensorDictBase,
+                false_alarm_rate: float = 0.05, *, base: PEDM | None = None, task: str | None = None,
+                alphas: Sequence[float] = (1.0, 0.2, 0.05), features: Sequence[str] = FEATURES, seed: int = 0,
+                progress: bool = False, **pedm_options) -> ResidualDetector:
+    """Fit the project's monitor on nominal episodes and calibrate it to ``false_alarm_rate`` per episode.
+
+    Args:
+        nominal_train: nominal episodes that train the PEDM ensemble (ignored when ``base`` is given).
+        nominal_calibration: other nominal episodes (``[E, T]`` split at ``done`` or ``("collector",
+            "traj_ids")``), split here into standardisation and threshold episodes.
+        false_alarm_rate: the target probability that a nominal episode ever raises an alarm, in (0, 1).
+        base: an already fitted :class:`PEDM` to reuse (it must not have been trained on the calibration episodes).
+        task: a suite task name: its paper network sizes (``get_task(task).pedm_kwargs()``) for the PEDM.
+        alphas, features: the :class:`ResidualDetector`'s EWMA weights and residual features.
+        seed: seeds the PEDM and the split of the calibration episodes.
+        progress: show PEDM's training progress bar.
+        **pedm_options: further :class:`PEDM` arguments (``hidden``, ``max_epochs``, ...).
+
+    Returns:
+        the fitted, calibrated :class:`ResidualDetector`; ``calibration_`` records the episodes of each part.
+    """
+    if not 0.0 < false_alarm_rate < 1.0:
+        raise ValueError(f"false_alarm_rate must be a probability in (0, 1), got {false_alarm_rate}")
+    standardise, threshold = split_calibration(nominal_calibration, false_alarm_rate, seed)
+    if base is None:
+        if nominal_train is None:
+            raise ValueError("fit_monitor needs nominal_train episodes to fit the PEDM, or a fitted base=")
+        options = {**(get_task(task).pedm_kwargs() if task else {}), "seed": seed, "progress": progress,
+                   **pedm_options}
+        base = PEDM.fit(nominal_train, **options)
+    elif not isinstance(base, PEDM) or not base.is_fitted:
+        raise ValueError(f"base must be a fitted PEDM, got {type(base).__name__}"
+                         f"{'' if not isinstance(base, PEDM) else ' (not fitted)'}")
+    detector = ResidualDetector(base, alphas=alphas, features=features).fit(standardise)
+    detector.calibrate(threshold, rule=EPISODE_RULE, target=false_alarm_rate)
+    detector.calibration_["standardisation_episodes"] = int(episode_ids(standardise).unique().numel())
+    return detector
+
+
+def split_calibration(nominal: TensorDictBase, false_alarm_rate: float, seed: int = 0
+                      ) -> tuple[TensorDictBase, TensorDictBase]:
+    """Split nominal episodes into (standardisation, threshold) parts, whole episodes each, flat with
+    ``("collector", "traj_ids")``: the threshold part gets max(ceil(1/rate) - 1, half) of the episodes.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_ood.monitor import split_calibration
+        >>> td = TensorDict({"observation": torch.zeros(40, 10, 1)}, [40, 10])
+        >>> [part["collector", "traj_ids"].unique().numel() for part in split_calibration(td, 0.05)]
+        [20, 20]
+    """
+    if not isinstance(nominal, TensorDictBase):
+        raise TypeError(f"nominal_calibration must be a TensorDict of nominal episodes, got {type(nominal).__name__}")
+    flat = nominal.reshape(-1)
+    ids = episode_ids(nominal).reshape(-1)
+    flat.set(("collector", "traj_ids"), ids)
+    episodes = ids.unique()
+    n, needed = episodes.numel(), required_episodes(false_alarm_rate)
+    if n < needed + MIN_STANDARDISATION_EPISODES:
+        raise ValueError(f"false_alarm_rate={false_alarm_rate:g} needs at least {needed + MIN_STANDARDISATION_EPISODES} "
+                         f"nominal calibration episodes ({needed} = ceil(1/rate) - 1 to set the threshold, "
+                         f"{MIN_STANDARDISATION_EPISODES} to standardise the residuals), got {n}; collect more "
+                         "nominal episodes or raise the rate")
+    n_threshold = max(needed, math.ceil(n / 2))
+    order = episodes[torch.randperm(n, generator=torch.Generator().manual_seed(seed))]
+    threshold = torch.isin(ids, order[:n_threshold])
+    return flat[~threshold], flat[threshold]
