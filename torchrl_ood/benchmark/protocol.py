@@ -32,7 +32,8 @@ from torchrl_ood.benchmark.store import RunStore
 from torchrl_ood.benchmark.tables import all_tables
 
 #: config fields the stored episodes, fits and thresholds depend on: a rerun in the same directory must keep them
-PINNED_FIELDS = ("episodes", "nominal_episodes", "validation_fraction", "policy", "seed", "pedm", "params", "k")
+PINNED_FIELDS = ("episodes", "nominal_episodes", "validation_fraction", "policy", "seed", "pedm", "params", "k",
+                 "collect_batch")
 
 
 def check_compatible(store: RunStore, config: BenchmarkConfig) -> None:
@@ -87,7 +88,7 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, workers: int = 1, ra
     config_json = config.to_json()
     started = time.perf_counter()
     collect = [(config_json, str(store.root), task, condition) for task in config.tasks
-               for condition in conditions(config, task) if not store.episodes_path(task, condition).exists()]
+               for condition in conditions(config, task) if not store.has_episodes(task, condition)]
     run_jobs(collect_job, collect, workers, ray_address, desc="collect episodes", progress=progress)
     collected = time.perf_counter()
     fits = [(config_json, str(store.root), task, key) for key in fit_keys for task in config.tasks]

@@ -20,7 +20,8 @@ settles; steps seen in fewer than 2 nominal episodes use the global values) and 
 
 The statistic is the detector's score, so it plugs into everything built on :class:`OODDetector`:
 ``OODTransform`` keeps its state per sub-env and resets it with the episode (including partial resets of
-batched envs); offline, ``score(td)`` runs over each episode in time order and equals the online values.
+batched envs); offline, ``score(td)`` runs over each episode in time order and equals the online values
+within ``SCORE_TOLERANCE`` (float32 rounding).
 
 Time order offline: episodes are found as everywhere in the package (``("collector", "traj_ids")`` or rows of
 [E, T] split at ``("next", "done")``, see :func:`torchrl_ood.data.episode_ids`), and the transitions of one
@@ -64,7 +65,7 @@ from typing import Any
 import torch
 
 from torchrl_ood.data import Transitions
-from torchrl_ood.detectors.base import NotFittedError, OODDetector
+from torchrl_ood.detectors.base import NotFittedError, OODDetector, check_threshold
 from torchrl_ood.detectors.episodic import EpisodeCalibration
 
 STATISTICS = ("cusum", "ewma", "window")
@@ -262,6 +263,6 @@ def base_from_spec(spec: dict) -> tuple[OODDetector, tuple[int, int] | None]:
     except KeyError as e:
         raise ValueError(f"base spec lacks {e} or names an unknown detector class; known: "
                          f"{sorted(OODDetector._registry)}") from None
-    base.threshold_, base.calibration_ = spec.get("threshold"), spec.get("calibration")
+    base.threshold_, base.calibration_ = check_threshold(spec.get("threshold")), spec.get("calibration")
     dims = spec.get("observation_dim"), spec.get("action_dim")
     return base, (None if None in dims else (int(dims[0]), int(dims[1])))
