@@ -2,7 +2,10 @@
 
 On each step the transform reads the root ``"observation"`` (s_t), the root ``"action"`` (a_t) and the next
 ``"observation"`` (s_{t+1}), asks its detector for a score and writes ``("next", "ood_score")`` (float32
-[*batch, 1]) and ``("next", "ood_flag")`` (bool [*batch, 1], score > threshold). ``step_mdp`` moves both to the
+[*batch, 1]) and ``("next", "ood_flag")`` (bool [*batch, 1], score > threshold). A detector that attributes its
+score to observation dimensions (``detector.supports_attribution``, e.g. :class:`ResidualDetector`) also gets
+``("next", "ood_attribution")`` (float32 [*batch, observation_dim], each dimension's share of the score); only then
+is that entry declared in the spec. ``step_mdp`` moves the entries to the
 root, where a fallback policy reads the flag at t+1. Reset writes the neutral values 0 / False (only for the
 sub-envs being reset, in a partial reset) and resets the detector's per-sub-env state.
 
@@ -69,6 +72,7 @@ class OODTransform(Transform):
         threshold: flag threshold; defaults to the detector's calibrated ``threshold_``.
         score_key, flag_key: names of the written entries (under ``"next"`` after a step).
         error_key: name of the detector-failure entry (``None``: not written).
+        attribution_key: name of the attribution entry, written only for detectors that support it.
         fail_safe: on a detector failure inside a rollout, flag the step instead of raising.
         step_backend: the detector's per-step scorer: ``"torch"``, or ``"numpy"`` where the detector offers it
             (PEDM on CPU: faster per step, see :mod:`torchrl_ood.detectors.pedm_step`).
@@ -89,7 +93,7 @@ class OODTransform(Transform):
 
     def __init__(self, detector: OODDetector, threshold: float | None = None, score_key: str = "ood_score",
                  flag_key: str = "ood_flag", error_key: str | None = "ood_error", fail_safe: bool = True,
-                 step_backend: str = "torch"):
+                 step_backend: str = "torch", attribution_key: str = "ood_attribution"):
         if not isinstance(detector, OODDetector):
             raise TypeError(f"detector must be an OODDetector (PEDM or a baseline), got {type(detector).__name__}")
         if not detector.is_fitted:
@@ -100,7 +104,9 @@ class OODTransform(Transform):
                                  "or pass threshold=")
         detector.step_scorer(torch.Size([]), step_backend)  # an unsupported backend fails here, not in a rollout
         keys = detector.keys
+        self.attribution_key = attribution_key if detector.supports_attribution else None
         out_keys = [score_key, flag_key] + ([] if error_key is None else [error_key])
+        out_keys += [] if self.attribution_key is None else [attribution_key]
         super().__init__(in_keys=[keys.observation, keys.action], out_keys=out_keys)
         self.detector = detector
         self.threshold = threshold
@@ -138,7 +144,18 @@ class OODTransform(Transform):
         next_tensordict.set(self.flag_key, torch.gt(score, self._threshold_tensor))
         if self.error_key is not None:
             next_tensordict.set(self.error_key, error)
+        if self.attribution_key is not None:
+            next_tensordict.set(self.attribution_key, self._attribution(score.shape[:-1]).to(score.device))
         return next_tensordict
+
+    def _attribution(self, batch: torch.Size) -> torch.Tensor:
+        """The detector's attribution of the step just scored (equal shares if the detector failed)."""
+        dim = self.detector.observation_dim_
+        try:
+            return self.detector.state_attribution(self._state).reshape(*batch, dim)
+        except Exception as e:  # noqa: BLE001 - as for the score: a monitor must not crash the rollout
+            self._fail(e)
+            return torch.full((*batch, dim), 1.0 / dim)
 
     def _score_step(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor):
         """(score [*batch, 1] float32, failure mask [*batch, 1]) of one step, on the observation's device."""
@@ -206,6 +223,8 @@ class OODTransform(Transform):
                    self.flag_key: torch.zeros(*batch, 1, dtype=torch.bool, device=device)}
         if self.error_key is not None:
             entries[self.error_key] = torch.zeros(*batch, 1, dtype=torch.bool, device=device)
+        if self.attribution_key is not None:
+            entries[self.attribution_key] = torch.zeros(*batch, self.detector.observation_dim_, device=device)
         mask = None if tensordict is None else tensordict.get("_reset", None)
         if mask is not None and self.score_key in tensordict.keys():
             mask = mask.reshape(*batch, 1)
@@ -240,6 +259,8 @@ class OODTransform(Transform):
         score = self.detector.score(tensordict).unsqueeze(-1)
         tensordict.set(("next", self.score_key), score)
         tensordict.set(("next", self.flag_key), score > self.threshold)
+        if self.attribution_key is not None:
+            tensordict.set(("next", self.attribution_key), self.detector.attribute(tensordict))
         return tensordict
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -276,7 +297,10 @@ class OODTransform(Transform):
         shape = (*observation_spec.shape, 1)
         device = observation_spec.device
         observation_spec[self.score_key] = Unbounded(shape=shape, dtype=torch.float32, device=device)
-        for key in self.out_keys[1:]:
+        if self.attribution_key is not None:
+            observation_spec[self.attribution_key] = Unbounded(
+                shape=(*observation_spec.shape, self.detector.observation_dim_), dtype=torch.float32, device=device)
+        for key in [k for k in self.out_keys[1:] if k != self.attribution_key]:
             observation_spec[key] = Categorical(2, shape=shape, dtype=torch.bool, device=device)
         return observation_spec
 
