@@ -26,7 +26,8 @@ _COMMAND_MODULES = [
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="torchrl-ood", description=__doc__.splitlines()[0])
+    description = __doc__.splitlines()[0].replace("``", "")  # plain text in --help, not reST
+    parser = argparse.ArgumentParser(prog="torchrl-ood", description=description)
     subparsers = parser.add_subparsers(dest="command", required=True)
     for name in _COMMAND_MODULES:
         importlib.import_module(name).register_cli(subparsers)

@@ -10,6 +10,8 @@ Example:
 """
 from __future__ import annotations
 
+import argparse
+import functools
 import json
 import time
 from pathlib import Path
@@ -17,8 +19,9 @@ from pathlib import Path
 import torch
 
 from torchrl_ood.detectors.pedm import PEDM
-from torchrl_ood.envs import get_task, make_env
+from torchrl_ood.envs import SCENARIOS, TASKS, get_task, list_scenarios, make_env
 from torchrl_ood.evaluation import collect_episodes, detection_metrics, monitored_episodes, split_episodes
+from torchrl_ood.thresholds import RULES
 
 DEFAULT_SCENARIOS = ("action_offset", "action_factor", "action_noise", "force", "body_mass")
 
@@ -76,24 +79,47 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _cli(args) -> int:
+def _cli(parser: argparse.ArgumentParser, args) -> int:
+    available = {s.scenario for s in list_scenarios(args.task, severity=args.severity)}
+    missing = [s for s in args.scenarios if s not in available]
+    if missing:
+        parser.error(f"task {args.task!r} has no {args.severity} scenario {', '.join(missing)}; "
+                     f"it has: {', '.join(sorted(available))}")
     torch.set_num_threads(args.threads)
     run_demo(args.task, args.episodes, args.test_episodes, args.scenarios, args.severity, args.rule, args.policy,
              args.seed, args.max_epochs, args.out)
     return 0
 
 
+def _at_least(minimum: int):
+    def parse(text: str) -> int:
+        value = int(text)
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+        return value
+
+    parse.__name__ = "integer"  # argparse names the type in its error: "invalid integer value"
+    return parse
+
+
 def register_cli(subparsers) -> None:
-    p = subparsers.add_parser("demo", help="fit PEDM on nominal episodes and monitor perturbed ones")
-    p.add_argument("--task", default="halfcheetah")
-    p.add_argument("--episodes", type=int, default=20, help="nominal episodes (90%% fit, 10%% calibrate)")
-    p.add_argument("--test-episodes", type=int, default=5, help="perturbed episodes per scenario")
-    p.add_argument("--scenarios", nargs="+", default=list(DEFAULT_SCENARIOS))
-    p.add_argument("--severity", default="severe", choices=["minor", "severe"])
-    p.add_argument("--rule", default="max", help="threshold rule: mean, max, k_max, quantile")
+    """Add ``demo`` (options with help, defaults and choices; bad values are argparse errors, exit status 2)."""
+    p = subparsers.add_parser("demo", help="fit PEDM on nominal episodes and monitor perturbed ones",
+                              description="Fit PEDM on nominal episodes of a task and monitor perturbed ones.",
+                              formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--task", default="halfcheetah", choices=list(TASKS), metavar="TASK",
+                   help=f"task of the suite: {', '.join(TASKS)}")
+    p.add_argument("--episodes", type=_at_least(3), default=20,
+                   help="nominal episodes (90%% fit, 10%% calibrate; at least 3)")
+    p.add_argument("--test-episodes", type=_at_least(1), default=5, help="perturbed episodes per scenario")
+    names = sorted({key[1] for key in SCENARIOS})
+    p.add_argument("--scenarios", nargs="+", default=list(DEFAULT_SCENARIOS), choices=names, metavar="SCENARIO",
+                   help=f"perturbation scenarios: {', '.join(names)} (the task must have them)")
+    p.add_argument("--severity", default="severe", choices=["minor", "severe"], help="scenario severity")
+    p.add_argument("--rule", default="max", choices=RULES, help="threshold rule")
     p.add_argument("--policy", default="shipped", help="'shipped', 'random' or a policy file")
-    p.add_argument("--max-epochs", type=int, default=60)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--max-epochs", type=_at_least(1), default=60, help="PEDM training epochs at most")
+    p.add_argument("--seed", type=int, default=0, help="seeds the envs, the injection draws and PEDM")
+    p.add_argument("--threads", type=_at_least(1), default=2, help="torch threads")
     p.add_argument("--out", default=None, help="write the config and rows as JSON here")
-    p.set_defaults(func=_cli)
+    p.set_defaults(func=functools.partial(_cli, p))
