@@ -5,30 +5,71 @@
 perturbation injected at a random step, and prints AUROC, AP and the alarm statistics at the calibrated
 threshold.
 
+Everything random is seeded from ``--seed``: the torch generator, the nominal env, PEDM's fit and noise bank, and
+each scenario's env (its injection steps and noise), so the same command on the same machine prints the same
+rows (timings aside). ``--record FILE`` also writes what was printed, with the command, machine, date, config,
+seeds and the SHA-256 of the policy, as a docs data file (``docs/data/quickstart-demo.json`` feeds the
+quickstart page through ``torchrl-ood docs-pages``).
+
 Example:
     $ torchrl-ood demo --task halfcheetah --episodes 20 --test-episodes 5
 """
 from __future__ import annotations
 
+import hashlib
 import json
+import os
+import platform
+import shlex
+import sys
 import time
+from datetime import datetime, timezone
 from pathlib import Path
 
+import gymnasium
+import tensordict
 import torch
+import torchrl
 
 from torchrl_ood.detectors.pedm import PEDM
 from torchrl_ood.envs import get_task, make_env
 from torchrl_ood.evaluation import collect_episodes, detection_metrics, monitored_episodes, split_episodes
+from torchrl_ood.trainers import load_policy, shipped_tasks
+from torchrl_ood.trainers.loader import POLICY_DIR
 
 DEFAULT_SCENARIOS = ("action_offset", "action_factor", "action_noise", "force", "body_mass")
+
+
+def _policy_sha256(task: str, policy: str) -> dict[str, str]:
+    """The policy that ran, as ``{name: SHA-256 of its file}`` (``{}`` for random actions)."""
+    if policy == "random" or (policy == "shipped" and task not in shipped_tasks()):
+        return {}
+    path = POLICY_DIR / f"{task}.safetensors" if policy == "shipped" else Path(policy)
+    return {path.stem: hashlib.sha256(path.read_bytes()).hexdigest()}
+
+
+def machine_description() -> str:
+    """The CPU model, its core count, the torch thread count and the GPU, e.g. for a result file's ``machine``."""
+    cpuinfo = Path("/proc/cpuinfo")
+    models = [line.split(":", 1)[1].strip() for line in cpuinfo.read_text().splitlines()
+              if line.startswith("model name")] if cpuinfo.is_file() else []
+    gpu = torch.cuda.get_device_name() if torch.cuda.is_available() else "no GPU"
+    return (f"{models[0] if models else platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+            f"{torch.get_num_threads()} torch thread(s), {gpu}")
+
+
+def render_record(data: dict) -> str:
+    """The docs block of a ``--record`` file: where and when it ran, then what it printed."""
+    policies = "; ".join(f"policy `{name}` SHA-256 `{sha[:12]}…`" for name, sha in data["policies"].items())
+    return (f"What `{data['command']}` printed on {data['date']} ({data['machine']}; torch "
+            f"{data['versions']['torch']}; {policies or 'random actions'}):\n\n```text\n"
+            + "\n".join(data["output"]) + "\n```")
 
 
 def resolve_policy(task: str, policy: str):
     """``"shipped"`` (the task's shipped TD3 actor), ``"random"`` (uniform actions) or a path to a policy file."""
     if policy == "random":
         return None, "random actions"
-    from torchrl_ood.trainers import load_policy, shipped_tasks
-
     if policy == "shipped":
         if task not in shipped_tasks():
             print(f"note: no shipped policy for {task!r} yet (shipped: {shipped_tasks()}); using random actions")
@@ -39,29 +80,55 @@ def resolve_policy(task: str, policy: str):
 
 def run_demo(task: str = "halfcheetah", episodes: int = 20, test_episodes: int = 5, scenarios=DEFAULT_SCENARIOS,
              severity: str = "severe", rule: str = "max", policy: str = "shipped", seed: int = 0,
-             max_epochs: int = 60, out: str | None = None) -> list[dict]:
-    """Run the demo and return one row of metrics per scenario (see the module docstring)."""
+             max_epochs: int = 60, out: str | None = None, record: str | None = None,
+             command: str | None = None) -> list[dict]:
+    """Run the demo and return one row of metrics per scenario (see the module docstring).
+
+    ``record``: also write the printed output and the run's provenance there (``command`` is what the record
+    says was run; default: the ``torchrl-ood demo`` command line of these arguments).
+    """
+    printed: list[str] = []
+
+    def say(text: str) -> None:
+        print(text)
+        printed.extend(text.splitlines())
+
     torch.manual_seed(seed)
     actor, policy_name = resolve_policy(task, policy)
     started = time.perf_counter()
     nominal = collect_episodes(make_env(task, seed=seed), actor, episodes)
     train, validation = split_episodes(nominal, max(1, episodes // 10))
-    print(f"{task}: {policy_name}; {episodes} nominal episodes ({nominal.numel()} transitions), "
-          f"return {nominal['next', 'reward'].sum().item() / episodes:.1f} per episode")
+    say(f"{task}: {policy_name}; {episodes} nominal episodes ({nominal.numel()} transitions), "
+        f"return {nominal['next', 'reward'].sum().item() / episodes:.1f} per episode")
     detector = PEDM.fit(train, seed=seed, max_epochs=max_epochs, **get_task(task).pedm_kwargs())
     detector.calibrate(validation, rule=rule)
-    print(f"PEDM fitted in {time.perf_counter() - started:.0f} s; threshold ({rule}) = {detector.threshold_:.4g}")
-    rows = []
+    say(f"PEDM fitted in {time.perf_counter() - started:.0f} s; threshold ({rule}) = {detector.threshold_:.4g}")
+    rows, scenario_seeds = [], {}
     for i, scenario in enumerate(scenarios):
+        scenario_seeds[scenario] = seed + 1 + i
         runs = monitored_episodes(task, scenario, severity, detector, actor, test_episodes, seed=seed + 1 + i)
         rows.append({"scenario": scenario, "severity": severity, **detection_metrics(runs)})
-    print(format_table(rows))
-    print(f"total wall time {time.perf_counter() - started:.0f} s")
+    say(format_table(rows))
+    say(f"total wall time {time.perf_counter() - started:.0f} s")
+    config = dict(task=task, episodes=episodes, test_episodes=test_episodes, scenarios=list(scenarios),
+                  severity=severity, rule=rule, policy=policy, seed=seed, max_epochs=max_epochs)
     if out:
         Path(out).parent.mkdir(parents=True, exist_ok=True)
-        config = dict(task=task, episodes=episodes, test_episodes=test_episodes, scenarios=list(scenarios),
-                      severity=severity, rule=rule, policy=policy, seed=seed, max_epochs=max_epochs)
         Path(out).write_text(json.dumps({"config": config, "rows": rows}, indent=2))
+    if record:
+        command = command or shlex.join(
+            ["torchrl-ood", "demo", "--task", task, "--episodes", str(episodes), "--test-episodes",
+             str(test_episodes), "--scenarios", *scenarios, "--severity", severity, "--rule", rule, "--policy",
+             policy, "--max-epochs", str(max_epochs), "--seed", str(seed), "--threads",
+             str(torch.get_num_threads())])
+        data = {"command": command, "machine": machine_description(),
+                "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "config": config,
+                "seeds": {"torch": seed, "nominal_env": seed, "pedm": seed, "scenario_envs": scenario_seeds},
+                "policies": _policy_sha256(task, policy),
+                "versions": {m.__name__: m.__version__ for m in (torch, torchrl, tensordict, gymnasium)},
+                "renderer": "torchrl_ood.demo:render_record", "output": printed, "rows": rows}
+        Path(record).parent.mkdir(parents=True, exist_ok=True)
+        Path(record).write_text(json.dumps(data, indent=1) + "\n")
     return rows
 
 
@@ -79,7 +146,7 @@ def format_table(rows: list[dict]) -> str:
 def _cli(args) -> int:
     torch.set_num_threads(args.threads)
     run_demo(args.task, args.episodes, args.test_episodes, args.scenarios, args.severity, args.rule, args.policy,
-             args.seed, args.max_epochs, args.out)
+             args.seed, args.max_epochs, args.out, args.record, shlex.join(["torchrl-ood", *sys.argv[1:]]))
     return 0
 
 
@@ -96,4 +163,6 @@ def register_cli(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--out", default=None, help="write the config and rows as JSON here")
+    p.add_argument("--record", default=None, help="write the printed output with the command, machine, date, "
+                                                  "config, seeds and policy SHA-256 here (a docs data file)")
     p.set_defaults(func=_cli)

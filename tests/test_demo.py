@@ -1,0 +1,49 @@
+"""``torchrl-ood demo``: the same seed prints the same rows, and ``--record`` writes a complete docs data file."""
+import json
+
+from torchrl_ood.apps.docs_pages import REQUIRED_FIELDS, outdated_policies, render_page
+from torchrl_ood.demo import render_record, run_demo
+
+# Seconds: random actions on dm-control cartpole (no early termination, so full 200-step episodes), a tiny fit.
+TINY = dict(task="dm-cartpole", episodes=3, test_episodes=1, scenarios=["action_noise"], policy="random",
+            max_epochs=1)
+
+
+def _without_timings(lines):
+    return [line for line in lines if "wall time" not in line and "fitted in" not in line]
+
+
+def test_same_seed_same_output_and_record_is_complete(tmp_path, capsys):
+    """Two runs with the same seed in one process print the same rows; another seed does not.
+
+    Mutation caught (checked): ``run_demo`` without ``torch.manual_seed(seed)`` (the random actions then come
+    from wherever the caller left torch's generator, so the second run differs from the first).
+    """
+    first = run_demo(**TINY, seed=0, record=str(tmp_path / "a.json"))
+    printed_first = capsys.readouterr().out.splitlines()
+    again = run_demo(**TINY, seed=0, record=str(tmp_path / "b.json"))
+    printed_again = capsys.readouterr().out.splitlines()
+    assert json.dumps(first) == json.dumps(again)
+    assert _without_timings(printed_first) == _without_timings(printed_again)
+    assert json.dumps(run_demo(**TINY, seed=1)) != json.dumps(first)
+
+    data = json.loads((tmp_path / "a.json").read_text())
+    assert set(REQUIRED_FIELDS) <= set(data) and data["policies"] == {} and not outdated_policies(data)
+    assert data["output"] == [line for line in printed_first if line]  # exactly what was printed
+    assert data["seeds"]["scenario_envs"] == {"action_noise": 1} and data["config"]["task"] == "dm-cartpole"
+    assert data["command"].startswith("torchrl-ood demo --task dm-cartpole")
+    block = render_record(data)
+    assert data["output"][0] in block and data["command"] in block and data["date"] in block
+    data_dir = tmp_path / "data"
+    data_dir.mkdir()
+    (data_dir / "quickstart-demo.json").write_text(json.dumps(data))
+    page = "<!-- BEGIN GENERATED quickstart-demo -->\nSTALE\n<!-- END GENERATED quickstart-demo -->\n"
+    assert "STALE" not in render_page(page, data_dir) and data["output"][-1] in render_page(page, data_dir)
+
+
+def test_record_names_the_shipped_policy_by_its_hash(tmp_path):
+    """Mutation caught (checked): a record whose ``policies`` hashes another file than the policy that ran."""
+    run_demo(task="cartpole", episodes=3, test_episodes=1, scenarios=["force"], max_epochs=1,
+             record=str(tmp_path / "r.json"))
+    data = json.loads((tmp_path / "r.json").read_text())
+    assert list(data["policies"]) == ["cartpole"] and not outdated_policies(data)
