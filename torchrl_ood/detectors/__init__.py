@@ -6,8 +6,9 @@ from torchrl_ood.detectors.dexter import DEXTER, DEXTERCusum
 from torchrl_ood.detectors.episode_summary import EpisodeMeanRBF
 from torchrl_ood.detectors.pedm import PEDM
 from torchrl_ood.detectors.sequence import LSTMDetector, RIQNDetector
+from torchrl_ood.detectors.residual import ResidualDetector
 from torchrl_ood.detectors.sequential import SequentialDetector
 
 __all__ = ["BASELINES", "DEXTER", "DEXTERCusum", "EpisodeMeanRBF", "GaussianDetector", "GMMDetector",
            "IsolationForestDetector", "KNNDetector", "LSTMDetector", "NotFittedError", "OODDetector", "PEDM",
-           "RIQNDetector", "SCORE_TOLERANCE", "SequentialDetector"]
+           "ResidualDetector", "RIQNDetector", "SCORE_TOLERANCE", "SequentialDetector"]
