@@ -295,8 +295,9 @@ def _reference_switching(mode, n, m, flags, inits):
             active, run = False, 0
         if mode == "immediate":
             active = flag
-        elif mode == "latch":
-            active = active or flag
+        elif mode == "latch":  # on the n-th consecutive flag (issue 18)
+            run = run + 1 if flag and not active else 0
+            active = active or run >= n
         else:
             toward = (not flag) if active else flag
             run = run + 1 if toward else 0
