@@ -28,7 +28,8 @@ noise, and the schedule's magnitude scales the noise. statsmodels is an optional
 Example:
     >>> from torchrl.envs import GymEnv, TransformedEnv
     >>> noise = ARObservationNoise((0.95,), scale=0.1, seed=0, schedule=InjectionSchedule(step=5))
-    >>> td = TransformedEnv(GymEnv("InvertedPendulum-v5"), noise).rollout(8, break_when_any_done=False)
+    >>> still = lambda td: td.set("action", torch.zeros(1))  # zero force: the pole stays up for these 8 steps
+    >>> td = TransformedEnv(GymEnv("InvertedPendulum-v5"), noise).rollout(8, still, break_when_any_done=False)
     >>> td["next", "ood_label"][:, 0].tolist()
     [False, False, False, False, False, True, True, True]
 """
@@ -42,7 +43,8 @@ import numpy as np
 import torch
 from torchrl.data import Composite
 
-from torchrl_ood.transforms.perturbations import InjectionSchedule, _PhysicsPerturbation, ScheduledPerturbation
+from torchrl_ood.transforms.perturbations import InjectionSchedule, _PhysicsPerturbation, ScheduledPerturbation, \
+    resolve_seed
 
 __all__ = ["ARObservationNoise", "ARProcess", "ARStateNoise"]
 
@@ -103,7 +105,7 @@ class _ARNoise:
         if self.scale.size == 0 or not np.isfinite(self.scale).all() or (self.scale < 0).any():
             raise ValueError(f"scale must be finite and >= 0 (one value, or one per dimension), got {scale!r}")
         self.generator = torch.Generator()
-        self.generator.manual_seed(int(torch.randint(2**62, ()).item()) if seed is None else int(seed))
+        self.generator.manual_seed(resolve_seed(seed))
         self._source = ARProcess(self.coefficients)
 
     def _check_size(self, size: int, what: str) -> None:

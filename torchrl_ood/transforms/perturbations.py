@@ -59,6 +59,19 @@ __all__ = [
 LABEL_KEY = "ood_label"
 
 
+def resolve_seed(seed: int | None) -> int:
+    """``seed`` as an int, or for ``None`` a fresh one from the operating system's entropy.
+
+    Never from torch's global generator: an unseeded perturbation must not shift the user's random stream.
+
+    Example:
+        >>> _ = torch.manual_seed(0); expected = torch.rand(1)
+        >>> _ = torch.manual_seed(0); _ = resolve_seed(None); bool(torch.rand(1) == expected)
+        True
+    """
+    return int(np.random.SeedSequence().entropy % 2**62) if seed is None else int(seed)
+
+
 class InjectionSchedule:
     """When a perturbation switches on: a fixed step, or a step drawn uniformly per episode and per sub-env.
 
@@ -72,7 +85,7 @@ class InjectionSchedule:
         horizon: drawn onsets are ``< horizon``.
         magnitude: strength of the perturbation, for sweeps: ``0`` is nominal, ``1`` the perturbation as given;
             each transform interpolates its parameter linearly (factor ``1 + m (f - 1)``, offset ``m o``, ...).
-        seed: seeds the draws; ``None`` takes a seed from torch's global generator at construction.
+        seed: seeds the draws; ``None`` takes a fresh seed from the OS (never from torch's global generator).
 
     Example:
         >>> sched = InjectionSchedule(low=2, horizon=1000, seed=0)
@@ -105,7 +118,7 @@ class InjectionSchedule:
         self.magnitude = float(magnitude)
         if seed is not None and seed < 0:
             raise ValueError(f"seed must be >= 0, got {seed}")
-        self.seed = int(torch.randint(2**62, ()).item()) if seed is None else int(seed)
+        self.seed = resolve_seed(seed)
 
     def onsets(self, index: torch.Tensor, episode: torch.Tensor) -> torch.Tensor:
         """Onset steps (int64) for the sub-envs ``index`` in their episodes ``episode`` (1-D tensors, same length)."""
@@ -414,7 +427,7 @@ class ActionNoise(_ActionPerturbation):
 
     Args:
         std: noise standard deviation (>= 0), scalar or per dimension. mean: noise mean (default 0).
-        seed: seeds the noise generator (``None``: from torch's global generator).
+        seed: seeds the noise generator (``None``: a fresh seed from the OS, see :func:`resolve_seed`).
         action_key, clip, schedule: as :class:`ActionOffset`.
 
     Example:
@@ -432,7 +445,7 @@ class ActionNoise(_ActionPerturbation):
             raise ValueError(f"ActionNoise: mean must be finite, got {mean}")
         self.mean = float(mean)
         self.generator = torch.Generator()
-        self.generator.manual_seed(int(torch.randint(2**62, ()).item()) if seed is None else int(seed))
+        self.generator.manual_seed(resolve_seed(seed))
 
     def _perturb_action(self, action):
         eps = torch.randn(action.shape, generator=self.generator, dtype=action.dtype).to(action.device)
@@ -872,7 +885,7 @@ class _SensorPerturbation(ScheduledPerturbation):
         self.fraction = float(fraction)
         self.observation_key = observation_key
         self.generator = torch.Generator()
-        self.generator.manual_seed(int(torch.randint(2**62, ()).item()) if seed is None else int(seed))
+        self.generator.manual_seed(resolve_seed(seed))
 
     def _init_state(self) -> None:
         super()._init_state()
