@@ -27,8 +27,8 @@ def _stream(coefficients, steps=2000, streams=64):
 
 
 def test_ar_process_sign_and_unit_variance():
-    """phi = +0.95 gives lag-1 correlation +0.95 at unit variance. Catches passing phi to ArmaProcess unnegated
-    (correlation -0.95) and a wrong innovation scale (variance 1 / (1 - phi^2) = 10)."""
+    """phi = +0.95 gives lag-1 correlation +0.95 at unit variance. Catches the recursion run with statsmodels' lag
+    polynomial sign (x_t = -phi x_{t-1} + e: correlation -0.95) and unit innovations (variance 1 / (1 - phi^2) = 10)."""
     x = _stream((0.95,))
     assert _autocorr(x, 1) == pytest.approx(0.95, abs=0.02)
     assert float(x.var()) == pytest.approx(1.0, abs=0.15)
