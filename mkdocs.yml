@@ -103,6 +103,7 @@ nav:
       - Baselines: api/classical.md
       - DEXTER and the episode baseline: api/dexter.md
       - Sequential detection: api/sequential.md
+      - Residual monitor, fit_monitor: api/monitor.md
       - OOD transform: api/ood-transform.md
       - Perturbations: api/perturbations.md
       - Fallback policy: api/fallback.md

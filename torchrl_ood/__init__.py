@@ -8,9 +8,10 @@ from torchrl_ood.checkpoint import CheckpointError
 from torchrl_ood.detectors import BASELINES, GaussianDetector, GMMDetector, IsolationForestDetector, KNNDetector, \
     LSTMDetector, RIQNDetector
 from torchrl_ood.detectors import DEXTER, SCORE_TOLERANCE, DEXTERCusum, EpisodeMeanRBF, NotFittedError, OODDetector, \
-    PEDM, SequentialDetector
+    PEDM, ResidualDetector, SequentialDetector
 from torchrl_ood.fallback import DampingFallback, FallbackPolicy, HoldLastAction, NeutralAction, make_fallback, protect
 from torchrl_ood.hooks import OODEvalHook, pedm_refitter
+from torchrl_ood.monitor import fit_monitor
 from torchrl_ood.transforms import (ActionFactor, ActionNoise, ActionOffset, ARObservationNoise, ARStateNoise,
                                     BodyMassFactor, ExternalForce,
                                     InjectionSchedule, OODTransform, PhysicsParameter, ScheduledPerturbation,
@@ -18,10 +19,10 @@ from torchrl_ood.transforms import (ActionFactor, ActionNoise, ActionOffset, ARO
 
 __all__ = ["__version__", "BASELINES", "DEXTER", "DEXTERCusum", "EpisodeMeanRBF", "CheckpointError", "GaussianDetector",
            "GMMDetector", "IsolationForestDetector",
-           "KNNDetector", "LSTMDetector", "NotFittedError", "OODDetector", "OODTransform", "PEDM", "RIQNDetector",
-           "SCORE_TOLERANCE", "SequentialDetector",
+           "KNNDetector", "LSTMDetector", "NotFittedError", "OODDetector", "OODTransform", "PEDM", "ResidualDetector",
+           "RIQNDetector", "SCORE_TOLERANCE", "SequentialDetector",
            "FallbackPolicy", "NeutralAction", "HoldLastAction", "DampingFallback", "make_fallback", "protect",
-           "OODEvalHook", "pedm_refitter",
+           "OODEvalHook", "pedm_refitter", "fit_monitor",
            "ActionFactor", "ActionNoise", "ActionOffset", "BodyMassFactor", "ExternalForce", "InjectionSchedule",
            "PhysicsParameter", "ScheduledPerturbation", "SensorCalibration", "SensorDrift", "SensorNoise",
            "SensorShutdown", "action_perturbations", "ARObservationNoise", "ARStateNoise"]
