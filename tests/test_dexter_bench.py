@@ -62,7 +62,7 @@ def test_render_lists_every_detector_and_condition():
 
 @pytest.mark.slow
 def test_one_small_group_runs_and_resumes(tmp_path):
-    config = {"episodes": {"default": [3, 2, 3, 2]}, "seed": 0, "features": "catch22", "pedm": {"max_epochs": 1}}
+    config = {"episodes": {"default": [2, 5, 19, 2]}, "seed": 0, "features": "catch22", "pedm": {"max_epochs": 1}}
     run = dexter_bench._Run(tmp_path, config)
     rows = dexter_bench.run_group(run, "reacher", "arns-light")
     assert {r["detector"] for r in rows} == set(dexter_bench.DETECTORS) and len(rows) == 2 * len(dexter_bench.DETECTORS)

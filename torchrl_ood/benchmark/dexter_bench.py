@@ -48,11 +48,12 @@ from torchrl_ood.detectors.pedm import PEDM
 from torchrl_ood.detectors.sequential import SequentialDetector
 from torchrl_ood.envs import get_ar_scenario, get_task, make_env
 from torchrl_ood.evaluation import collect_episodes
+from torchrl_ood.monitor import fit_monitor
 from torchrl_ood.trainers.loader import POLICY_DIR, load_policy
 from torchrl_ood.transforms import InjectionSchedule
 
 SEVERE = ("body_mass", "action_factor", "action_offset", "action_noise", "force")
-DETECTORS = ("PEDM", "PEDM+CUSUM", "KNN+", "DEXTER", "DEXTER+C", "EpisodeMeanRBF")
+DETECTORS = ("monitor", "PEDM", "PEDM+CUSUM", "KNN+", "DEXTER", "DEXTER+C", "EpisodeMeanRBF")
 FALSE_ALARM = 0.05
 _NEVER = 10**9  # an onset beyond every horizon: the nominal episodes of an AR group carry white noise only
 
@@ -109,13 +110,16 @@ class _Run:
         return detector
 
 
-def _detectors(run: _Run, task: str, group: str, fit: TensorDictBase, std: TensorDictBase) -> dict:
+def _detectors(run: _Run, task: str, group: str, fit: TensorDictBase, std: TensorDictBase,
+               cal: TensorDictBase) -> dict:
     seed, cache = run.config["seed"], str(run.root / "features")
     pedm_kwargs = {**get_task(task).pedm_kwargs(), "seed": seed, "progress": False, **run.config["pedm"]}
     pedm = run.model(task, group, "PEDM", lambda: PEDM.fit(fit, **pedm_kwargs))
     dexter = run.model(task, group, "DEXTER", lambda: DEXTER.fit(fit, features=run.config["features"],
                                                                    feature_cache=cache))
     return {
+        "monitor": run.model(task, group, "monitor", lambda: fit_monitor(None, _concat(std, cal), FALSE_ALARM,
+                                                                         base=pedm, seed=seed)),
         "PEDM": pedm,
         "PEDM+CUSUM": run.model(task, group, "PEDM+CUSUM",
                                 lambda: SequentialDetector(copy.deepcopy(pedm), "cusum", drift=0.5).fit(std)),
@@ -124,6 +128,13 @@ def _detectors(run: _Run, task: str, group: str, fit: TensorDictBase, std: Tenso
         "DEXTER+C": run.model(task, group, "DEXTER+C", lambda: DEXTERCusum(copy.deepcopy(dexter)).fit(std)),
         "EpisodeMeanRBF": run.model(task, group, "EpisodeMeanRBF", lambda: EpisodeMeanRBF.fit(fit, seed=seed)),
     }
+
+
+def _concat(first: TensorDictBase, second: TensorDictBase) -> TensorDictBase:
+    """Two episode batches as one, the second's episode ids shifted past the first's."""
+    second = second.clone()
+    second["collector", "traj_ids"] += int(first["collector", "traj_ids"].max()) + 1
+    return torch.cat([first, second])
 
 
 def _per_episode(data: TensorDictBase, values: torch.Tensor) -> list[torch.Tensor]:
@@ -169,21 +180,24 @@ def _no_nan(row: dict) -> dict:
 
 
 def run_group(run: _Run, task: str, group: str) -> list[dict]:
-    """Rows of one (task, group); cached per condition."""
+    """Rows of one (task, group), cached; detectors missing from the cached rows are added."""
     out_path = run.root / "rows" / task / f"{group}.json"
-    if out_path.is_file():
-        return json.loads(out_path.read_text())
+    rows = json.loads(out_path.read_text()) if out_path.is_file() else []
+    missing = [d for d in DETECTORS if d not in {r["detector"] for r in rows}]
+    if not missing:
+        return rows
     n = dict(zip(("fit", "std", "cal", "test"), run.config["episodes"].get(task, run.config["episodes"]["default"])))
     seed = run.config["seed"]
     fit = run.episodes(task, group, "fit", None, n["fit"], seed)
     std = run.episodes(task, group, "std", None, n["std"], seed + 1)
     cal = run.episodes(task, group, "cal", None, n["cal"], seed + 2)
-    detectors = _detectors(run, task, group, fit, std)
-    thresholds = {name: episode_threshold(torch.stack([s.max() for s in _per_episode(cal, d.score(cal))]))
+    detectors = {k: v for k, v in _detectors(run, task, group, fit, std, cal).items() if k in missing}
+    # the monitor calibrates itself (on a split of std + cal it makes inside fit_monitor); the others on cal
+    thresholds = {name: d.threshold_ if name == "monitor" else
+                  episode_threshold(torch.stack([s.max() for s in _per_episode(cal, d.score(cal))]))
                   for name, d in detectors.items()}
     first_cal = cal[cal["collector", "traj_ids"] == cal["collector", "traj_ids"][0]]
     costs = {name: step_cost_ms(d, first_cal) for name, d in detectors.items()}
-    rows = []
     for i, condition in enumerate(group_spec(task, group)["conditions"]):
         test = run.episodes(task, group, condition, condition, n["test"], seed + 10 + i)
         labels = _per_episode(test, test["next", "ood_label"].float())
