@@ -258,7 +258,8 @@ def _fmt(value, digits=2) -> str:
 def render(data: dict) -> str:
     """Markdown tables of a ``bench-dexter --export`` data file: one table per task and group."""
     rows = data["rows"]
-    detectors = list(dict.fromkeys(r["detector"] for r in rows))
+    present = {r["detector"] for r in rows}
+    detectors = [d for d in DETECTORS if d in present] + sorted(present - set(DETECTORS))
     lines = [f"Run: `{data['command']}` on {data['machine']}, {data['date']}. Seeds {data['seeds']}. "
              f"Episodes per task (fit / std / cal / test): "
              + "; ".join(f"{t} {' / '.join(map(str, e))}" for t, e in data["config"]["episodes"].items())
@@ -273,11 +274,11 @@ def render(data: dict) -> str:
             lines.append(f"| {condition} | " + " | ".join(
                 f"{_fmt(c['auroc'])} ({_fmt(c['auroc_dexter'])}) / {_fmt(c['detected'])} / {_fmt(c['median_delay'], 0)}"
                 if (c := cells.get(d)) else "–" for d in detectors) + " |")
+        per_detector = {d: [r for r in sub if r["detector"] == d] for d in detectors}
         lines.append("| false alarms before onset (test) | " + " | ".join(
-            _fmt(sum(r["false_alarm"] for r in sub if r["detector"] == d) / max(1, len(group_spec(task, group)["conditions"])))
-            for d in detectors) + " |")
+            _fmt(sum(r["false_alarm"] for r in rs) / len(rs)) if rs else "–" for rs in per_detector.values()) + " |")
         lines.append("| cost per step (ms) | " + " | ".join(
-            _fmt(next(r["cost_ms"] for r in sub if r["detector"] == d), 3) for d in detectors) + " |")
+            _fmt(rs[0]["cost_ms"], 3) if rs else "–" for rs in per_detector.values()) + " |")
         lines.append("")
     checks = data.get("tsfresh_check", [])
     if checks:
@@ -344,7 +345,7 @@ def register_cli(subparsers) -> None:
     p = subparsers.add_parser("bench-dexter", help="DEXTER and the package's detectors on AR-noise and severe scenarios",
                               description=__doc__.splitlines()[0])
     p.add_argument("--out", default="/work/runs/dexter", help="cache directory (episodes, models, features, rows)")
-    p.add_argument("--tasks", nargs="+", default=["cartpole", "reacher", "halfcheetah"])
+    p.add_argument("--tasks", nargs="*", default=["cartpole", "reacher", "halfcheetah"])
     p.add_argument("--groups", nargs="+", default=["clean", "arno-light", "arns-light"],
                    help="'clean' (the paper's severe scenarios) and AR groups MODE-STRENGTH")
     p.add_argument("--episodes", nargs=4, type=int, default=[20, 10, 20, 20], metavar=("FIT", "STD", "CAL", "TEST"))
