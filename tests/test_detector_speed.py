@@ -1,0 +1,68 @@
+"""bench-detector's figures and aims (torchrl_ood.benchmark.detector_speed), on tiny runs."""
+import json
+from pathlib import Path
+
+import pytest
+
+from torchrl_ood.benchmark import detector_speed as speed
+
+SCORING = {"scoring transitions/s": 59_900.0, "share of matmul rate": 0.5, "fp32 matmul GFLOP/s": 200.0,
+           "naive scorer transitions/s": 5_000.0, "speed-up vs naive": 12.0}
+TRAINING = {"batched ensemble steps/s": 98.0, "member loop steps/s": 70.0, "training speed-up": 1.4}
+
+
+def _row(configuration, sub_envs, added, ratio):
+    return {"configuration": configuration, "sub-envs": sub_envs, "steps": 10, "ms per step": 0.5 + added,
+            "ratio": ratio, "added ms per step": added}
+
+
+def _online(added_1x16, added_paper, ratio_8):
+    rows = [_row("plain", 1, 0.0, 1.0), _row("plain", 8, 0.0, 1.0)]
+    for backend in speed.BACKENDS:
+        rows += [_row(f"PEDM 1x16 [{backend}]", 1, added_1x16, 1.1),
+                 _row(f"PEDM 5x4x200, K=200 [{backend}]", 1, added_paper, 1.4),
+                 _row(f"PEDM 5x4x200, K=200 [{backend}]", 8, 0.1, ratio_8)]
+    return rows
+
+
+def test_aims_follow_the_printed_rule():
+    """Catches: an aim called met below its target (59.9k against >= 60k was once presented as "at the line"),
+    or the <= aims compared the wrong way."""
+    aims = {a["figure"]: a["met"] for a in speed._aims(SCORING, TRAINING, _online(0.06, 0.21, 1.10))}
+    assert aims["batched scoring transitions/s"] is False
+    assert aims["batched scoring: share of the fp32 matmul rate"] and aims["ensemble training speed-up"]
+    assert aims["PEDM 1x16 [torch]: added ms per step"] and not aims["PEDM 5x4x200, K=200 [torch]: added ms per step"]
+    assert aims["PEDM 5x4x200, K=200 [numpy], 8 sub-envs: ratio"]
+
+
+def test_render_shows_every_row_and_aim():
+    """Catches: the renderer dropping rows or printing "met" for an aim that is not."""
+    online = _online(0.3, 0.6, 1.5)
+    data = {"date": "d", "command": "c", "machine": "m", "online": online, "scoring": SCORING, "training": TRAINING,
+            "config": {"task": "HalfCheetah-v5", "policy": "p", "clock (online)": "thread CPU time", "repetitions": 5},
+            "aims": speed._aims(SCORING, TRAINING, online)}
+    text = speed.render(data)
+    assert all(f"| {r['configuration']} | {r['sub-envs']} |" in text for r in online)
+    assert text.count("**NOT met**") == sum(not a["met"] for a in data["aims"]) > 0
+
+
+def test_committed_record_is_complete_and_consistent():
+    """Catches: docs/data/performance.json missing a run field, or an aim recorded as met against its own rule."""
+    data = json.loads((Path(__file__).parents[1] / "docs" / "data" / "performance.json").read_text())
+    assert {"command", "machine", "date", "config", "seeds", "policies", "renderer"} <= set(data)
+    for aim in data["aims"]:
+        value, target = aim["value"], aim["target"]
+        assert aim["met"] == (value >= target if aim["op"] == ">=" else value <= target), aim
+
+
+def test_online_rows_and_registered_detector_on_a_tiny_run():
+    """Catches: a missing floor / backend / sub-env row, or ``--detector NAME`` failing for a detector built on a
+    base (ResidualDetector)."""
+    rows = speed.bench_online(steps=5, reps=1, sub_envs=2, sub_env_steps=3,
+                              detectors={"ResidualDetector": speed.fit_registered("ResidualDetector")})
+    names = {(r["configuration"], r["sub-envs"]) for r in rows}
+    assert ("minimal TorchRL transform (floor)", 1) in names and ("ResidualDetector", 1) in names
+    assert {(f"PEDM 5x4x200, K=200 [{b}]", 2) for b in speed.BACKENDS} <= names
+    assert all(r["ratio"] == 1.0 for r in rows if r["configuration"] == "plain")
+    with pytest.raises(ValueError, match="unknown detector 'Nope'"):
+        speed.fit_registered("Nope")

@@ -1,0 +1,347 @@
+"""Speed of PEDM and of any registered detector (``torchrl-ood bench-detector``), each figure printed with its
+reference measured in the same run, each aim beside its target (met / NOT met), and the run's record as JSON.
+
+1. batched scoring throughput (N = 4096 HalfCheetah-sized transitions, B = 5, 4 × 200 hidden, K = 200), also as a
+   share of this CPU's fp32 matmul rate, and against a naive scorer that draws fresh normals per transition;
+2. the online cost per step: ``env.rollout(1000)`` on HalfCheetah-v5 with the same policy (the shipped TD3 actor
+   when there is one) plain, with a minimal TorchRL transform (the floor), with ``OODTransform`` of a 1 × 16 and of
+   the paper-size PEDM (each per-step backend), of every detector named in ``detectors``, and on a SerialEnv of 8
+   sub-envs; thread CPU time, which other processes on a shared machine disturb less than wall time;
+3. ensemble training steps/s at batch 256 per member, batched ``[B, in, out]`` weights vs a Python loop over B
+   separate MLPs, both with ``Adam(fused=True)``.
+
+Timings are medians over repetitions; the compared configurations alternate within each repetition. The record
+(``--out docs/data/performance.json``) generates the figures of the Detector speed page (:func:`render`).
+
+Example:
+    >>> from torchrl_ood.benchmark.detector_speed import FloorTransform
+    >>> from torchrl_ood.envs import make_env
+    >>> make_env("halfcheetah", seed=0).append_transform(FloorTransform()).rollout(2)["next", "floor"].shape
+    torch.Size([2, 1])
+"""
+from __future__ import annotations
+
+import datetime
+import functools
+import hashlib
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torch.nn import functional as F
+from torchrl.data import Unbounded
+from torchrl.envs import SerialEnv, Transform
+
+from torchrl_ood.data import Transitions
+from torchrl_ood.detectors.base import OODDetector, _init_param_names
+from torchrl_ood.detectors.ensemble import GaussianEnsemble
+from torchrl_ood.detectors.pedm import PEDM
+from torchrl_ood.detectors.pedm_step import BACKENDS
+from torchrl_ood.envs import make_env
+from torchrl_ood.trainers import load_policy, shipped_tasks
+from torchrl_ood.trainers.loader import POLICY_DIR
+from torchrl_ood.transforms.ood import OODTransform
+
+OBS, ACT, HIDDEN, MEMBERS = 17, 6, (200, 200, 200, 200), 5
+
+
+def _median_time(fn, reps: int) -> float:
+    times = []
+    for _ in range(reps):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def _random_transitions() -> TensorDict:
+    """[4, 64] random HalfCheetah-sized transitions (seeded): enough to fit a detector whose speed is measured."""
+    gen = torch.Generator().manual_seed(0)
+    obs = torch.randn(4, 64, OBS, generator=gen)
+    return TensorDict({"observation": obs, "action": torch.rand(4, 64, ACT, generator=gen) * 2 - 1,
+                       "next": {"observation": obs + 0.1 * torch.randn(obs.shape, generator=gen)}}, [4, 64])
+
+
+def _random_detector(particles: int = 200, hidden=HIDDEN) -> PEDM:
+    return PEDM.fit(_random_transitions(), hidden=hidden, members=MEMBERS, particles=particles, max_epochs=1,
+                    progress=False)
+
+
+def naive_sampling_score(detector: PEDM, data: Transitions) -> torch.Tensor:
+    """Reference: explicit particles with fresh normals for every transition, then the min-MSE (eqs. 4–6)."""
+    mean, var = detector.predict_delta(data)  # [B, N, D]
+    target = detector._targets(data)
+    noise = torch.randn(mean.shape[0], mean.shape[1], detector.particles, mean.shape[2])
+    particles = mean.unsqueeze(2) + var.sqrt().unsqueeze(2) * noise  # [B, N, K, D]
+    return (particles - target[None, :, None]).square().mean(-1).amin(dim=(0, 2))
+
+
+def _scoring_flops_per_transition(detector: PEDM) -> float:
+    widths = [OBS + ACT, *HIDDEN, 2 * OBS]
+    net = sum(2 * a * b for a, b in zip(widths[:-1], widths[1:])) * MEMBERS
+    return net + 2 * 2 * MEMBERS * detector.particles * OBS  # two [N, D] x [D, K] products per member
+
+
+def bench_scoring(n: int = 4096, reps: int = 7) -> dict:
+    detector = _random_detector()
+    data = Transitions(torch.randn(n, OBS), torch.rand(n, ACT) * 2 - 1, torch.randn(n, OBS), torch.zeros(n))
+    a, b = torch.randn(1024, 1024), torch.randn(1024, 1024)
+    with torch.no_grad():
+        detector._safe_score(data)
+        ours = _median_time(lambda: detector._safe_score(data), reps)
+        naive = _median_time(lambda: naive_sampling_score(detector, data), max(3, reps // 2))
+        matmul = _median_time(lambda: a @ b, reps * 3)
+    matmul_flops = 2 * 1024**3 / matmul
+    rate = n / ours
+    return {
+        "scoring transitions/s": rate,
+        "naive scorer transitions/s": n / naive,
+        "speed-up vs naive": naive / ours,
+        "fp32 matmul GFLOP/s": matmul_flops / 1e9,
+        "share of matmul rate": rate * _scoring_flops_per_transition(detector) / matmul_flops,
+    }
+
+
+def _actor():
+    if "halfcheetah" in shipped_tasks():
+        return load_policy("halfcheetah"), "shipped TD3 actor"
+    net = nn.Sequential(nn.Linear(OBS, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, ACT), nn.Tanh())
+    return TensorDictModule(net, ["observation"], ["action"]), "untrained 256x256 TD3-shaped actor"
+
+
+class FloorTransform(Transform):
+    """TorchRL's per-step floor: a transform whose ``_step`` writes one key (the floor row of the online table).
+
+    Example:
+        >>> from torchrl_ood.benchmark.detector_speed import FloorTransform
+        >>> from torchrl_ood.envs import make_env
+        >>> make_env("halfcheetah", seed=0).append_transform(FloorTransform()).rollout(2)["next", "floor"].shape
+        torch.Size([2, 1])
+    """
+
+    def __init__(self):
+        super().__init__(in_keys=["observation"], out_keys=["floor"])
+
+    def _step(self, tensordict, next_tensordict):
+        return next_tensordict.set("floor", next_tensordict.get("observation")[..., :1])
+
+    def _reset(self, tensordict, tensordict_reset):
+        return tensordict_reset.set("floor", tensordict_reset.get("observation")[..., :1])
+
+    def transform_observation_spec(self, observation_spec):
+        spec = observation_spec["observation"]
+        observation_spec["floor"] = Unbounded(shape=(*spec.shape[:-1], 1), dtype=spec.dtype, device=spec.device)
+        return observation_spec
+
+
+def fit_registered(name: str) -> OODDetector:
+    """Any registered detector class ``name`` fitted on small random HalfCheetah-shaped data (for timing only); one
+    that needs a ``base`` detector gets the paper-size PEDM."""
+    klass = OODDetector._registry.get(name)
+    if klass is None:
+        raise ValueError(f"unknown detector {name!r}; registered: {', '.join(sorted(OODDetector._registry))}")
+    params = _init_param_names(klass)
+    quick = {k: v for k, v in {"max_epochs": 1, "progress": False}.items() if k in params}
+    if "base" in params:  # a detector built on another one (ResidualDetector, SequentialDetector): the paper's PEDM
+        quick["base"] = _random_detector()
+    detector = klass.fit(_random_transitions(), **quick)
+    detector.threshold_ = 1.0
+    return detector
+
+
+def _timed_rollouts(envs: dict, actor, steps: int, reps: int) -> dict[str, float]:
+    """Median thread CPU seconds of ``env.rollout(steps)`` per env; the envs alternate within every repetition."""
+    times = {name: [] for name in envs}
+    with torch.no_grad():
+        for env in envs.values():
+            env.rollout(50, actor)
+        for _ in range(reps):
+            for name, env in envs.items():
+                start = time.thread_time()
+                env.rollout(steps, actor, break_when_any_done=False)
+                times[name].append(time.thread_time() - start)
+    return {name: statistics.median(t) for name, t in times.items()}
+
+
+def bench_online(steps: int = 1000, reps: int = 5, sub_envs: int = 8, sub_env_steps: int = 250,
+                 detectors: dict[str, OODDetector] | None = None) -> list[dict]:
+    """Rows of the online table: ``env.rollout`` of HalfCheetah-v5 plain, with the floor transform, with
+    OODTransform of each model and backend (and of ``detectors``), and ``sub_envs`` sub-envs in a SerialEnv."""
+    actor, _ = _actor()
+    models = {"PEDM 1x16": _random_detector(hidden=(16,)), "PEDM 5x4x200, K=200": _random_detector()}
+    for model in models.values():
+        model.threshold_ = 1.0
+    single = {"plain": None, "minimal TorchRL transform (floor)": FloorTransform()}
+    for name, model in models.items():
+        for backend in BACKENDS:
+            single[f"{name} [{backend}]"] = OODTransform(model, step_backend=backend)
+    single |= {name: OODTransform(detector) for name, detector in (detectors or {}).items()}
+    batched = {"plain": None, **{f"PEDM 5x4x200, K=200 [{b}]": OODTransform(models["PEDM 5x4x200, K=200"],
+                                                                            step_backend=b) for b in BACKENDS}}
+    rows = []
+    for n, cases, n_steps in ((1, single, steps), (sub_envs, batched, sub_env_steps)):
+        def env(transform, n=n):
+            base = make_env("halfcheetah", seed=0) if n == 1 else SerialEnv(n, functools.partial(make_env, "halfcheetah"))
+            return base if transform is None else base.append_transform(transform)
+
+        times = _timed_rollouts({name: env(t) for name, t in cases.items()}, actor, n_steps, reps)
+        for name, seconds in times.items():
+            rows.append({"configuration": name, "sub-envs": n, "steps": n_steps,
+                         "ms per step": seconds / n_steps * 1e3, "ratio": seconds / times["plain"],
+                         "added ms per step": (seconds - times["plain"]) / n_steps * 1e3})
+    return rows
+
+
+class _MemberMLP(nn.Module):
+    """One Gaussian MLP member as a plain nn.Sequential: the per-member loop reference."""
+
+    def __init__(self, in_dim: int, out_dim: int):
+        super().__init__()
+        widths = [in_dim, *HIDDEN]
+        layers = []
+        for a, b in zip(widths[:-1], widths[1:]):
+            layers += [nn.Linear(a, b), nn.SiLU()]
+        self.body = nn.Sequential(*layers, nn.Linear(widths[-1], 2 * out_dim))
+        self.max_logvar = nn.Parameter(torch.full((out_dim,), 0.5))
+        self.min_logvar = nn.Parameter(torch.full((out_dim,), -10.0))
+
+    def loss(self, x, y, weight_decay: float):
+        mean, raw = self.body(x).chunk(2, -1)
+        logvar = self.max_logvar - F.softplus(self.max_logvar - raw)
+        logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
+        nll = ((mean - y).square() * torch.exp(-logvar) + logvar).mean()
+        l2 = sum(weight_decay * m.weight.square().sum() / 2 for m in self.body if isinstance(m, nn.Linear))
+        return nll + 0.01 * (self.max_logvar.sum() - self.min_logvar.sum()) + l2
+
+
+def bench_training(batch: int = 256, steps: int = 30, reps: int = 5) -> dict:
+    x, y = torch.randn(MEMBERS, batch, OBS + ACT), torch.randn(MEMBERS, batch, OBS)
+    ensemble = GaussianEnsemble(OBS + ACT, OBS, HIDDEN, MEMBERS)
+    opt = torch.optim.Adam(ensemble.parameters(), lr=1e-3, fused=True)
+    decay = [1e-4] * (len(HIDDEN) + 1)
+    members = [_MemberMLP(OBS + ACT, OBS) for _ in range(MEMBERS)]
+    opts = [torch.optim.Adam(m.parameters(), lr=1e-3, fused=True) for m in members]  # the same settings both sides
+
+    def batched():
+        for _ in range(steps):
+            loss = ensemble.loss(x, y, decay)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+
+    def looped():
+        for _ in range(steps):
+            for i, (m, o) in enumerate(zip(members, opts)):
+                loss = m.loss(x[i], y[i], decay[0])
+                o.zero_grad(set_to_none=True)
+                loss.backward()
+                o.step()
+
+    batched(), looped()
+    ours, loop = [], []
+    for _ in range(reps):
+        ours.append(_median_time(batched, 1))
+        loop.append(_median_time(looped, 1))
+    ours_rate, loop_rate = steps / statistics.median(ours), steps / statistics.median(loop)
+    return {"batched ensemble steps/s": ours_rate, "member loop steps/s": loop_rate,
+            "training speed-up": ours_rate / loop_rate}
+
+
+def _aims(scoring: dict, training: dict, online: list[dict]) -> list[dict]:
+    """Each figure with its target (the issue that set it) and whether the printed figure meets it."""
+    def online_row(configuration: str, sub_envs: int) -> dict:
+        return next(r for r in online if r["configuration"] == configuration and r["sub-envs"] == sub_envs)
+
+    figures = [("batched scoring: share of the fp32 matmul rate", scoring["share of matmul rate"], ">=", 0.50,
+                "issue 19")]
+    for backend in BACKENDS:
+        figures += [
+            (f"PEDM 1x16 [{backend}]: added ms per step",
+             online_row(f"PEDM 1x16 [{backend}]", 1)["added ms per step"], "<=", 0.06, "issue 19"),
+            (f"PEDM 5x4x200, K=200 [{backend}]: added ms per step",
+             online_row(f"PEDM 5x4x200, K=200 [{backend}]", 1)["added ms per step"], "<=", 0.20, "issue 19"),
+            (f"PEDM 5x4x200, K=200 [{backend}]: ratio", online_row(f"PEDM 5x4x200, K=200 [{backend}]", 1)["ratio"],
+             "<=", 1.25, "issue 2"),
+            (f"PEDM 5x4x200, K=200 [{backend}], 8 sub-envs: ratio",
+             online_row(f"PEDM 5x4x200, K=200 [{backend}]", 8)["ratio"], "<=", 1.10, "issue 19")]
+    figures += [("batched scoring transitions/s", scoring["scoring transitions/s"], ">=", 60_000, "issue 2"),
+                ("ensemble training speed-up", training["training speed-up"], ">=", 1.4, "issue 2")]
+    return [{"figure": name, "value": value, "op": op, "target": target, "source": source,
+             "met": bool(value >= target if op == ">=" else value <= target)}
+            for name, value, op, target, source in figures]
+
+
+def _machine(threads: int, online_threads: int, note: str) -> str:
+    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                if line.startswith("model name")), platform.processor()) if Path("/proc/cpuinfo").exists() \
+        else platform.processor()
+    text = (f"{cpu}, {os.cpu_count()} cores, {platform.system()}; torch {torch.__version__}, {threads} torch "
+            f"thread(s) for scoring and training, {online_threads} online")
+    return f"{text}; {note}" if note else text
+
+
+def run(threads: int = 2, online_threads: int = 1, reps: int = 5, detectors=(), out: str | None = None,
+        note: str = "") -> dict:
+    """Run the benchmarks; print every figure and each aim (met / NOT met); write the record to ``out``."""
+    load_start = os.getloadavg()[0]
+    extra = {name: fit_registered(name) for name in detectors}
+    torch.set_num_threads(threads)
+    scoring, training = bench_scoring(), bench_training()
+    torch.set_num_threads(online_threads)
+    online = bench_online(reps=reps, detectors=extra)
+    actor_name = _actor()[1]
+    data = {"command": " ".join(["torchrl-ood", "bench-detector", *sys.argv[2:]]) if sys.argv[1:2] == ["bench-detector"]
+            else f"torchrl_ood.apps.bench_detector.run(threads={threads}, online_threads={online_threads})",
+            "machine": f"{_machine(threads, online_threads, note)}; 1-min load average {load_start:.1f} at the "
+                       f"start, {os.getloadavg()[0]:.1f} at the end",
+            "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+            "config": {"task": "HalfCheetah-v5", "policy": actor_name, "online steps": 1000, "sub-env steps": 250,
+                       "repetitions": reps, "clock (online)": "thread CPU time", "clock (scoring, training)": "wall",
+                       "scoring batch": 4096, "models": "PEDM 5 members, 4x200 or 1x16 hidden, K=200 particles, "
+                       "fitted 1 epoch on random HalfCheetah-sized data (timing only)", "detectors": list(detectors)},
+            "seeds": {"environments": 0, "detector fit": 0, "noise bank": 1},
+            "policies": _policy_hashes() if actor_name == "shipped TD3 actor" else {},
+            "renderer": "torchrl_ood.benchmark.detector_speed:render",
+            "scoring": scoring, "training": training, "online": online,
+            "aims": _aims(scoring, training, online)}
+    print(render(data))
+    if out:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text(json.dumps(data, indent=1) + "\n")
+    return data
+
+
+def _policy_hashes() -> dict[str, str]:
+    path = POLICY_DIR / "halfcheetah.safetensors"
+    return {"halfcheetah": hashlib.sha256(path.read_bytes()).hexdigest()}
+
+
+def render(data: dict) -> str:
+    """The performance page's generated block: the online table, the aims and the scoring / training figures."""
+    lines = [f"Run of {data['date']}: `{data['command']}`. Machine: {data['machine']}. Online: "
+             f"`env.rollout` of {data['config']['task']} with the {data['config']['policy']}, median "
+             f"{data['config']['clock (online)']} of {data['config']['repetitions']} repetitions, the configurations "
+             "alternating within each repetition.", "",
+             "| configuration | sub-envs | ms per step | ratio to plain | added ms per step |", "|---|---|---|---|---|"]
+    lines += [f"| {r['configuration']} | {r['sub-envs']} | {r['ms per step']:.3f} | {r['ratio']:.2f} | "
+              f"{r['added ms per step']:+.3f} |" for r in data["online"]]
+    s, t = data["scoring"], data["training"]
+    lines += ["", f"Batched scoring (N = 4096, 5 × 4 × 200, K = 200): {s['scoring transitions/s'] / 1e3:.1f}k "
+              f"transitions/s, {s['share of matmul rate']:.0%} of this CPU's fp32 matmul rate measured in the same run "
+              f"({s['fp32 matmul GFLOP/s']:.0f} GFLOP/s); a naive scorer drawing fresh normals per transition "
+              f"{s['naive scorer transitions/s'] / 1e3:.1f}k/s ({s['speed-up vs naive']:.1f} ×). Ensemble training, "
+              f"batch 256 per member, both with `Adam(fused=True)`: batched {t['batched ensemble steps/s']:.1f} "
+              f"steps/s, a loop over 5 separate MLPs {t['member loop steps/s']:.1f} steps/s "
+              f"({t['training speed-up']:.2f} ×).", "",
+              "| aim | measured | target | set by | |", "|---|---|---|---|---|"]
+    lines += [f"| {a['figure']} | {a['value']:.4g} | {a['op']} {a['target']:g} | {a['source']} | "
+              f"{'met' if a['met'] else '**NOT met**'} |" for a in data["aims"]]
+    return "\n".join(lines) + "\n"
