@@ -13,6 +13,9 @@ dm-control counterparts; sensor scenarios follow the sensor-noise benchmark (pap
 - Reacher action offset: minor +0.01 (appendix and code agree), severe -0.5 (the authors' code, which produced the
   published numbers; the appendix prints 0.5).
 - Sensor parameters for InvertedPendulum-v5 are the benchmark's CartPole ones.
+- Hopper-v5 (not in the paper's Table 6; added so a fallback can be measured on a body that falls): HalfCheetah's
+  magnitudes (mass and action factor 1.01 / 1.5, offset and noise std 0.01 / 0.2), the force on the ``torso``
+  along -x (a backward push, -0.1 / -15 N; the body weighs 15.8 kg).
 
 Example:
     >>> from torchrl_ood.envs import list_scenarios
@@ -109,6 +112,7 @@ _SEMANTIC = {
     "reacher": dict(mass=(1.01, 1.5), factor=(1.01, 1.5), offset=(0.01, -0.5), std=(0.01, 1.0), body="body1",
                     force=(_force(0, -0.5), _force(0, -5))),
 }
+_SEMANTIC["hopper"] = {**_SEMANTIC["halfcheetah"], "body": "torso"}
 _SEMANTIC["dm-cartpole"] = {**_SEMANTIC["cartpole"], "body": "pole_1"}
 _SEMANTIC["dm-cheetah"] = {**_SEMANTIC["halfcheetah"], "body": "ffoot"}
 _SEMANTIC["dm-reacher"] = {**_SEMANTIC["reacher"], "body": "hand"}

@@ -68,7 +68,7 @@ TASKS: dict[str, Task] = {
         Task("dm-cheetah", "cheetah/run", "dm_control", 1000, **_LOCOMOTION, tags=("semantic",)),
         Task("dm-reacher", "reacher/hard", "dm_control", 150, **_ARM, tags=("semantic",)),
         # The sensor-noise benchmark (Table 3) beyond the tasks above.
-        Task("hopper", "Hopper-v5", "gym", 1000, **_LOCOMOTION, tags=("sensor",)),
+        Task("hopper", "Hopper-v5", "gym", 1000, **_LOCOMOTION, tags=("semantic", "sensor")),
         Task("walker2d", "Walker2d-v5", "gym", 1000, **_LOCOMOTION, tags=("sensor",)),
         Task("ant", "Ant-v5", "gym", 1000, **_LOCOMOTION, tags=("sensor",)),
     ]

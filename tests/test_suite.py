@@ -56,7 +56,7 @@ def test_tables_complete():
     semantic = [t for t, task in TASKS.items() if "semantic" in task.tags]
     sensor = [t for t, task in TASKS.items() if "sensor" in task.tags]
     assert set(semantic) == {"cartpole", "halfcheetah", "pusher", "reacher", "dm-cartpole", "dm-cheetah",
-                             "dm-reacher"}
+                             "dm-reacher", "hopper"}
     assert set(sensor) == {"cartpole", "halfcheetah", "hopper", "walker2d", "ant"}
     for t in semantic:
         for s in SEMANTIC_SCENARIOS:
@@ -64,10 +64,11 @@ def test_tables_complete():
     for t in sensor:
         for s in SENSOR_SCENARIOS:
             assert [x.severity for x in list_scenarios(t, s)] == ["severe"]
-    assert len(list_scenarios()) == 7 * 5 * 2 + 5 * 4
+    assert len(list_scenarios()) == 8 * 5 * 2 + 5 * 4
     assert get_scenario("halfcheetah", "force", "severe").parameters == {"body": "ffoot",
                                                                           "force": (-15.0, 0, 0, 0, 0, 0)}
     assert get_scenario("pusher", "body_mass", "severe").parameters == {"factor": 2.0}
+    assert get_scenario("hopper", "force", "severe").parameters == {"body": "torso", "force": (-15.0, 0, 0, 0, 0, 0)}
     assert get_scenario("ant", "sensor_drift").parameters == {"c": 10000.0}
     assert get_scenario("walker2d", "sensor_noise").parameters == {"mean": 0.0, "std": 0.12}
 
@@ -141,7 +142,8 @@ def test_nominal_env_unchanged():
     [
         (dict(task="cheetah"), ValueError, "valid tasks: cartpole, halfcheetah"),
         (dict(task="halfcheetah", scenario="wind"), ValueError, "valid scenarios: body_mass, action_factor"),
-        (dict(task="hopper", scenario="force"), ValueError, "valid scenarios: sensor_noise"),
+        (dict(task="walker2d", scenario="force"), ValueError, "valid scenarios: sensor_noise"),
+        (dict(task="hopper", scenario="wind"), ValueError, "valid scenarios: body_mass, action_factor"),
         (dict(task="pusher", scenario="force", severity="extreme"), ValueError, "valid severities: minor, severe"),
         (dict(task="halfcheetah", scenario=0), TypeError, "seed="),
         (dict(task="halfcheetah", injection=5), ValueError, "needs a scenario"),

@@ -14,6 +14,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from torchrl_ood.envs import make_env
+from torchrl_ood.envs.randomisation import make_randomised_env
+from torchrl_ood.envs.scenarios import SEMANTIC_SCENARIOS
+
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 
 
@@ -86,6 +90,12 @@ class TD3Config:
     """Frames between two OOD evaluations of the actor (``torchrl_ood.hooks.OODEvalHook``: PEDM refitted on the
     current actor's nominal episodes, every severe scenario of the task, fallback in shadow mode), logged under
     ``ood/...``; 0 (default) = off."""
+    randomise: tuple[str, ...] = ()
+    """Domain randomisation (:mod:`torchrl_ood.envs.randomisation`): the semantic scenarios (``"body_mass"``,
+    ``"action_factor"``, ``"action_offset"``, ``"action_noise"``, ``"force"``) redrawn at every training and
+    evaluation episode, from the suite's ranges with the severe test magnitudes held out; empty (default) = off."""
+    randomise_probability: float = 0.5
+    """With ``randomise``: the chance that a scenario is perturbed in an episode (independently per scenario)."""
     tags: dict[str, Any] = field(default_factory=dict)
     """Free-form notes stored with the config."""
 
@@ -123,6 +133,8 @@ class TD3Config:
         values = dict(values)
         if "hidden_sizes" in values:
             values["hidden_sizes"] = tuple(int(h) for h in values["hidden_sizes"])
+        if "randomise" in values:
+            values["randomise"] = tuple(values["randomise"])
         cfg = cls(**values)
         cfg.validate()
         return cfg
@@ -148,6 +160,23 @@ class TD3Config:
             raise ValueError(f"logger must be 'csv', 'tensorboard' or 'none', got {self.logger!r}")
         if self.max_minutes is not None and self.max_minutes <= 0:
             raise ValueError(f"max_minutes must be > 0, got {self.max_minutes}")
+        bad = [s for s in self.randomise if s not in SEMANTIC_SCENARIOS]
+        if bad:
+            raise ValueError(f"randomise: unknown scenarios {bad}; valid: {', '.join(SEMANTIC_SCENARIOS)}")
+        if not 0.0 < self.randomise_probability <= 1.0:
+            raise ValueError(f"randomise_probability must be in (0, 1], got {self.randomise_probability}")
+
+    def make_env(self, seed: int):
+        """The env this run trains and evaluates in: the task's nominal env, or its randomised env (``randomise``).
+
+        Example:
+            >>> env = TD3Config(task="cartpole", randomise=("force",)).make_env(seed=0)
+            >>> type(env.base_env.transform).__name__
+            'DomainRandomisation'
+        """
+        if self.randomise:
+            return make_randomised_env(self.task, self.randomise, self.randomise_probability, seed=seed)
+        return make_env(self.task, seed=seed)
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-serialisable dict of all fields.
@@ -158,6 +187,7 @@ class TD3Config:
         """
         d = dataclasses.asdict(self)
         d["hidden_sizes"] = list(self.hidden_sizes)
+        d["randomise"] = list(self.randomise)
         return d
 
     def save(self, path: str | Path) -> None:

@@ -217,7 +217,7 @@ def train(config: TD3Config, resume: bool = False) -> TD3Result:
         >>> train(cfg).updates
         50
     """
-    from torchrl_ood.envs import get_task, make_env
+    from torchrl_ood.envs import get_task
 
     cfg = config
     cfg.validate()
@@ -231,8 +231,8 @@ def train(config: TD3Config, resume: bool = False) -> TD3Result:
 
     torch.manual_seed(cfg.seed)
     frames = 0 if state is None else int(state["frames"])
-    env = make_env(task, seed=cfg.seed + frames)
-    eval_env = make_env(task, seed=cfg.seed + 10_000)
+    env = cfg.make_env(seed=cfg.seed + frames)
+    eval_env = cfg.make_env(seed=cfg.seed + 10_000)
     obs_dim = env.observation_spec["observation"].shape[-1]
     act_spec = env.action_spec
     act_dim = act_spec.shape[-1]
@@ -459,7 +459,9 @@ def _make_logger(cfg: TD3Config, run_dir: Path):
 def _cmd_train(args) -> int:
     overrides = {"total_frames": args.frames, "max_minutes": args.max_minutes, "seed": args.seed,
                  "num_threads": args.threads, "logger": args.logger, "ood_eval_every": args.ood_eval_every,
-                 "hidden_sizes": tuple(args.hidden) if args.hidden else None}
+                 "hidden_sizes": tuple(args.hidden) if args.hidden else None,
+                 "randomise": _randomised_scenarios(args.randomise),
+                 "randomise_probability": args.randomise_probability}
     out = args.out or f"runs/td3-{args.task}-s{args.seed if args.seed is not None else 0}"
     saved = Path(out) / "config.json"
     if args.resume and saved.is_file():
@@ -475,12 +477,22 @@ def _cmd_train(args) -> int:
     return 0
 
 
+def _randomised_scenarios(names: list[str] | None) -> tuple[str, ...] | None:
+    """``--randomise`` alone: every semantic scenario; with names: those; absent: None (the config's value)."""
+    from torchrl_ood.envs.scenarios import SEMANTIC_SCENARIOS
+
+    if names is None:
+        return None
+    return tuple(names) or SEMANTIC_SCENARIOS
+
+
 def register_cli(subparsers) -> None:
     """Add ``train-policy`` (and ``bench-trainer``) to the ``torchrl-ood`` command line.
 
     Example:
         $ torchrl-ood train-policy --task cartpole --max-minutes 8 --out runs/td3-cartpole
         $ torchrl-ood train-policy --task cartpole --out runs/td3-cartpole --resume
+        $ torchrl-ood train-policy --task cartpole --randomise --out runs/td3-cartpole-robust
     """
     p = subparsers.add_parser("train-policy", help="train a TD3 policy on a task of the suite")
     p.add_argument("--task", required=True, help="task name (see torchrl_ood.envs.TASKS)")
@@ -494,6 +506,11 @@ def register_cli(subparsers) -> None:
     p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt if present")
     p.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
     p.add_argument("--ood-eval-every", type=int, default=None, help="frames between OOD evaluations (0/unset: off)")
+    p.add_argument("--randomise", nargs="*", default=None, metavar="SCENARIO",
+                   help="domain randomisation: redraw these semantic scenarios (default with no names: all five) "
+                        "at every episode from the suite's ranges (torchrl_ood.envs.randomisation)")
+    p.add_argument("--randomise-probability", type=float, default=None,
+                   help="chance that a randomised scenario is perturbed in an episode (default 0.5)")
     p.set_defaults(func=_cmd_train)
     try:
         from torchrl_ood.trainers import bench

@@ -16,6 +16,7 @@ from torchrl_ood.transforms.perturbations import (
     action_perturbations,
     mujoco_physics,
 )
+from torchrl_ood.transforms.randomise import DomainRandomisation, MagnitudeRange, RandomParameter
 
 __all__ = [
     "OODTransform",
@@ -33,4 +34,7 @@ __all__ = [
     "SensorCalibration",
     "SensorDrift",
     "mujoco_physics",
+    "DomainRandomisation",
+    "MagnitudeRange",
+    "RandomParameter",
 ]
