@@ -17,7 +17,7 @@ _COMMAND_MODULES = [
     "torchrl_ood.benchmark.cli",
     "torchrl_ood.trainers.td3",
     "torchrl_ood.envs.scenarios",
-    "torchrl_ood.fallback_eval",
+    "torchrl_ood.apps.fallback_eval",
     "torchrl_ood.sequential_eval",
     "torchrl_ood.soak",
     "torchrl_ood.apps.docs_pages",

@@ -43,22 +43,39 @@ def run_episodes_batched(env_fns: list, policy, max_steps: int) -> list[TensorDi
         [True, True]
     """
     batched = SerialEnv(len(env_fns), env_fns)
-    steps, finished = [], torch.zeros(len(env_fns), dtype=torch.bool)
+    runs = rollout_first_episodes(batched, policy, max_steps)
+    batched.close()
+    return runs
+
+
+def rollout_first_episodes(batched: EnvBase, policy, max_steps: int) -> list[TensorDictBase]:
+    """Step a batched env (batch ``[B]``) until every sub-env has finished its first episode; each run [T_i].
+
+    The stepping of :func:`run_episodes_batched`, for a batched env built by the caller (e.g. with a monitor and
+    a guarded policy appended).
+
+    Example:
+        >>> from functools import partial
+        >>> env = SerialEnv(2, [partial(make_env, "cartpole", seed=s) for s in (0, 1)])
+        >>> [r.batch_size[0] <= 20 for r in rollout_first_episodes(env, None, 20)]
+        [True, True]
+    """
+    n = batched.batch_size[0]
+    steps, finished = [], torch.zeros(n, dtype=torch.bool)
     with torch.no_grad():
         td = batched.reset()
         for _ in range(max_steps):
             td = policy(td) if policy is not None else batched.rand_action(td)
             td, next_td = batched.step_and_maybe_reset(td)
             steps.append(td)
-            finished |= td["next", "done"].reshape(len(env_fns))
+            finished |= td["next", "done"].reshape(n)
             if finished.all():
                 break
             td = next_td
-    batched.close()
     rollout = torch.stack(steps, dim=1)
-    done = rollout["next", "done"].reshape(len(env_fns), -1)
+    done = rollout["next", "done"].reshape(n, -1)
     length = torch.where(done.any(-1), done.float().argmax(-1) + 1, torch.tensor(len(steps)))
-    return [rollout[i, : int(length[i])] for i in range(len(env_fns))]
+    return [rollout[i, : int(length[i])] for i in range(n)]
 
 
 def collect_episodes(env: EnvBase, policy, episodes: int, max_steps: int | None = None) -> TensorDictBase:

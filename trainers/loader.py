@@ -21,21 +21,33 @@ import torch
 from tensordict.nn import TensorDictModule
 
 from torchrl_ood.checkpoint import CheckpointError, load_tensors
+from torchrl_ood.envs import TASKS
 
 POLICY_DIR = Path(__file__).resolve().parent / "policies"
 ACTOR_KIND = "td3-actor"
 
-__all__ = ["load_policy", "shipped_tasks", "POLICY_DIR", "policy_card"]
+__all__ = ["load_policy", "shipped_tasks", "shipped_policies", "POLICY_DIR", "policy_card"]
+
+
+def shipped_policies() -> list[str]:
+    """Stems of every shipped policy file: the tasks' primaries (``"cartpole"``) and their variants
+    (``"cartpole-robust"``: the robust fallback trained with domain randomisation).
+
+    Example:
+        >>> set(shipped_tasks()) <= set(shipped_policies())
+        True
+    """
+    return sorted(p.stem for p in POLICY_DIR.glob("*.safetensors"))
 
 
 def shipped_tasks() -> list[str]:
-    """Names of the tasks that have a shipped policy file.
+    """Names of the tasks that have a shipped (primary) policy file.
 
     Example:
         >>> isinstance(shipped_tasks(), list)
         True
     """
-    return sorted(p.stem for p in POLICY_DIR.glob("*.safetensors"))
+    return [stem for stem in shipped_policies() if stem in TASKS]
 
 
 def policy_card(task: str) -> dict:

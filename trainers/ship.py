@@ -17,7 +17,11 @@ from pathlib import Path
 
 import torch
 
+from torchrl_ood.checkpoint import load_tensors, save_tensors
+from torchrl_ood.envs import get_task, make_env
+from torchrl_ood.envs.randomisation import make_randomised_env
 from torchrl_ood.trainers.loader import ACTOR_KIND, POLICY_DIR, load_policy
+from torchrl_ood.trainers.td3 import evaluate
 
 DOCS = Path(__file__).resolve().parent.parent / "docs" / "policies.md"
 EVAL_SEED = 20_000
@@ -63,22 +67,25 @@ REFERENCES: dict[str, dict] = {
 
 
 def _evaluate(task: str, path: Path) -> tuple[float, float, list[float]]:
-    from torchrl_ood.envs import get_task, make_env
-    from torchrl_ood.trainers.td3 import evaluate
-
     env = make_env(task, seed=EVAL_SEED)
     policy = load_policy(task, path=path, env=env)
     return evaluate(env, policy, EVAL_EPISODES, get_task(task).horizon)
 
 
-def ship(task: str, run_dir: str | Path, policy_dir: Path = POLICY_DIR) -> dict:
+def _evaluate_randomised(task: str, path: Path, config: dict) -> tuple[float, float, list[float]]:
+    env = make_randomised_env(task, config["randomise"], config.get("randomise_probability", 0.5), seed=EVAL_SEED)
+    return evaluate(env, load_policy(task, path=path, env=env), EVAL_EPISODES, get_task(task).horizon)
+
+
+def ship(task: str, run_dir: str | Path, policy_dir: Path = POLICY_DIR, variant: str | None = None) -> dict:
     """Evaluate the run's actors, write ``<policy_dir>/<task>.safetensors`` + ``.json`` and return the card.
 
-    Example:
-        >>> card = ship("cartpole", "runs/td3-cartpole-s0")  # doctest: +SKIP
-    """
-    from torchrl_ood.checkpoint import load_tensors, save_tensors
+    ``variant`` ships a second policy of the task under ``<task>-<variant>`` (``"robust"``: a fallback trained
+    with ``--randomise``); its card also records the return under the training randomisation.
 
+    Example:
+        >>> card = ship("cartpole", "runs/td3-cartpole-robust-s0", variant="robust")  # doctest: +SKIP
+    """
     torch.set_num_threads(1)
     run_dir = Path(run_dir)
     result = json.loads((run_dir / "result.json").read_text())
@@ -111,12 +118,20 @@ def ship(task: str, run_dir: str | Path, policy_dir: Path = POLICY_DIR) -> dict:
         "solved": (None if ref.get("solved_threshold") is None else bool(mean >= ref["solved_threshold"])),
         "gap_to_reference_pct": (None if not comparable else round(100.0 * (mean - comparable) / abs(comparable), 1)),
     }
+    stem = task if variant is None else f"{task}-{variant}"
+    if variant is not None:
+        card["policy"], card["variant"] = stem, variant
+    if config.get("randomise"):
+        r_mean, r_std, _ = _evaluate_randomised(task, path, config)
+        card["randomised_eval"] = {"return_mean": round(r_mean, 3), "return_std": round(r_std, 3),
+                                   "episodes": EVAL_EPISODES, "seed": EVAL_SEED, "scenarios": config["randomise"],
+                                   "probability": config.get("randomise_probability", 0.5)}
     meta = dict(meta)
     meta.update({"eval_return_mean": mean, "eval_return_std": std, "eval_episodes": EVAL_EPISODES,
                  "frames": card["frames"]})
     policy_dir.mkdir(parents=True, exist_ok=True)
-    save_tensors(policy_dir / f"{task}.safetensors", tensors, kind=ACTOR_KIND, metadata=meta)
-    (policy_dir / f"{task}.json").write_text(json.dumps(card, indent=2) + "\n")
+    save_tensors(policy_dir / f"{stem}.safetensors", tensors, kind=ACTOR_KIND, metadata=meta)
+    (policy_dir / f"{stem}.json").write_text(json.dumps(card, indent=2) + "\n")
     return card
 
 
@@ -156,7 +171,7 @@ def write_docs(policy_dir: Path = POLICY_DIR, out: Path = DOCS) -> None:
         ref = c.get("reference") or {}
         gap = "n/a (not comparable)" if c.get("gap_to_reference") is None else (
             f"{c['gap_to_reference']:+.1f} ({c['gap_to_reference_pct']:+.1f} %) vs {ref.get('comparable')}")
-        lines.append(f"| {c['task']} | {c['env_id']} | {c['horizon']} | {c['frames']:,} | {c['wall_time_min']} min | "
+        lines.append(f"| {c.get('policy', c['task'])} | {c['env_id']} | {c['horizon']} | {c['frames']:,} | {c['wall_time_min']} min | "
                      f"{c['eval_return_mean']:.1f} ± {c['eval_return_std']:.1f} | "
                      f"{ {True: 'yes', False: 'no', None: 'n/a'}[c.get('solved')]} ({ref.get('solved_threshold', 'n/a')}) | "
                      f"{ref.get('return', 'n/a')} | {gap} |")
@@ -164,7 +179,14 @@ def write_docs(policy_dir: Path = POLICY_DIR, out: Path = DOCS) -> None:
     for c in cards:
         ref = c.get("reference") or {}
         cfg = c["config"]
-        lines += [f"## {c['task']} ({c['env_id']}, horizon {c['horizon']})", "",
+        robust = c.get("randomised_eval")
+        lines += [f"## {c.get('policy', c['task'])} ({c['env_id']}, horizon {c['horizon']})", "",
+                  *([f"- Robust fallback: trained with domain randomisation over {', '.join(robust['scenarios'])} "
+                     f"(each perturbed with probability {robust['probability']} per episode, magnitudes from "
+                     "`torchrl_ood.envs.randomisation`, the severe test magnitudes held out); return under that "
+                     f"randomisation {robust['return_mean']:.2f} ± {robust['return_std']:.2f} over "
+                     f"{robust['episodes']} episodes (seed {robust['seed']}). Measured as a fallback in "
+                     "[Fallback results](fallback-results.md)."] if robust else []),
                   f"- Frames: {c['frames']:,} (the shipped actor is the `{c['actor']}` of a run of "
                   f"{c['total_frames_trained']:,} frames, {c['gradient_steps']:,} gradient steps; stopped by "
                   f"{c['stopped']})",
@@ -197,11 +219,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--task")
     parser.add_argument("--run")
     parser.add_argument("--docs-only", action="store_true")
+    parser.add_argument("--variant", help="ship as <task>-<variant> (e.g. robust)")
     args = parser.parse_args(argv)
     if not args.docs_only:
         if not (args.task and args.run):
             parser.error("--task and --run are required (or --docs-only)")
-        card = ship(args.task, args.run)
+        card = ship(args.task, args.run, variant=args.variant)
         print(json.dumps({k: card[k] for k in ("task", "frames", "wall_time_min", "eval_return_mean",
                                                 "eval_return_std", "gap_to_reference")}, indent=2))
     write_docs()
