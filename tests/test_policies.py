@@ -6,6 +6,7 @@ import torch
 
 from torchrl_ood.envs import get_task, make_env
 from torchrl_ood.trainers import load_policy, policy_card, shipped_tasks
+from torchrl_ood.trainers.loader import POLICY_DIR, shipped_policies
 from torchrl_ood.trainers.td3 import evaluate
 
 SHIPPED = shipped_tasks()
@@ -60,3 +61,20 @@ def test_shipped_policy_runs_in_a_collector():
     batches = list(collector)
     collector.shutdown()
     assert len(batches) == 2 and batches[0]["action"].shape == (20, 1)
+
+
+ROBUST = [stem for stem in shipped_policies() if stem.endswith("-robust")]
+
+
+@pytest.mark.parametrize("stem", ROBUST)
+def test_robust_fallback_loads_and_has_its_card(stem):
+    """A shipped robust fallback is a second policy of its task (not listed as a task), loads for the task's env
+    and its card records the randomisation it was trained with. Catches: a variant file taken for a task."""
+    task = stem.removesuffix("-robust")
+    assert stem not in shipped_tasks() and task in shipped_tasks()
+    card = policy_card(stem)
+    assert card["task"] == task and card["variant"] == "robust" and card["config"]["randomise"]
+    assert card["randomised_eval"]["scenarios"] == card["config"]["randomise"]
+    env = make_env(task, seed=0)
+    td = env.rollout(5, load_policy(path=POLICY_DIR / f"{stem}.safetensors", env=env), break_when_any_done=False)
+    assert env.action_spec.is_in(td["action"][0])

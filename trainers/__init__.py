@@ -6,7 +6,7 @@ Example:
     (256, 256)
 """
 from torchrl_ood.trainers.config import TD3Config
-from torchrl_ood.trainers.loader import load_policy, policy_card, shipped_tasks
+from torchrl_ood.trainers.loader import load_policy, policy_card, shipped_policies, shipped_tasks
 
 
 def train(config, resume: bool = False):
@@ -24,4 +24,4 @@ def train(config, resume: bool = False):
     return _train(config, resume=resume)
 
 
-__all__ = ["TD3Config", "train", "load_policy", "policy_card", "shipped_tasks"]
+__all__ = ["TD3Config", "train", "load_policy", "policy_card", "shipped_policies", "shipped_tasks"]
