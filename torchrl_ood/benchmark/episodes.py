@@ -22,7 +22,6 @@ Example:
 from __future__ import annotations
 
 import hashlib
-from functools import partial
 from pathlib import Path
 
 import torch
@@ -69,8 +68,8 @@ def collect_episodes_for(config: BenchmarkConfig, task: str, condition: str, pol
     for start in range(0, count, config.collect_batch):
         chunk = seeds[start:start + config.collect_batch]
         torch.manual_seed(chunk[0])  # random actions (policy None) draw from torch's global generator
-        episodes = run_episodes_batched([partial(_env_for, config, task, condition, seed) for seed in chunk],
-                                        policy, horizon)
+        kwargs = [dict(config=config, task=task, condition=condition, seed=seed) for seed in chunk]
+        episodes = run_episodes_batched(_env_for, kwargs, policy, horizon)
         for index, episode in enumerate(episodes, start):
             if ("next", "ood_label") not in episode.keys(True):
                 episode.set(("next", "ood_label"), torch.zeros(*episode.batch_size, 1, dtype=torch.bool))
@@ -100,7 +99,7 @@ def collect_condition(config: BenchmarkConfig, store: RunStore, task: str, condi
 
     The fingerprint of the policy that ran goes to ``OUT/episodes/TASK/CONDITION.policy.json``.
     """
-    if not store.episodes_path(task, condition).exists():
+    if not store.has_episodes(task, condition):
         fingerprint = policy_fingerprint(task, config.policy)
         policy, _ = resolve_policy(task, config.policy)
         data, seeds = collect_episodes_for(config, task, condition, policy)
