@@ -79,6 +79,7 @@ nav:
   - Quickstart: quickstart.md
   - Tutorials:
       - Monitor your own env: monitor-your-env.md
+      - Monitor a dm-control task: monitor-dm-control.md
       - Perturbations: perturbations.md
       - Fallback policies and training hooks: fallback.md
   - Detectors:
@@ -102,6 +103,7 @@ nav:
       - Baselines: api/classical.md
       - DEXTER and the episode baseline: api/dexter.md
       - Sequential detection: api/sequential.md
+      - Residual monitor, fit_monitor: api/monitor.md
       - OOD transform: api/ood-transform.md
       - Perturbations: api/perturbations.md
       - Fallback policy: api/fallback.md

@@ -20,7 +20,7 @@ from tensordict import TensorDictBase
 from torchrl.envs import GymEnv, SerialEnv, TransformedEnv
 
 from torchrl_ood import BASELINES, DEXTER, PEDM, SCORE_TOLERANCE, DEXTERCusum, EpisodeMeanRBF, OODDetector, OODTransform, \
-    SequentialDetector
+    ResidualDetector, SequentialDetector
 
 _TINY_PEDM = dict(hidden=(32, 32), max_epochs=5, particles=50, progress=False)
 
@@ -55,6 +55,7 @@ DETECTORS: dict[str, Callable[[TensorDictBase], OODDetector]] = {
     "DEXTER_S": lambda data: DEXTER.fit(data, features="catch22", window=5, sliding=True, n_estimators=20),
     "DEXTER+C": lambda data: DEXTERCusum(DEXTER(features="catch22", window=5, n_estimators=20)).fit(data),
     "EpisodeMeanRBF": lambda data: EpisodeMeanRBF.fit(data, bank_size=64),
+    "ResidualDetector": lambda data: ResidualDetector(_pedm(data)).fit(data),
 }
 
 
