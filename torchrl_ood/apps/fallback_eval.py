@@ -77,8 +77,7 @@ def onset_of(task: str, scenario: str | None, seed: int) -> int | None:
     """The fault onset (first perturbed step, from 0) of the episode of ``_env(task, scenario, seed)``.
 
     Example:
-        >>> env = make_env("cartpole", "force", seed=3)
-        >>> td = env.rollout(200, break_when_any_done=False)
+        >>> td = make_env("cartpole", "force", seed=3).rollout(200, load_policy("cartpole"))  # balances until the fault
         >>> int(td["next", "ood_label"].flatten().nonzero()[0]) == onset_of("cartpole", "force", 3)
         True
     """
