@@ -42,8 +42,24 @@ def run_episodes_batched(make_env_fn, env_kwargs: list[dict], policy, max_steps:
         >>> [int(r.batch_size[0]) <= 50 for r in runs]
         [True, True]
     """
-    n = len(env_kwargs)
-    batched = SerialEnv(n, make_env_fn, create_env_kwargs=env_kwargs)  # one function: its specs are read once
+    batched = SerialEnv(len(env_kwargs), make_env_fn, create_env_kwargs=env_kwargs)  # one function: specs read once
+    runs = rollout_first_episodes(batched, policy, max_steps)
+    batched.close()
+    return runs
+
+
+def rollout_first_episodes(batched: EnvBase, policy, max_steps: int) -> list[TensorDictBase]:
+    """Step a batched env (batch ``[B]``) until every sub-env has finished its first episode; each run [T_i].
+
+    The stepping of :func:`run_episodes_batched` for a batched env built by the caller (e.g. with a monitor and a
+    guarded policy appended): a finished sub-env is no longer stepped, its entries after its last step are cut.
+
+    Example:
+        >>> env = SerialEnv(2, make_env, create_env_kwargs=[dict(task="cartpole", seed=s) for s in (0, 1)])
+        >>> [r.batch_size[0] <= 20 for r in rollout_first_episodes(env, None, 20)]
+        [True, True]
+    """
+    n = batched.batch_size[0]
     steps, finished = [], torch.zeros(n, dtype=torch.bool)
     with torch.no_grad():
         td = batched.reset()
@@ -56,7 +72,6 @@ def run_episodes_batched(make_env_fn, env_kwargs: list[dict], policy, max_steps:
             if finished.all():
                 break
             td = step_mdp(td)
-    batched.close()
     rollout = torch.stack(steps, dim=1)
     done = rollout["next", "done"].reshape(n, -1)
     length = torch.where(done.any(-1), done.float().argmax(-1) + 1, torch.tensor(len(steps)))

@@ -45,7 +45,8 @@ from torchrl.record.loggers import CSVLogger, TensorboardLogger
 from tqdm import tqdm
 
 from torchrl_ood.checkpoint import CheckpointError, load_legacy_torch, load_state, save_state, save_tensors
-from torchrl_ood.envs import get_task, make_env
+from torchrl_ood.envs import get_task
+from torchrl_ood.envs.scenarios import SEMANTIC_SCENARIOS
 from torchrl_ood.hooks import OODEvalHook, pedm_refitter
 from torchrl_ood.trainers.config import TD3Config
 from torchrl_ood.trainers.networks import build_actor, build_critic
@@ -232,8 +233,8 @@ def _build(cfg: TD3Config, frames: int) -> _Run:
     """Envs, networks, TD3 loss, optimizers, exploration and replay buffer of a run at ``frames``."""
     task = get_task(cfg.task)
     torch.manual_seed(cfg.seed)
-    env = make_env(task, seed=cfg.seed + frames)
-    eval_env = make_env(task, seed=cfg.seed + 10_000)
+    env = cfg.make_env(seed=cfg.seed + frames)
+    eval_env = cfg.make_env(seed=cfg.seed + 10_000)
     obs_dim = env.observation_spec["observation"].shape[-1]
     act_spec = env.action_spec
     act_dim = act_spec.shape[-1]
@@ -502,7 +503,9 @@ def _cmd_train(args) -> int:
                  "num_threads": args.threads, "logger": args.logger, "ood_eval_every": args.ood_eval_every,
                  "ood_eval_hidden": args.ood_eval_hidden, "ood_eval_scenarios": args.ood_eval_scenarios,
                  "ood_eval_episodes": args.ood_eval_episodes, "ood_eval_onset": args.ood_eval_onset,
-                 "hidden_sizes": tuple(args.hidden) if args.hidden else None}
+                 "hidden_sizes": tuple(args.hidden) if args.hidden else None,
+                 "randomise": _randomised_scenarios(args.randomise),
+                 "randomise_probability": args.randomise_probability}
     out = args.out or f"runs/td3-{args.task}-s{args.seed if args.seed is not None else 0}"
     saved = Path(out) / "config.json"
     if args.resume and saved.is_file():
@@ -518,12 +521,20 @@ def _cmd_train(args) -> int:
     return 0
 
 
+def _randomised_scenarios(names: list[str] | None) -> tuple[str, ...] | None:
+    """``--randomise`` alone: every semantic scenario; with names: those; absent: None (the config's value)."""
+    if names is None:
+        return None
+    return tuple(names) or SEMANTIC_SCENARIOS
+
+
 def register_cli(subparsers) -> None:
     """Add ``train-policy`` (and ``bench-trainer``) to the ``torchrl-ood`` command line.
 
     Example:
         $ torchrl-ood train-policy --task cartpole --max-minutes 8 --out runs/td3-cartpole
         $ torchrl-ood train-policy --task cartpole --out runs/td3-cartpole --resume
+        $ torchrl-ood train-policy --task cartpole --randomise --out runs/td3-cartpole-robust
     """
     p = subparsers.add_parser("train-policy", help="train a TD3 policy on a task of the suite")
     p.add_argument("--task", required=True, help="task name (see torchrl_ood.envs.TASKS)")
@@ -544,6 +555,11 @@ def register_cli(subparsers) -> None:
     p.add_argument("--ood-eval-episodes", type=int, default=None, help="episodes per env version (default 2)")
     p.add_argument("--ood-eval-onset", type=int, default=None,
                    help="fixed onset step (default: drawn within the policy's nominal episode length)")
+    p.add_argument("--randomise", nargs="*", default=None, metavar="SCENARIO",
+                   help="domain randomisation: redraw these semantic scenarios (default with no names: all five) "
+                        "at every episode from the suite's ranges (torchrl_ood.envs.randomisation)")
+    p.add_argument("--randomise-probability", type=float, default=None,
+                   help="chance that a randomised scenario is perturbed in an episode (default 0.5)")
     p.set_defaults(func=_cmd_train)
     try:
         from torchrl_ood.trainers import bench

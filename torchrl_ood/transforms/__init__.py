@@ -17,6 +17,7 @@ from torchrl_ood.transforms.perturbations import (
     action_perturbations,
     mujoco_physics,
 )
+from torchrl_ood.transforms.randomise import DomainRandomisation, MagnitudeRange, RandomParameter
 
 __all__ = [
     "OODTransform",
@@ -34,6 +35,9 @@ __all__ = [
     "SensorCalibration",
     "SensorDrift",
     "mujoco_physics",
+    "DomainRandomisation",
+    "MagnitudeRange",
+    "RandomParameter",
     "ARObservationNoise",
     "ARStateNoise",
     "ARProcess",
