@@ -110,6 +110,8 @@ class ResidualDetector(EpisodeCalibration, OODDetector):
             raise ValueError(f"unknown or no features {list(features)}; valid: {', '.join(FEATURES)}")
         self.base = base
         self.alphas = alphas
+        alpha_tensor = torch.tensor(alphas)
+        self._alpha_tensors = alpha_tensor, 1.0 - alpha_tensor, alpha_tensor < 1.0
         self.features = [f for f in FEATURES if f in features]
         if clip is not None and not clip > 0:
             raise ValueError(f"clip must be > 0 (or None), got {clip}")
@@ -136,10 +138,10 @@ class ResidualDetector(EpisodeCalibration, OODDetector):
             raise NotFittedError("this ResidualDetector is not fitted yet: call fit(nominal transitions) first")
 
     # ----------------------------------------------------------------------------------------- features
-    def _raw_features(self, data: Transitions) -> torch.Tensor:
+    def _raw_features(self, data: Transitions, first_layer=None) -> torch.Tensor:
         """Per-step residual features [N, F] of finite transitions (see the module docstring)."""
         b, n = self.base, len(data)
-        first_layer = b._inference_tensors()[0]
+        first_layer = b._inference_tensors()[0] if first_layer is None else first_layer
         inputs = data
         if "action" in self.features:  # the same states with zero action, in the same batched forward pass
             inputs = Transitions(torch.cat([data.observation, data.observation]),
@@ -151,10 +153,14 @@ class ResidualDetector(EpisodeCalibration, OODDetector):
         out = []
         if "magnitude" in self.features:
             out.append(w.square().mean(-1).pow(1.0 / 3.0))  # Wilson-Hilferty: a chi^2 / D near normal
+        directions = []
         if "motion" in self.features:
-            out.append(_projection(w, (m + b.delta_mean / b.delta_std) / sd))
+            directions.append(m + b.delta_mean / b.delta_std)
         if "action" in self.features:
-            out.append(_projection(w, (m - mean[:, n:].mean(0)) / sd))
+            directions.append(m - mean[:, n:].mean(0))
+        if directions:  # both projections in one pass: [N, P, D]
+            u = torch.stack(directions, -2) / sd.unsqueeze(-2)
+            out += list(((w.unsqueeze(-2) * u).sum(-1) / u.norm(dim=-1).clamp_min(_TINY)).unbind(-1))
         out = [f.unsqueeze(-1) for f in out]
         if "offset" in self.features:
             out.append(w)
@@ -192,11 +198,11 @@ class ResidualDetector(EpisodeCalibration, OODDetector):
 
     def _advance(self, state: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """One EWMA step: ``state`` [*b, F, A], ``z`` [*b, F] -> new state; +inf latches (never NaN)."""
-        alphas = torch.tensor(self.alphas)
+        alphas, keep, smoothed = self._alpha_tensors
         z = z.unsqueeze(-1).expand(*z.shape, len(self.alphas))
         if self.clip is not None:  # the smoothed statistics see bounded steps; the per-step one the raw value
-            z = torch.where(alphas < 1.0, z.clamp(-self.clip, self.clip), z)
-        state = (1.0 - alphas) * state + alphas * z
+            z = torch.where(smoothed, z.clamp(-self.clip, self.clip), z)
+        state = keep * state + alphas * z
         return torch.where(torch.isnan(state), math.inf, state)
 
     def _n_scalar(self) -> int:
@@ -289,6 +295,29 @@ class ResidualDetector(EpisodeCalibration, OODDetector):
         shares = per_dim / total.clamp_min(1e-30)
         return torch.where(total > 0, shares, torch.full_like(shares, 1.0 / per_dim.shape[-1]))
 
+    def step_scorer(self, batch_shape: torch.Size, backend: str = "torch"):
+        """:meth:`score_step` without its per-call checks, for finite float32 inputs on the detector's device (see
+        :meth:`OODDetector.step_scorer`): the ensemble's first layer and the standardisation are hoisted here."""
+        self._require_fitted()
+        if backend != "torch":
+            raise ValueError(f"ResidualDetector has only the 'torch' step scorer, got backend={backend!r}")
+        batch = torch.Size(batch_shape)
+        n = batch.numel()
+        first_layer = self.base._inference_tensors()[0]
+        mean, std = self.feature_mean_.float().to(self.device), self.feature_std_.float().to(self.device)
+
+        def step(observation, action, next_observation, state=None):
+            if state is None:
+                state = self.init_state(batch)
+            data = Transitions(observation.reshape(n, -1), action.reshape(n, -1), next_observation.reshape(n, -1),
+                               None)
+            with torch.no_grad():
+                z = ((self._raw_features(data, first_layer) - mean) / std).cpu()
+                state = self._advance(state.reshape(n, *state.shape[-2:]), z)
+            return self._score_of(state).reshape(batch), state.reshape(*batch, *state.shape[-2:])
+
+        return step
+
     def score_step(self, observation, action, next_observation, state=None):
         """Advance every sub-env's EWMAs by one step: returns (score [*batch], new state [*batch, F, A])."""
         self._require_fitted()
@@ -318,11 +347,6 @@ class ResidualDetector(EpisodeCalibration, OODDetector):
         self.statistic_scale_ = tensors["statistic_scale"].float()
         self.offset_rms_ = tensors.get("offset_rms")
         self._pending_base_dims = None
-
-
-def _projection(w: torch.Tensor, direction: torch.Tensor) -> torch.Tensor:
-    """<w, direction> / |direction| per row (0 where the direction vanishes)."""
-    return (w * direction).sum(-1) / direction.norm(dim=-1).clamp_min(_TINY)
 
 
 def _concat(a: Transitions, b: Transitions) -> Transitions:

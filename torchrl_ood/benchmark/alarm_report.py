@@ -1,0 +1,106 @@
+"""Markdown tables of the alarm measurement (``docs/data/alarm.json``, written by ``tools/alarm/measure.py``).
+
+Rows are per (task, policy, detector, cell): ``cell="nominal"`` rows hold the held-out false alarms
+(``false_alarms`` of ``episodes``, Clopper-Pearson ``ci``); perturbed rows hold ``detected`` (share of episodes
+whose first alarm is at or after the onset), ``median_delay`` (steps, over detected episodes), ``pre_onset``
+(share of episodes alarmed before the onset: false alarms) and the cell's pooled ``auroc``.
+
+Example:
+    >>> rows = [dict(task="t", policy="shipped", detector="Residual", cell="nominal", false_alarms=1, episodes=40,
+    ...              ci=[0.0, 0.13]),
+    ...         dict(task="t", policy="shipped", detector="Residual", cell="f-severe", scenario="f", severity="severe",
+    ...              episodes=20, detected=0.95, median_delay=2.0, pre_onset=0.0, auroc=0.99)]
+    >>> print(render({"rows": rows, "suite": ["t"]}).splitlines()[5])
+    | t | f | **95 %** · 2 · 0.99 | – | – |
+"""
+from __future__ import annotations
+
+DETECTORS = ("Residual", "PEDM per-step", "PEDM + CUSUM")
+
+
+def _pct(x) -> str:
+    return "–" if x is None else f"{100 * x:.0f} %"
+
+
+def _cell(row: dict | None, aim: bool = True) -> str:
+    if row is None:
+        return "–"
+    delay = "–" if row["median_delay"] is None else f"{row['median_delay']:.0f}"
+    detected = _pct(row["detected"])
+    if aim and row["detected"] >= 0.9:
+        detected = f"**{detected}**"
+    return f"{detected} · {delay} · {row['auroc']:.2f}"
+
+
+def _index(rows: list[dict]) -> dict:
+    return {(r["task"], r["policy"], r["detector"], r["cell"]): r for r in rows}
+
+
+def _false_alarms(index: dict, task: str, policy: str, detector: str) -> str:
+    row = index.get((task, policy, detector, "nominal"))
+    if row is None:
+        return "–"
+    lo, hi = row["ci"]
+    return f"{row['false_alarms']}/{row['episodes']} [{100 * lo:.0f}–{100 * hi:.0f} %]"
+
+
+def _pairs(rows: list[dict], suite: bool, suite_tasks: list[str]) -> list[tuple[str, str]]:
+    seen = dict.fromkeys((r["task"], r["policy"]) for r in rows)
+    return [p for p in seen if (p[0] in suite_tasks and p[1] == "shipped") == suite]
+
+
+def _severe_table(rows: list[dict], pairs: list[tuple[str, str]], index: dict) -> list[str]:
+    lines = ["| task | scenario | " + " | ".join(DETECTORS) + " |", "|---|---|" + "---|" * len(DETECTORS)]
+    for task, policy in pairs:
+        label = task if policy == "shipped" else f"{task} ({policy})"
+        lines.append(f"| {label} | *held-out nominal false alarms* | "
+                     + " | ".join(_false_alarms(index, task, policy, d) for d in DETECTORS) + " |")
+        cells = dict.fromkeys(r["cell"] for r in rows if (r["task"], r["policy"]) == (task, policy)
+                              and r.get("severity") == "severe")
+        for cell in cells:
+            scenario = index[(task, policy, DETECTORS[0], cell)]["scenario"]
+            lines.append(f"| {label} | {scenario} | "
+                         + " | ".join(_cell(index.get((task, policy, d, cell))) for d in DETECTORS) + " |")
+    return lines
+
+
+def _minor_table(rows: list[dict], pairs: list[tuple[str, str]]) -> list[str]:
+    lines = ["| task | " + " | ".join(DETECTORS) + " |", "|---|" + "---|" * len(DETECTORS)]
+    for task, policy in pairs:
+        means = []
+        for d in DETECTORS:
+            aurocs = [r["auroc"] for r in rows if (r["task"], r["policy"], r["detector"]) == (task, policy, d)
+                      and r.get("severity") == "minor"]
+            means.append("–" if not aurocs else f"{sum(aurocs) / len(aurocs):.2f}")
+        if any(m != "–" for m in means):
+            lines.append(f"| {task} | " + " | ".join(means) + " |")
+    return lines
+
+
+def _pre_onset(rows: list[dict]) -> list[str]:
+    lines = ["| detector | pre-onset alarm share (all perturbed episodes) |", "|---|---|"]
+    for d in DETECTORS:
+        cells = [r for r in rows if r["detector"] == d and r["cell"] != "nominal"]
+        total = sum(r["episodes"] for r in cells)
+        pre = sum(r["pre_onset"] * r["episodes"] for r in cells)
+        lines.append(f"| {d} | {_pct(pre / total if total else None)} of {total} |")
+    return lines
+
+
+def render(data: dict) -> str:
+    """The alarm tables: suite (severe, per scenario), minor-fault AUROC, held-out envs / faults / policies."""
+    rows, suite = data["rows"], list(data.get("suite", []))
+    index = _index(rows)
+    out = ["Each cell: **detected** share (first alarm at or after the onset; bold where ≥ 90 %) · median delay "
+           "(steps) · pooled AUROC. False alarms: held-out nominal episodes with any alarm, 95 % Clopper-Pearson "
+           "interval; an alarm before the onset of a perturbed episode is counted under pre-onset.", "",
+           *_severe_table(rows, _pairs(rows, True, suite), index)]
+    minor = _minor_table(rows, _pairs(rows, True, suite))
+    if len(minor) > 2:
+        out += ["", "Minor scenarios, mean pooled AUROC:", "", *minor]
+    held_out = _pairs(rows, False, suite)
+    if held_out:
+        out += ["", "Envs, faults and policies outside the suite (the design was settled on Reacher and these):", "",
+                *_severe_table(rows, held_out, index)]
+    out += ["", *_pre_onset(rows)]
+    return "\n".join(out) + "\n"
