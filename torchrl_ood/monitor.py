@@ -13,6 +13,13 @@ The recipe (measured in docs/results.md, "Alarms at a calibrated budget"):
    probability at most ``false_alarm_rate``. That needs at least ceil(1 / rate) - 1 threshold episodes (19 for
    5 %), plus :data:`MIN_STANDARDISATION_EPISODES`; fewer raise a ``ValueError`` saying how many are needed.
 
+Why this configuration (all four residual features, EWMA weights 1, 0.3, 0.1, 0.03, 0.01, clip 2, each statistic
+scaled by the median of its nominal episode maxima): chosen on a Reacher pilot and on faults outside the suite
+(a weaker actuator and a heavier body on Hopper-v5 and dm-control reacher), before the suite was run once. The
+per-step value (weight 1) catches abrupt faults within a step or two; the slow EWMAs catch faults that make the
+system calmer (PEDM's error then *falls*); clipping keeps rare large nominal residuals from setting the alarm
+level; scaling by nominal episode maxima lets statistics with different tails share one threshold.
+
 The returned detector goes straight into ``OODTransform`` or :func:`torchrl_ood.protect`. The false-alarm rate
 is per *episode*: calibrate on episodes as long as, and from the same policy as, the ones you will monitor.
 

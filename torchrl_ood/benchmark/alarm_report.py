@@ -16,6 +16,7 @@ Example:
 from __future__ import annotations
 
 DETECTORS = ("Residual", "PEDM per-step", "PEDM + CUSUM")
+HELD_OUT_FAULTS = {"custom_weak_actuator": "weak actuator (action × 0.5)", "custom_heavy_body": "heavy body (mass × 2)"}
 
 
 def _pct(x) -> str:
@@ -59,6 +60,7 @@ def _severe_table(rows: list[dict], pairs: list[tuple[str, str]], index: dict) -
                               and r.get("severity") == "severe")
         for cell in cells:
             scenario = index[(task, policy, DETECTORS[0], cell)]["scenario"]
+            scenario = HELD_OUT_FAULTS.get(scenario, scenario)
             lines.append(f"| {label} | {scenario} | "
                          + " | ".join(_cell(index.get((task, policy, d, cell))) for d in DETECTORS) + " |")
     return lines
