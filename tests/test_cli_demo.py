@@ -13,7 +13,6 @@ def parser():
 @pytest.mark.parametrize("argv,message", [
     (["--task", "nope"], "argument --task: invalid choice: 'nope'"),
     (["--episodes", "0"], "argument --episodes: must be >= 3, got 0"),
-    (["--rule", "maxx"], "argument --rule: invalid choice: 'maxx'"),
     (["--scenarios", "gravity"], "argument --scenarios: invalid choice: 'gravity'"),
     (["--threads", "0"], "argument --threads: must be >= 1"),
 ])
@@ -38,7 +37,7 @@ def test_help_shows_every_option_with_its_default_and_plain_text(parser, capsys)
         parser.parse_args(["demo", "--help"])
     text = " ".join(capsys.readouterr().out.split())
     for option, default in [("--task", "halfcheetah"), ("--scenarios", "['action_offset'"), ("--seed", "0"),
-                            ("--threads", "2"), ("--rule", "max")]:
+                            ("--threads", "2")]:
         assert option in text and f"(default: {default}" in text.split(option, 2)[-1], option
-    assert "{mean,max,k_max,quantile}" in text and "dm-reacher" in text
+    assert "dm-reacher" in text
     assert "``" not in parser.description

@@ -1,9 +1,10 @@
-"""The main job: fit PEDM on nominal episodes of the shipped policy and monitor episodes perturbed mid-episode.
+"""The main job: fit the monitor on nominal episodes of the shipped policy and watch episodes perturbed mid-episode.
 
-``torchrl-ood demo`` (defaults: HalfCheetah-v5, the shipped TD3 policy) collects nominal episodes, fits PEDM on
-90 % of them, calibrates its threshold on the rest, then runs episodes of each severe scenario with the
-perturbation injected at a random step, and prints AUROC, AP and the alarm statistics at the calibrated
-threshold.
+``torchrl-ood demo`` (defaults: HalfCheetah-v5, the shipped TD3 policy) collects nominal episodes to train PEDM,
+others to calibrate and others held out, fits :func:`torchrl_ood.fit_monitor` at a per-episode false-alarm budget
+(default 5 %), then runs episodes of each severe scenario with the perturbation injected at a random step, and
+prints per scenario: the share of episodes detected (first alarm at or after the onset), the median delay, the
+held-out nominal false alarms, the share of perturbed episodes alarmed before the onset, then AUROC.
 
 Everything random is seeded from ``--seed``: the torch generator, the nominal env, PEDM's fit and noise bank, and
 each scenario's env (its injection steps and noise), so the same command on the same machine prints the same
@@ -33,10 +34,10 @@ import tensordict
 import torch
 import torchrl
 
-from torchrl_ood.detectors.pedm import PEDM
-from torchrl_ood.envs import SCENARIOS, TASKS, get_task, list_scenarios, make_env
-from torchrl_ood.evaluation import collect_episodes, detection_metrics, monitored_episodes, split_episodes
-from torchrl_ood.thresholds import RULES
+from torchrl_ood.detectors.episodic import required_episodes
+from torchrl_ood.envs import SCENARIOS, TASKS, list_scenarios, make_env
+from torchrl_ood.evaluation import collect_episodes, detection_metrics, monitored_episodes
+from torchrl_ood.monitor import MIN_STANDARDISATION_EPISODES, fit_monitor
 from torchrl_ood.trainers import load_policy, shipped_tasks
 from torchrl_ood.trainers.loader import POLICY_DIR
 
@@ -82,10 +83,13 @@ def resolve_policy(task: str, policy: str):
 
 
 def run_demo(task: str = "halfcheetah", episodes: int = 20, test_episodes: int = 5, scenarios=DEFAULT_SCENARIOS,
-             severity: str = "severe", rule: str = "max", policy: str = "shipped", seed: int = 0,
+             severity: str = "severe", false_alarm_rate: float = 0.05, policy: str = "shipped", seed: int = 0,
              max_epochs: int = 60, out: str | None = None, record: str | None = None,
              command: str | None = None) -> list[dict]:
     """Run the demo and return one row of metrics per scenario (see the module docstring).
+
+    ``episodes`` nominal episodes train PEDM, ``episodes`` more are held out for the false alarms, and as many as
+    the budget needs (at least ``episodes``) calibrate: ``fit_monitor``'s threshold and standardisation parts.
 
     ``record``: also write the printed output and the run's provenance there (``command`` is what the record
     says was run; default: the ``torchrl-ood demo`` command line of these arguments).
@@ -99,34 +103,42 @@ def run_demo(task: str = "halfcheetah", episodes: int = 20, test_episodes: int =
     torch.manual_seed(seed)
     actor, policy_name = resolve_policy(task, policy)
     started = time.perf_counter()
-    nominal = collect_episodes(make_env(task, seed=seed), actor, episodes)
-    train, validation = split_episodes(nominal, max(1, episodes // 10))
-    say(f"{task}: {policy_name}; {episodes} nominal episodes ({nominal.numel()} transitions), "
-        f"return {nominal['next', 'reward'].sum().item() / episodes:.1f} per episode")
-    detector = PEDM.fit(train, seed=seed, max_epochs=max_epochs, **get_task(task).pedm_kwargs())
-    detector.calibrate(validation, rule=rule)
-    say(f"PEDM fitted in {time.perf_counter() - started:.0f} s; threshold ({rule}) = {detector.threshold_:.4g}")
+    n_calibration = max(episodes, required_episodes(false_alarm_rate) + MIN_STANDARDISATION_EPISODES)
+    nominal_seeds = {"train": seed, "calibration": seed + 1000, "held_out": seed + 2000}
+    train, calibration, held_out = (collect_episodes(make_env(task, seed=nominal_seeds[part]), actor, n)
+                                    for part, n in (("train", episodes), ("calibration", n_calibration),
+                                                    ("held_out", episodes)))
+    say(f"{task}: {policy_name}; nominal episodes: {episodes} train, {n_calibration} calibrate, {episodes} held "
+        f"out; return {train['next', 'reward'].sum().item() / episodes:.1f} per episode")
+    monitor = fit_monitor(train, calibration, false_alarm_rate, task=task, seed=seed, max_epochs=max_epochs)
+    false_alarms = monitor.false_alarm_rate(held_out)
+    say(f"monitor fitted in {time.perf_counter() - started:.0f} s; budget {false_alarm_rate:.0%} of nominal "
+        f"episodes; held-out nominal episodes alarmed: {false_alarms:.0%} of {episodes}")
     rows, scenario_seeds = [], {}
     for i, scenario in enumerate(scenarios):
         scenario_seeds[scenario] = seed + 1 + i
-        runs = monitored_episodes(task, scenario, severity, detector, actor, test_episodes, seed=seed + 1 + i)
-        rows.append({"scenario": scenario, "severity": severity, **detection_metrics(runs)})
+        runs = monitored_episodes(task, scenario, severity, monitor, actor, test_episodes, seed=seed + 1 + i)
+        rows.append({"scenario": scenario, "severity": severity, "nominal_false_alarms": false_alarms,
+                     **detection_metrics(runs)})
     say(format_table(rows))
     say(f"total wall time {time.perf_counter() - started:.0f} s")
     config = dict(task=task, episodes=episodes, test_episodes=test_episodes, scenarios=list(scenarios),
-                  severity=severity, rule=rule, policy=policy, seed=seed, max_epochs=max_epochs)
+                  severity=severity, false_alarm_rate=false_alarm_rate, policy=policy, seed=seed,
+                  max_epochs=max_epochs)
     if out:
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         Path(out).write_text(json.dumps({"config": config, "rows": rows}, indent=2))
     if record:
         command = command or shlex.join(
             ["torchrl-ood", "demo", "--task", task, "--episodes", str(episodes), "--test-episodes",
-             str(test_episodes), "--scenarios", *scenarios, "--severity", severity, "--rule", rule, "--policy",
+             str(test_episodes), "--scenarios", *scenarios, "--severity", severity, "--false-alarm-rate",
+             str(false_alarm_rate), "--policy",
              policy, "--max-epochs", str(max_epochs), "--seed", str(seed), "--threads",
              str(torch.get_num_threads())])
         data = {"command": command, "machine": machine_description(),
                 "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "config": config,
-                "seeds": {"torch": seed, "nominal_env": seed, "pedm": seed, "scenario_envs": scenario_seeds},
+                "seeds": {"torch": seed, "nominal_envs": nominal_seeds, "pedm": seed,
+                          "scenario_envs": scenario_seeds},
                 "policies": _policy_sha256(task, policy),
                 "versions": {m.__name__: m.__version__ for m in (torch, torchrl, tensordict, gymnasium)},
                 "renderer": "torchrl_ood.demo:render_record", "output": printed, "rows": rows}
@@ -136,9 +148,9 @@ def run_demo(task: str = "halfcheetah", episodes: int = 20, test_episodes: int =
 
 
 def format_table(rows: list[dict]) -> str:
-    cols = [("scenario", "scenario", "{}"), ("auroc", "AUROC", "{:.3f}"), ("ap", "AP", "{:.3f}"),
-            ("flag_rate_before", "flags before", "{:.1%}"), ("flag_rate_after", "flags after", "{:.1%}"),
-            ("detected_share", "detected", "{:.0%}"), ("median_delay", "median delay", "{:.0f}"),
+    cols = [("scenario", "scenario", "{}"), ("detected_share", "detected", "{:.0%}"),
+            ("median_delay", "median delay", "{:.0f}"), ("nominal_false_alarms", "held-out false alarms", "{:.0%}"),
+            ("false_alarm_episodes", "alarmed before onset", "{:.0%}"), ("auroc", "AUROC", "{:.3f}"),
             ("return", "return", "{:.0f}")]
     lines = [" | ".join(h for _, h, _ in cols), " | ".join("---" for _ in cols)]
     for row in rows:
@@ -153,7 +165,8 @@ def _cli(parser: argparse.ArgumentParser, args) -> int:
         parser.error(f"task {args.task!r} has no {args.severity} scenario {', '.join(missing)}; "
                      f"it has: {', '.join(sorted(available))}")
     torch.set_num_threads(args.threads)
-    run_demo(args.task, args.episodes, args.test_episodes, args.scenarios, args.severity, args.rule, args.policy,
+    run_demo(args.task, args.episodes, args.test_episodes, args.scenarios, args.severity, args.false_alarm_rate,
+             args.policy,
              args.seed, args.max_epochs, args.out, args.record, shlex.join(["torchrl-ood", *sys.argv[1:]]))
     return 0
 
@@ -177,13 +190,13 @@ def register_cli(subparsers) -> None:
     p.add_argument("--task", default="halfcheetah", choices=list(TASKS), metavar="TASK",
                    help=f"task of the suite: {', '.join(TASKS)}")
     p.add_argument("--episodes", type=_at_least(3), default=20,
-                   help="nominal episodes (90%% fit, 10%% calibrate; at least 3)")
+                   help="nominal episodes to train on (and to hold out; at least 3)")
     p.add_argument("--test-episodes", type=_at_least(1), default=5, help="perturbed episodes per scenario")
     names = sorted({key[1] for key in SCENARIOS})
     p.add_argument("--scenarios", nargs="+", default=list(DEFAULT_SCENARIOS), choices=names, metavar="SCENARIO",
                    help=f"perturbation scenarios: {', '.join(names)} (the task must have them)")
     p.add_argument("--severity", default="severe", choices=["minor", "severe"], help="scenario severity")
-    p.add_argument("--rule", default="max", choices=RULES, help="threshold rule")
+    p.add_argument("--false-alarm-rate", type=float, default=0.05, help="per-episode budget on nominal episodes")
     p.add_argument("--policy", default="shipped", help="'shipped', 'random' or a policy file")
     p.add_argument("--max-epochs", type=_at_least(1), default=60, help="PEDM training epochs at most")
     p.add_argument("--seed", type=int, default=0, help="seeds the envs, the injection draws and PEDM")
