@@ -1,4 +1,4 @@
-"""Markdown tables of the alarm measurement (``docs/data/alarm.json``, written by ``tools/alarm/measure.py``).
+"""Markdown tables of the alarm measurement (``docs/data/alarm.json``, written by ``docs/data/alarm/measure.py``).
 
 Rows are per (task, policy, detector, cell): ``cell="nominal"`` rows hold the held-out false alarms
 (``false_alarms`` of ``episodes``, Clopper-Pearson ``ci``); perturbed rows hold ``detected`` (share of episodes

@@ -2,7 +2,7 @@
 
 usage: measure.py ROOT OUT.json TASK/POLICY [TASK/POLICY ...]
 
-ROOT holds the episodes written by ``tools/alarm/collect.py`` (ROOT/episodes/TASK/POLICY/CONDITION.pt) and caches
+ROOT holds the episodes written by ``docs/data/alarm/collect.py`` (ROOT/episodes/TASK/POLICY/CONDITION.pt) and caches
 fitted PEDMs (ROOT/models) and per-(task, policy) results (ROOT/results, so a rerun resumes). For each (task,
 policy): PEDM is fitted on ``nominal-train`` (the task's paper network, 200 epochs, seed 0); the 40 ``nominal-cal``
 episodes are split by :func:`torchrl_ood.monitor.split_calibration` into standardisation / threshold halves, used
@@ -110,7 +110,7 @@ def main(root, out, pairs):
             import hashlib
             policies[task] = hashlib.sha256(path.read_bytes()).hexdigest()
     data = {
-        "command": "python tools/alarm/collect.py TASK POLICY (episodes) && python tools/alarm/measure.py "
+        "command": "python docs/data/alarm/collect.py TASK POLICY (episodes) && python docs/data/alarm/measure.py "
                    "/work/runs/alarm docs/data/alarm.json " + " ".join(pairs),
         "machine": "2-core shared CPU (about 9 concurrent users), 1 torch thread",
         "date": datetime.date.today().isoformat(),

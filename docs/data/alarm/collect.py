@@ -15,7 +15,7 @@ from torchrl.envs import TransformedEnv, Compose
 from torchrl_ood.envs import get_task, make_env
 from torchrl_ood.envs.scenarios import Scenario, list_scenarios
 from torchrl_ood.evaluation import run_episode
-from torchrl_ood.transforms.perturbations import InjectionSchedule, ActionFactor, BodyMassFactor
+from torchrl_ood.transforms import InjectionSchedule, ActionFactor, BodyMassFactor
 
 ROOT = Path("/work/runs/alarm/episodes")
 COUNTS = {"nominal-train": 20, "nominal-cal": 40, "nominal-test": 40}
