@@ -60,3 +60,23 @@ def test_lazy_names_resolve_and_typos_fail():
     assert "PEDM" in dir(torchrl_ood) and torchrl_ood.envs.get_task("cartpole").horizon == 200
     with pytest.raises(AttributeError, match="has no attribute 'PEMD'"):
         torchrl_ood.PEMD  # noqa: B018
+
+
+def test_cli_help_imports_no_command_module_nor_torch():
+    """Mutation caught: ``build_parser`` importing the command modules eagerly (the pre-lazy CLI imported all ten,
+    and with them torch, torchrl, MuJoCo: 6-15 s for ``torchrl-ood --help``)."""
+    probe = ("import sys, contextlib, io\nfrom torchrl_ood.cli import COMMANDS, main\n"
+             "with contextlib.redirect_stdout(io.StringIO()) as out:\n"
+             "    try:\n        main(['--help'])\n    except SystemExit:\n        pass\n"
+             "loaded = sorted(m for m in sys.modules if m.split('.')[0] == 'torch' or m in {v[0] for v in COMMANDS.values()})\n"
+             "print(loaded, all(name in out.getvalue() for name in COMMANDS))")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split("\n")[-2] == "[] True"
+
+
+def test_a_command_still_gets_its_own_options_lazily():
+    """Mutation caught: a lazy stub that never loads the command's real parser (its options would be unknown)."""
+    out = subprocess.run([sys.executable, "-m", "torchrl_ood.cli", "docs-pages", "--help"], capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0 and "--check" in out.stdout, out.stderr
