@@ -213,8 +213,12 @@ class ARNoiseScenario:
     """One time-correlated-noise scenario: white noise of the strength before the onset, AR noise after it.
 
     Attributes:
-        task, mode (``"arno"``, ``"arns"``, ``"arts"``), lag (``"lag1"``, ``"lag2"``), strength (``"light"``,
-        ``"medium"``, ``"strong"``); ``coefficients`` (phi) and ``scale`` (per dimension) of the transform.
+        task: the task name.
+        mode: ``"arno"``, ``"arns"`` or ``"arts"``.
+        lag: ``"lag1"`` or ``"lag2"``.
+        strength: ``"light"``, ``"medium"`` or ``"strong"``.
+        coefficients: the AR coefficients (phi) of the transform.
+        scale: the noise scale per dimension.
 
     Example:
         >>> s = get_ar_scenario("reacher", "arno", "lag2", "light")
