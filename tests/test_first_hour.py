@@ -11,7 +11,7 @@ import pytest
 import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
-from torchrl.envs import GymEnv, SerialEnv
+from torchrl.envs import GymEnv, SerialEnv, TransformedEnv
 
 from torchrl_ood import PEDM, KNNDetector, OODDetector, OODEvalHook, protect
 from torchrl_ood.envs import make_env
@@ -185,3 +185,42 @@ def test_td3_trainer_passes_the_ood_eval_options_and_a_young_policy_gets_defined
     assert not any(k.startswith("ood/") and k.split("/")[1] not in ("nominal", "force", "auroc_mean") for k in logged)
     values = [float(line.split(",")[-1]) for text in logged.values() for line in text.splitlines() if line.strip()]
     assert values and all(math.isfinite(v) for v in values), logged
+
+
+def test_an_onset_after_the_episode_end_warns_instead_of_labelling_nothing_silently():
+    """Trap 4a. Mutation caught: dropping the end-of-episode check in ScheduledPerturbation._reset (an onset at step
+    500 of a 20-step episode then labels nothing, and every detection metric becomes NaN without a word)."""
+    import warnings as _w
+
+    from torchrl_ood import ActionFactor, InjectionSchedule
+    from torchrl_ood.envs import make_env as _make
+
+    env = TransformedEnv(_make("halfcheetah", seed=0), ActionFactor(0.5, schedule=InjectionSchedule(step=500)))
+    with _w.catch_warnings(record=True) as caught:
+        _w.simplefilter("always")
+        env.rollout(20)
+        env.reset()
+    assert any("before its onset step 500" in str(w.message) for w in caught)
+
+
+def test_a_perturbation_in_the_same_compose_as_the_monitor_warns():
+    """Trap 4b. Mutation caught: OODTransform.set_container not looking at its Compose (the detector then silently
+    judges the perturbed action)."""
+    import warnings as _w
+
+    from torchrl.envs import Compose as _Compose
+
+    from torchrl_ood import ActionFactor, OODTransform, PEDM
+    from torchrl_ood.envs import make_env as _make
+
+    base = _make("cartpole", seed=0)
+    data = base.rollout(40, break_when_any_done=False)
+    detector = PEDM.fit(data, hidden=[8], max_epochs=1, members=1).calibrate(data, rule="max")
+    with _w.catch_warnings(record=True) as caught:
+        _w.simplefilter("always")
+        TransformedEnv(base, _Compose(ActionFactor(0.5), OODTransform(detector)), auto_unwrap=False)
+    assert any("shares a Compose with a perturbation" in str(w.message) for w in caught)
+    with _w.catch_warnings(record=True) as caught:
+        _w.simplefilter("always")
+        TransformedEnv(TransformedEnv(base, ActionFactor(0.5)), OODTransform(detector), auto_unwrap=False)
+    assert not any("shares a Compose" in str(w.message) for w in caught)

@@ -55,7 +55,7 @@ from collections import deque
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
-from torchrl.envs import Transform
+from torchrl.envs import Compose, Transform
 
 from torchrl_ood.data import as_key
 from torchrl_ood.detectors.base import NotFittedError, OODDetector, StepScorer
@@ -270,6 +270,11 @@ class OODTransform(Transform):
     def set_container(self, container) -> None:
         """Attach to an env (or a Compose) and check at once that the env has the detector's keys and dims."""
         super().set_container(container)
+        if isinstance(container, Compose) and any(getattr(t, "is_perturbation", False) for t in container.transforms):
+            warnings.warn("OODTransform shares a Compose with a perturbation transform: every transform of a Compose "
+                          "sees the inverse-transformed input, so the detector would judge the perturbed action. "
+                          "Nest instead: TransformedEnv(TransformedEnv(base, perturbation), OODTransform(detector), "
+                          "auto_unwrap=False), as make_env(task, scenario) does", UserWarning, stacklevel=2)
         parent = self.parent
         if parent is not None:
             self._check_entries(parent.full_observation_spec, parent.full_action_spec)

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import difflib
 import math
+import warnings
 from collections.abc import Sequence
 
 import mujoco
@@ -171,6 +172,8 @@ class ScheduledPerturbation(Transform):
         0.0
     """
 
+    is_perturbation = True  # OODTransform warns when it shares a Compose with one (it would see its effect)
+
     def __init__(self, *, schedule: InjectionSchedule | None = None, in_keys=None, out_keys=None,
                  in_keys_inv=None, out_keys_inv=None):
         super().__init__(in_keys=in_keys or [], out_keys=out_keys, in_keys_inv=in_keys_inv or [],
@@ -184,6 +187,7 @@ class ScheduledPerturbation(Transform):
         """Per-env state, fresh in a new transform and in a clone (subclasses extend it)."""
         self._clock: torch.Tensor | None = None  # steps since reset, per sub-env
         self._onset: torch.Tensor | None = None
+        self._warned_unperturbed = False
         self._episode: torch.Tensor | None = None
 
     def clone(self):
@@ -230,6 +234,17 @@ class ScheduledPerturbation(Transform):
         """The current episode's onset step per sub-env (int64, batch-shaped)."""
         return self._onset
 
+    def _warn_if_never_perturbed(self, mask: torch.Tensor) -> None:
+        """Warn (once per transform) when an episode ends before its onset: it was labelled nominal throughout."""
+        ended = mask & (self._episode >= 0) & (self._clock > 0) & (self._clock <= self._onset)
+        if not self._warned_unperturbed and bool(ended.any()):
+            self._warned_unperturbed = True
+            i = int(ended.nonzero()[0][0]) if ended.dim() else 0
+            warnings.warn(f"{type(self).__name__}: an episode ended after {int(self._clock.reshape(-1)[i])} steps, "
+                          f"before its onset step {int(self._onset.reshape(-1)[i])}: nothing was perturbed and every "
+                          "label is False (metrics of such episodes are NaN); draw onsets within the episode length "
+                          "(InjectionSchedule(horizon=...)) or use an earlier step", UserWarning, stacklevel=2)
+
     # ---- TorchRL hooks -------------------------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         batch_size = tensordict_reset.batch_size
@@ -238,6 +253,7 @@ class ScheduledPerturbation(Transform):
             mask = torch.ones(batch_size, dtype=torch.bool)
         else:
             mask = _reset_mask(tensordict, batch_size)
+            self._warn_if_never_perturbed(mask)
             self._new_episodes(mask)
         self._on_reset(mask, tensordict_reset)
         # the label of the last transition: False for the sub-envs just reset
