@@ -41,3 +41,14 @@ def test_help_shows_every_option_with_its_default_and_plain_text(parser, capsys)
         assert option in text and f"(default: {default}" in text.split(option, 2)[-1], option
     assert "dm-reacher" in text
     assert "``" not in parser.description
+
+
+def test_demo_false_alarm_rate_outside_0_1_is_an_argparse_error(capsys):
+    """Mutation caught: ``--false-alarm-rate`` parsed as a bare float (a rate of 2 then fails deep in calibration)."""
+    import pytest as _pytest
+
+    from torchrl_ood.cli import main as _main
+
+    with _pytest.raises(SystemExit) as exit_info:
+        _main(["demo", "--false-alarm-rate", "2"])
+    assert exit_info.value.code == 2 and "between 0 and 1" in capsys.readouterr().err

@@ -182,6 +182,14 @@ def _at_least(minimum: int):
     return parse
 
 
+def _rate(text: str) -> float:
+    """argparse type: a probability strictly between 0 and 1."""
+    value = float(text)
+    if not 0.0 < value < 1.0:
+        raise argparse.ArgumentTypeError(f"must be between 0 and 1 (exclusive), got {text}")
+    return value
+
+
 def register_cli(subparsers) -> None:
     """Add ``demo`` (options with help, defaults and choices; bad values are argparse errors, exit status 2)."""
     p = subparsers.add_parser("demo", help="fit PEDM on nominal episodes and monitor perturbed ones",
@@ -196,7 +204,7 @@ def register_cli(subparsers) -> None:
     p.add_argument("--scenarios", nargs="+", default=list(DEFAULT_SCENARIOS), choices=names, metavar="SCENARIO",
                    help=f"perturbation scenarios: {', '.join(names)} (the task must have them)")
     p.add_argument("--severity", default="severe", choices=["minor", "severe"], help="scenario severity")
-    p.add_argument("--false-alarm-rate", type=float, default=0.05, help="per-episode budget on nominal episodes")
+    p.add_argument("--false-alarm-rate", type=_rate, default=0.05, help="per-episode budget on nominal episodes, in (0, 1)")
     p.add_argument("--policy", default="shipped", help="'shipped', 'random' or a policy file")
     p.add_argument("--max-epochs", type=_at_least(1), default=60, help="PEDM training epochs at most")
     p.add_argument("--seed", type=int, default=0, help="seeds the envs, the injection draws and PEDM")
