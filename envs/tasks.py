@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import torch
 from torchrl.envs import Compose, DMControlEnv, DoubleToFloat, EnvBase, GymEnv, StepCounter, TransformedEnv
 
 from torchrl_ood.envs.observation import observation_vector
@@ -85,6 +86,34 @@ def get_task(name: str) -> Task:
         raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(TASKS)}") from None
 
 
+class ReseedingEnv(TransformedEnv):
+    """The outer layer of a perturbed :func:`make_env` env: ``set_seed(s)`` also reseeds every perturbation below it
+    (TorchRL's ``TransformedEnv.set_seed`` seeds only the base env), so two rollouts after the same ``set_seed``
+    are equal.
+
+    Example:
+        >>> env = make_env("cartpole", "action_noise", "severe", seed=0, injection=2)
+        >>> runs = []
+        >>> for _ in range(2):
+        ...     _ = env.set_seed(3); _ = torch.manual_seed(0)
+        ...     runs.append(env.rollout(5, break_when_any_done=False)["next", "observation"])
+        >>> bool((runs[0] == runs[1]).all())
+        True
+    """
+
+    def set_seed(self, seed: int | None = None, static_seed: bool = False):
+        out = super().set_seed(seed, static_seed=static_seed)
+        if seed is not None:
+            env = self
+            while isinstance(env, TransformedEnv):
+                transforms = env.transform.transforms if isinstance(env.transform, Compose) else [env.transform]
+                for transform in transforms:
+                    if hasattr(transform, "reseed"):
+                        transform.reseed(seed)
+                env = env.base_env
+        return out
+
+
 def make_env(
     task: str | Task,
     scenario: str | None = None,
@@ -135,7 +164,7 @@ def make_env(
         else:
             schedule = InjectionSchedule(step=int(injection))
         perturbed = TransformedEnv(env, spec.build(schedule, seed=seed), auto_unwrap=False)
-        env = TransformedEnv(perturbed, Compose(), auto_unwrap=False)
+        env = ReseedingEnv(perturbed, Compose(), auto_unwrap=False)
     elif injection is not None:
         raise ValueError("injection needs a scenario; the nominal env has nothing to inject")
     if seed is not None:

@@ -2,6 +2,7 @@
 import pytest
 import torch
 
+from torchrl_ood.envs import make_env
 from torchrl_ood.transforms import ActionNoise, InjectionSchedule, SensorNoise
 from torchrl_ood.transforms.ar_noise import ARObservationNoise
 
@@ -24,3 +25,17 @@ def test_seed_none_does_not_draw_from_torch_global_generator(name):
     assert torch.equal(torch.rand(4), expected)
     seeds = [s.seed if isinstance(s, InjectionSchedule) else s.generator.initial_seed() for s in (first, second)]
     assert seeds[0] != seeds[1]  # still a fresh seed each time
+
+
+@pytest.mark.parametrize("scenario", ["action_noise", "sensor_noise", "sensor_shutdown"])
+def test_set_seed_replays_a_perturbed_env(scenario):
+    """Mutation caught: ``ReseedingEnv.set_seed`` not reseeding the perturbations (TorchRL's own ``set_seed`` only
+    seeds the base env: noise generators and onset counters then carry on and the second rollout differs)."""
+    env = make_env("cartpole", scenario, "severe", seed=0)
+    runs = []
+    for _ in range(2):
+        env.set_seed(7)
+        torch.manual_seed(0)
+        td = env.rollout(30, break_when_any_done=False)
+        runs.append((td["next", "observation"], td["next", "ood_label"]))
+    assert torch.equal(runs[0][0], runs[1][0]) and torch.equal(runs[0][1], runs[1][1])

@@ -190,6 +190,14 @@ class ScheduledPerturbation(Transform):
         self._warned_unperturbed = False
         self._episode: torch.Tensor | None = None
 
+    def reseed(self, seed: int) -> None:
+        """Replay from ``seed``: the episode counters restart (onsets are drawn again from episode 0) and every noise
+        generator is reseeded. The envs of :func:`torchrl_ood.envs.make_env` call it from ``set_seed``."""
+        self._clock = self._onset = self._episode = None
+        generators = [v for v in vars(self).values() if isinstance(v, torch.Generator)]
+        for offset, generator in enumerate(generators):
+            generator.manual_seed(int(seed) + offset)
+
     def clone(self):
         """A copy with the same parameters and schedule, detached from any env, with fresh state and RNG copies."""
         copy = super().clone()
