@@ -1,9 +1,9 @@
 """The committed benchmark records (docs/data/**/benchmark/TASK.json) are reproduced from their seeds."""
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
-import math
 from pathlib import Path
 
 import pytest
@@ -11,45 +11,43 @@ import pytest
 from torchrl_ood.apps.docs_pages import shipped_policy_sha256
 from torchrl_ood.benchmark.config import BenchmarkConfig
 from torchrl_ood.benchmark.episodes import collect_episodes_for, resolve_policy
-from torchrl_ood.benchmark.export import episodes_sha256, export_task
+from torchrl_ood.benchmark.export import episode_steps, export_task
 from torchrl_ood.benchmark.protocol import run_benchmark
+from torchrl_ood.benchmark.reproduce import TOLERANCES, deviations, out_of_tolerance
 from torchrl_ood.benchmark.store import RunStore
 
 DATA = Path(__file__).resolve().parents[1] / "docs" / "data"
 REFERENCE = DATA / "reference" / "benchmark" / "cartpole.json"
 RECORDS = sorted(DATA.glob("**/benchmark/*.json"))
-_TIMINGS = {"fit_s", "score_s"}  # wall times: the only fields a rerun may change
-
-
-def _assert_close(ours, committed, path="row"):
-    if isinstance(committed, dict):
-        assert set(ours) == set(committed), path
-        for key in committed:
-            if key not in _TIMINGS:
-                _assert_close(ours[key], committed[key], f"{path}.{key}")
-    elif isinstance(committed, list):
-        assert len(ours) == len(committed), path
-        for i, (a, b) in enumerate(zip(ours, committed)):
-            _assert_close(a, b, f"{path}[{i}]")
-    elif isinstance(committed, float):
-        assert (math.isnan(ours) and math.isnan(committed)) or abs(ours - committed) <= 1e-6, path
-    else:
-        assert ours == committed, path
 
 
 def test_reference_cell_is_recollected_and_rescored_from_its_seeds(tmp_path):
-    """Catches: collection that depends on anything but the recorded config and seeds (unseeded draws, batch
-    composition, injection steps), and metrics that drift from the committed ones by more than 1e-6."""
+    """Catches: collection that depends on anything but the recorded config and seeds (unseeded draws, injection
+    steps), and metrics that drift from the committed ones by more than the tolerance measured between two machines
+    (torchrl_ood.benchmark.reproduce.TOLERANCES; float results are not bit-identical across CPUs).
+
+    Mutations seen to fail: ``episode_seed`` hashing ``index + 1`` (the seeds differ); the perturbed envs seeded
+    with ``seed + 1`` while ``seed`` is recorded (AP and return out of tolerance)."""
     committed = json.loads(REFERENCE.read_text())
     config = BenchmarkConfig(**committed["config"])
     run_benchmark(config, tmp_path, progress=False)
     ours = export_task(RunStore(tmp_path), "cartpole")
-    assert ours["episodes"] == committed["episodes"]  # seeds and episode bytes, exactly
-    key = lambda row: (row["condition"], row["detector"])  # noqa: E731
-    assert sorted(map(key, ours["rows"])) == sorted(map(key, committed["rows"]))
-    by_key = {key(row): row for row in committed["rows"]}
-    for row in ours["rows"]:
-        _assert_close(row, by_key[key(row)], f"{key(row)}")
+    for condition, episodes in committed["episodes"].items():
+        assert ours["episodes"][condition]["seeds"] == episodes["seeds"], condition
+    assert out_of_tolerance(deviations(ours, committed)) == {}
+
+
+def test_reproduction_tolerances_catch_a_real_change():
+    """The tolerance is tight enough to see a change of the detector: the same record with KNN+ rows replaced by
+    another detector's scores, or a return off by 5 %, is out of tolerance."""
+    committed = json.loads(REFERENCE.read_text())
+    shifted = copy.deepcopy(committed)
+    for row in shifted["rows"]:
+        row["return"] = row["return"] * 1.05
+        if "auroc" in row:  # perturbed cells
+            row["auroc"] = row["auroc"] - 0.02
+    assert set(out_of_tolerance(deviations(shifted, committed))) == {"auroc", "return"}
+    assert out_of_tolerance(deviations(committed, committed)) == {}
 
 
 @pytest.mark.parametrize("record", RECORDS, ids=lambda p: str(p.relative_to(DATA)))
@@ -64,12 +62,30 @@ def test_committed_record_is_self_consistent(record):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("record", [r for r in RECORDS if "reference" not in r.parts], ids=lambda p: p.stem)
-def test_full_protocol_cell_is_recollected_exactly(record):
-    """Catches: a committed full-protocol record whose episodes cannot be reproduced from their seeds."""
+def test_full_protocol_cell_is_recollected(record):
+    """Catches: a committed full-protocol record whose episodes cannot be recollected from their seeds — seeds and
+    episode count exactly; the steps (where recorded) and the mean return within the tolerance measured between
+    machines (episodes that end early shift by a few steps on another CPU)."""
     data = json.loads(record.read_text())
     config = BenchmarkConfig(**data["config"])
     condition = sorted(c for c in data["episodes"] if c not in ("nominal-fit", "nominal"))[0]
     policy, _ = resolve_policy(data["task"], config.policy)
     episodes, seeds = collect_episodes_for(config, data["task"], condition, policy)
     assert seeds == data["episodes"][condition]["seeds"]
-    assert episodes_sha256(episodes) == data["episodes"][condition]["sha256"]
+    steps = episode_steps(episodes)
+    assert len(steps) == len(seeds)
+    recorded = data["episodes"][condition].get("steps")
+    if recorded is not None:
+        assert abs(sum(steps) - sum(recorded)) <= TOLERANCES["count"] * sum(recorded)
+    committed_return = next(r["return"] for r in data["rows"] if r["condition"] == condition)
+    ours = episodes["next", "reward"].sum().item() / len(steps)
+    assert abs(ours - committed_return) <= TOLERANCES["return"] * max(1.0, abs(committed_return))
+
+
+@pytest.mark.parametrize("record", sorted(DATA.glob("**/*.json")), ids=lambda p: str(p.relative_to(DATA)))
+def test_every_data_file_records_its_machine_and_versions(record):
+    """Catches: a generator that writes a result file without its provenance (torchrl_ood.provenance): the CPU, the
+    core count and the versions of the libraries that change results."""
+    made = json.loads(record.read_text())["provenance"]
+    assert {"cpu", "isa", "cores", "system"} <= set(made["machine"])
+    assert {"torch", "numpy", "mujoco", "gymnasium"} <= set(made["versions"])

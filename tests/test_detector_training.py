@@ -32,8 +32,9 @@ def _detectors():
     }
 
 
-# Printed by the per-detector training loops this module replaced (commit a05f302), on the same data and seeds:
-# epochs run (all three stopped early), best validation loss, and the scores of the 20 test transitions.
+# Printed by the per-detector training loops this module replaced (commit a05f302, on the project's machine of the
+# time), on the same data and seeds: epochs run (all three stopped early), best validation loss, and the scores of
+# the 20 test transitions.
 _BEFORE = {
     "pedm": (6, [0.07445739209651947, 0.05779387429356575],
              [0.0489085, 0.0114323, 0.0961974, 0.0625604, 0.0849545, 0.054535, 0.0160396, 0.0411671, 0.0694877,
@@ -49,10 +50,16 @@ _BEFORE = {
               0.7128842, 0.3303269]),
 }
 
+# Float training is not bit-identical across CPUs. Largest relative deviation from _BEFORE measured on an AMD EPYC
+# (torch 2.15.0): PEDM and LSTM 3.5e-6 (scores), RIQN 1.8e-4 (validation loss) and 7.8e-4 (scores; its quantile
+# loss amplifies rounding over six epochs). Tolerances are about ten times that.
+_RTOL = {"pedm": 5e-5, "lstm": 5e-5, "riqn": 5e-3}
+
 
 @pytest.mark.parametrize("name", list(_BEFORE))
 def test_fits_score_as_the_loops_they_replaced(name):
-    """Same seeds, same epochs, same best validation loss, same scores (to float rounding) as before the move.
+    """Same seeds, same epochs, same best validation loss, same scores (within the cross-machine rounding of
+    ``_RTOL``) as before the move.
 
     Mutations caught (each checked): not restoring the best weights, stopping one epoch later (patience off by
     one), an unguarded std (the constant column).
@@ -63,8 +70,9 @@ def test_fits_score_as_the_loops_they_replaced(name):
     epochs, best, scores = _BEFORE[name]
     assert len(detector.history_) == epochs
     selected = detector.validation_mse_ if name == "pedm" else detector.validation_loss_
-    torch.testing.assert_close(torch.tensor(selected), torch.tensor(best), rtol=1e-5, atol=1e-7)
-    torch.testing.assert_close(detector.score(test).reshape(-1), torch.tensor(scores), rtol=1e-5, atol=1e-6)
+    rtol = _RTOL[name]
+    torch.testing.assert_close(torch.tensor(selected), torch.tensor(best), rtol=rtol, atol=1e-7)
+    torch.testing.assert_close(detector.score(test).reshape(-1), torch.tensor(scores), rtol=rtol, atol=1e-6)
 
 
 def test_early_stopping_keeps_each_members_best_weights():

@@ -335,5 +335,5 @@ def test_sigkilled_writer_never_leaves_a_broken_checkpoint(tmp_path, kind, monke
     if kind == "tensors":
         import torchrl_ood.trainers.loader as loader
 
-        monkeypatch.setattr(loader, "POLICY_DIR", tmp_path)
-        assert loader.shipped_tasks() == ["model"]
+        monkeypatch.setattr(loader, "POLICY_DIR", tmp_path)  # shipped_policies globs POLICY_DIR/*.safetensors
+        assert loader.shipped_policies() == ["model"]

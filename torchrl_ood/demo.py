@@ -38,6 +38,7 @@ from torchrl_ood.detectors.episodic import required_episodes
 from torchrl_ood.envs import SCENARIOS, TASKS, list_scenarios, make_env
 from torchrl_ood.evaluation import collect_episodes, detection_metrics, monitored_episodes
 from torchrl_ood.monitor import MIN_STANDARDISATION_EPISODES, fit_monitor
+from torchrl_ood.provenance import provenance
 from torchrl_ood.trainers import load_policy, shipped_tasks
 from torchrl_ood.trainers.loader import POLICY_DIR
 
@@ -141,6 +142,7 @@ def run_demo(task: str = "halfcheetah", episodes: int = 20, test_episodes: int =
                           "scenario_envs": scenario_seeds},
                 "policies": _policy_sha256(task, policy),
                 "versions": {m.__name__: m.__version__ for m in (torch, torchrl, tensordict, gymnasium)},
+                "provenance": provenance(),
                 "renderer": "torchrl_ood.demo:render_record", "output": printed, "rows": rows}
         Path(record).parent.mkdir(parents=True, exist_ok=True)
         Path(record).write_text(json.dumps(data, indent=1) + "\n")

@@ -42,6 +42,7 @@ from torchrl_ood.envs.safety import UnsafeTracker
 from torchrl_ood.evaluation import collect_episodes, rollout_first_episodes, split_episodes
 from torchrl_ood.fallback import FALLBACKS, DampingFallback, make_fallback, protect
 from torchrl_ood.hooks import summarize
+from torchrl_ood.provenance import provenance
 from torchrl_ood.trainers.loader import POLICY_DIR, load_policy, shipped_policies, shipped_tasks
 from torchrl_ood.transforms import InjectionSchedule, OODTransform
 
@@ -227,7 +228,8 @@ def run(cfg: dict, out: Path = DATA, command: str = "torchrl-ood fallback-eval",
     data = {"command": command, "machine": machine, "date": _now(), "config": cfg,
             "seeds": {"fit": "config seed", "rows": "config seed + 1000 * (row + 1) + episode"},
             "policies": {k: v for r in results for k, v in r["policies"].items()},
-            "renderer": "torchrl_ood.apps.fallback_report:render", "torch": torch.__version__, "tasks": results}
+            "renderer": "torchrl_ood.apps.fallback_report:render", "torch": torch.__version__, "tasks": results,
+            "provenance": provenance()}
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     fallback_report.write(data, Path(out))
     print(f"wrote {out}; regenerate the page with `torchrl-ood docs-pages`")

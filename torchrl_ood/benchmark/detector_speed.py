@@ -46,6 +46,7 @@ from torchrl_ood.detectors.ensemble import GaussianEnsemble
 from torchrl_ood.detectors.pedm import PEDM
 from torchrl_ood.detectors.pedm_step import BACKENDS
 from torchrl_ood.envs import make_env
+from torchrl_ood.provenance import provenance
 from torchrl_ood.trainers import load_policy, shipped_tasks
 from torchrl_ood.trainers.loader import POLICY_DIR
 from torchrl_ood.transforms.ood import OODTransform
@@ -307,7 +308,7 @@ def run(threads: int = 2, online_threads: int = 1, reps: int = 5, detectors=(), 
                        "repetitions": reps, "clock (online)": "thread CPU time", "clock (scoring, training)": "wall",
                        "scoring batch": 4096, "models": "PEDM 5 members, 4x200 or 1x16 hidden, K=200 particles, "
                        "fitted 1 epoch on random HalfCheetah-sized data (timing only)", "detectors": list(detectors)},
-            "seeds": {"environments": 0, "detector fit": 0, "noise bank": 1},
+            "seeds": {"environments": 0, "detector fit": 0, "noise bank": 1}, "provenance": provenance(),
             "policies": _policy_hashes() if actor_name == "shipped TD3 actor" else {},
             "renderer": "torchrl_ood.benchmark.detector_speed:render",
             "scoring": scoring, "training": training, "online": online,

@@ -49,6 +49,7 @@ from torchrl_ood.detectors.sequential import SequentialDetector
 from torchrl_ood.envs import get_ar_scenario, get_task, make_env
 from torchrl_ood.evaluation import collect_episodes
 from torchrl_ood.monitor import fit_monitor
+from torchrl_ood.provenance import provenance
 from torchrl_ood.trainers.loader import POLICY_DIR, load_policy
 from torchrl_ood.transforms import InjectionSchedule
 
@@ -324,7 +325,7 @@ def _cmd(args) -> int:
         data = {"command": args.command, "machine": args.machine, "date": datetime.date.today().isoformat(),
                 "config": config, "seeds": [args.seed], "policies": policy_hashes(tasks),
                 "renderer": "torchrl_ood.benchmark.dexter_bench:render", "rows": rows,
-                "tsfresh_check": checks}
+                "tsfresh_check": checks, "provenance": provenance()}
         Path(args.export).write_text(json.dumps(data, indent=1) + "\n")
     return 0
 

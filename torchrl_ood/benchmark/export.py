@@ -1,8 +1,9 @@
 """Benchmark results as committed data: a run's cells compacted into ``docs/data/benchmark/TASK.json``.
 
-One file per task holds the run's config and its SHA-256, the policy's SHA-256, the env seeds and the SHA-256 of the
-stored episodes of every condition, and one row per (condition, detector) with every metric of the tables (the ROC
-curve thinned to ``ROC_KEEP`` points). Stored episodes stay out of git: the hashes let a test recollect a cell from
+One file per task holds the run's config and its SHA-256, the policy's SHA-256, the env seeds, the SHA-256 and the
+step count of the stored episodes of every condition, one row per (condition, detector) with every metric of the
+tables (the ROC curve thinned to ``ROC_KEEP`` points), and ``runs``: each invocation's wall time per phase, load
+averages, machine and versions (``timing.jsonl`` of the run directory). Stored episodes stay out of git: the hashes let a test recollect a cell from
 its seeds and check it (``tests/test_benchmark_data.py``). The results pages render from these files
 (:mod:`torchrl_ood.benchmark.report`).
 
@@ -36,6 +37,17 @@ def episodes_sha256(data: TensorDictBase) -> str:
     return h.hexdigest()
 
 
+def episode_steps(data: TensorDictBase) -> list[int]:
+    """The length of each episode of a stored flat batch (``("collector", "traj_ids")``), in order.
+
+    Example:
+        >>> episode_steps(TensorDict({("collector", "traj_ids"): torch.tensor([0, 0, 1])}, [3]))
+        [2, 1]
+    """
+    _, counts = torch.unique_consecutive(data["collector", "traj_ids"], return_counts=True)
+    return counts.tolist()
+
+
 def _thin_roc(roc: dict) -> dict:
     if len(roc.get("fpr", [])) <= ROC_KEEP:
         return roc
@@ -61,7 +73,7 @@ def export_task(store: RunStore, task: str) -> dict:
     episodes = {}
     for condition in conditions:
         data, seeds = store.read_episodes(task, condition)
-        episodes[condition] = {"seeds": seeds, "sha256": episodes_sha256(data)}
+        episodes[condition] = {"seeds": seeds, "sha256": episodes_sha256(data), "steps": episode_steps(data)}
     return {
         "task": task,
         "config": config,
@@ -69,6 +81,7 @@ def export_task(store: RunStore, task: str) -> dict:
         "policy_sha256": cells[0]["policy_sha256"],
         "episodes": episodes,
         "rows": [compact_row(c) for c in cells],
+        "runs": store.runs(),
     }
 
 

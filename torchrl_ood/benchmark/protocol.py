@@ -19,6 +19,7 @@ Example:
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 
@@ -30,6 +31,7 @@ from torchrl_ood.benchmark.registry import get_detector_spec
 from torchrl_ood.benchmark.runner import run_jobs
 from torchrl_ood.benchmark.store import RunStore
 from torchrl_ood.benchmark.tables import all_tables
+from torchrl_ood.provenance import provenance
 
 #: config fields the stored episodes, fits and thresholds depend on: a rerun in the same directory must keep them
 PINNED_FIELDS = ("episodes", "nominal_episodes", "validation_fraction", "policy", "seed", "pedm", "params", "k",
@@ -86,6 +88,7 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, workers: int = 1, ra
     check_policies(store, config)
     store.write_json("config.json", json.loads(config.to_json()))
     config_json = config.to_json()
+    made_with = provenance()
     started = time.perf_counter()
     collect = [(config_json, str(store.root), task, condition) for task in config.tasks
                for condition in conditions(config, task) if not store.has_episodes(task, condition)]
@@ -97,7 +100,10 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, workers: int = 1, ra
     reports = write_reports(store.root)
     timing = {"collect_s": collected - started, "fit_score_s": scored - collected,
               "report_s": time.perf_counter() - scored, "total_s": time.perf_counter() - started,
-              "collect_jobs": len(collect), "fit_jobs": len(fits), "workers": workers, "ray_address": ray_address}
+              "collect_jobs": len(collect), "fit_jobs": len(fits), "workers": workers, "ray_address": ray_address,
+              "machine": made_with["machine"], "versions": made_with["versions"],
+              "load_average_start": made_with["load_average"],
+              "load_average_end": [round(x, 2) for x in os.getloadavg()]}
     computed = sum(r["computed"] for r in results)
     with open(store.root / "timing.jsonl", "a") as f:
         f.write(json.dumps({**timing, "cells_computed": computed}) + "\n")

@@ -11,6 +11,7 @@ Episodes and models are checksummed safetensors files; the ``CONDITION.pt`` epis
     OUT/models/TASK/FIT_KEY.safetensors           fitted detectors
     OUT/cells/TASK/DETECTOR/CELL.json             metrics of one (task, cell, detector), with the config
     OUT/artifacts/NAME.json                       data behind a plot (Fig. 1)
+    OUT/timing.jsonl                              one line per invocation: wall time per phase, load, machine
 
 Example:
     >>> import tempfile
@@ -57,6 +58,11 @@ class RunStore:
     def read_json(self, relative: str) -> dict | None:
         path = self.root / relative
         return json.loads(path.read_text()) if path.exists() else None
+
+    def runs(self) -> list[dict]:
+        """One record per invocation of the run (``timing.jsonl``): phases' wall times, load, machine, versions."""
+        path = self.root / "timing.jsonl"
+        return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
 
     # ------------------------------------------------------------------------------------------ cells
     @staticmethod

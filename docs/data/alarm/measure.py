@@ -24,6 +24,7 @@ from statsmodels.stats.proportion import proportion_confint  # noqa: E402
 from torchrl_ood import PEDM, SequentialDetector, fit_monitor, metrics  # noqa: E402
 from torchrl_ood.envs import get_task  # noqa: E402
 from torchrl_ood.monitor import split_calibration  # noqa: E402
+from torchrl_ood.provenance import provenance  # noqa: E402
 
 torch.set_num_threads(1)
 RATE, EPOCHS = 0.05, 200
@@ -113,6 +114,7 @@ def main(root, out, pairs):
         "command": "python docs/data/alarm/collect.py TASK POLICY (episodes) && python docs/data/alarm/measure.py "
                    "/work/runs/alarm docs/data/alarm.json " + " ".join(pairs),
         "machine": "2-core shared CPU (about 9 concurrent users), 1 torch thread",
+        "provenance": provenance(),
         "date": datetime.date.today().isoformat(),
         "config": {"false_alarm_rate": RATE, "pedm_max_epochs": EPOCHS, "nominal_train": 20, "nominal_calibration": 40,
                    "nominal_test": 40, "severe_episodes": 20, "minor_episodes": 10,
