@@ -433,8 +433,11 @@ def protect(env: EnvBase, detector, policy, fallback=None, mode: str = "latch",
             fallback_kwargs: dict | None = None, **kwargs):
     """Monitor ``env`` with ``detector`` and guard ``policy``: returns ``(monitored_env, FallbackPolicy)``.
 
-    Appends ``OODTransform(detector)`` and ``InitTracker()`` to ``env`` (outermost, so put perturbations below:
-    :func:`torchrl_ood.envs.make_env` does). ``fallback`` is a stock name (:func:`make_fallback`), a policy
+    Wraps ``env`` in a new outer layer ``TransformedEnv(env, Compose(OODTransform(detector), InitTracker()),
+    auto_unwrap=False)``, whatever ``env`` is (a base env, a batched env, a ``TransformedEnv`` holding action
+    perturbations or observation transforms): the monitor then sees the observations ``env`` returns and the
+    action the policy wrote, as in the nominal data it was fitted on, never an action already changed by a
+    transform inside ``env``. ``fallback`` is a stock name (:func:`make_fallback`), a policy
     module, a callable ``env -> module``, or None for *shadow mode*: the fallback is the policy itself, so actions
     are unchanged and ``fallback_active`` says when a fallback would have acted. ``fallback_kwargs`` go to the
     stock fallback's class (``{"gain": 0.2, "velocity_index": [2]}`` for ``"damping"``; a batched env needs
@@ -452,11 +455,11 @@ def protect(env: EnvBase, detector, policy, fallback=None, mode: str = "latch",
         >>> env.rollout(50, guarded, break_when_any_done=False)["fallback_active"].shape
         torch.Size([50, 1])
     """
-    from torchrl.envs import InitTracker
+    from torchrl.envs import Compose, InitTracker, TransformedEnv
 
     from torchrl_ood.transforms.ood import OODTransform
 
-    env = env.append_transform(OODTransform(detector)).append_transform(InitTracker())
+    env = TransformedEnv(env, Compose(OODTransform(detector), InitTracker()), auto_unwrap=False)
     if fallback_kwargs and not isinstance(fallback, str):
         raise TypeError(f"fallback_kwargs configure a stock fallback given by name ({', '.join(FALLBACKS)}); "
                         f"got fallback={fallback!r}: build that module with its options yourself")
