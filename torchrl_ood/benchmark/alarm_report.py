@@ -89,6 +89,34 @@ def _pre_onset(rows: list[dict]) -> list[str]:
     return lines
 
 
+#: the monitor's aims on every measured (task, policy): each severe cell detected in at least this share of its
+#: episodes, with at least this pooled AUROC, and held-out nominal false alarms at most the calibration target
+AIM_DETECTED = 0.9
+AIM_AUROC = 0.9
+
+
+def _aims(rows: list[dict], index: dict, target: float, detector: str = DETECTORS[0]) -> list[str]:
+    """Where ``detector`` misses the aims, counted over every measured severe cell and (task, policy)."""
+    def label(task, policy):
+        return task if policy == "shipped" else f"{task} ({policy})"
+
+    severe = [r for r in rows if r["detector"] == detector and r.get("severity") == "severe"]
+    name = lambda r: f"{label(r['task'], r['policy'])} {HELD_OUT_FAULTS.get(r['scenario'], r['scenario'])}"  # noqa: E731
+    low_detect = [f"{name(r)} ({_pct(r['detected'])})" for r in severe if r["detected"] < AIM_DETECTED]
+    low_auroc = [f"{name(r)} ({r['auroc']:.2f})" for r in severe if r["auroc"] < AIM_AUROC]
+    nominal = [r for r in rows if r["detector"] == detector and r["cell"] == "nominal"]
+    over = [f"{label(r['task'], r['policy'])} ({r['false_alarms']}/{r['episodes']}, interval "
+            f"{100 * r['ci'][0]:.0f}–{100 * r['ci'][1]:.0f} %)" for r in nominal
+            if r["false_alarms"] > target * r["episodes"]]
+    n = len(severe)
+    return [f"Aims of the {detector} monitor, over the {n} severe cells measured here: detected in ≥ "
+            f"{100 * AIM_DETECTED:.0f} % of episodes — missed on {len(low_detect)} of {n}"
+            + (f": {', '.join(low_detect)}" if low_detect else "") + f"; AUROC ≥ {AIM_AUROC:.2f} — missed on "
+            f"{len(low_auroc)} of {n}" + (f": {', '.join(low_auroc)}" if low_auroc else "")
+            + f"; held-out nominal false alarms ≤ {100 * target:g} % — exceeded on {len(over)} of {len(nominal)} "
+            "(task, policy) pairs" + (f": {', '.join(over)}" if over else "") + "."]
+
+
 def render(data: dict) -> str:
     """The alarm tables: suite (severe, per scenario), minor-fault AUROC, held-out envs / faults / policies."""
     rows, suite = data["rows"], list(data.get("suite", []))
@@ -105,4 +133,5 @@ def render(data: dict) -> str:
         out += ["", "Envs, faults and policies outside the suite (the design was settled on Reacher and these):", "",
                 *_severe_table(rows, held_out, index)]
     out += ["", *_pre_onset(rows)]
+    out += ["", *_aims(rows, index, data.get("config", {}).get("false_alarm_rate", 0.05))]
     return "\n".join(out) + "\n"

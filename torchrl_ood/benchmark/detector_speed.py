@@ -335,13 +335,13 @@ def render(data: dict) -> str:
               f"{r['added ms per step']:+.3f} |" for r in data["online"]]
     s, t = data["scoring"], data["training"]
     lines += ["", f"Batched scoring (N = 4096, 5 × 4 × 200, K = 200): {s['scoring transitions/s'] / 1e3:.1f}k "
-              f"transitions/s, {s['share of matmul rate']:.0%} of this CPU's fp32 matmul rate measured in the same run "
+              f"transitions/s, {s['share of matmul rate']:.1%} of this CPU's fp32 matmul rate measured in the same run "
               f"({s['fp32 matmul GFLOP/s']:.0f} GFLOP/s); a naive scorer drawing fresh normals per transition "
               f"{s['naive scorer transitions/s'] / 1e3:.1f}k/s ({s['speed-up vs naive']:.1f} ×). Ensemble training, "
               f"batch 256 per member, both with `Adam(fused=True)`: batched {t['batched ensemble steps/s']:.1f} "
               f"steps/s, a loop over 5 separate MLPs {t['member loop steps/s']:.1f} steps/s "
               f"({t['training speed-up']:.2f} ×).", "",
-              "| aim | measured | target | set by | |", "|---|---|---|---|---|"]
-    lines += [f"| {a['figure']} | {a['value']:.4g} | {a['op']} {a['target']:g} | {a['source']} | "
+              "| aim | measured | target | |", "|---|---|---|---|"]
+    lines += [f"| {a['figure']} | {a['value']:.4g} | {a['op']} {a['target']:g} | "
               f"{'met' if a['met'] else '**NOT met**'} |" for a in data["aims"]]
     return "\n".join(lines) + "\n"

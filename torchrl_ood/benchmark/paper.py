@@ -1,9 +1,10 @@
 """The paper's published numbers, to print beside ours: Tables 1–5 and the appendix's per-disturbance Table 7.
 
 Table 7 (``paper_table7.csv``, a copy of the appendix table: AUROC / AP / FPR95 of nine detectors per
-environment, disturbance and severity, ``avgs`` = mean over the five disturbances) gives Tables 1 and 2; the
-others are transcribed from the paper's text. Our tasks map to the paper's environments by name; the dm-control
-tasks map to the gymnasium task they stand in for, and Table 3's CartPole (the discrete gym CartPole of the sensor
+environment, disturbance and severity, ``avgs`` = mean over the five disturbances) gives the per-disturbance
+figures; Tables 1–5 are transcribed from the paper's text. Our tasks map to the paper's environments by name. The
+paper has no dm-control task: a dm-control task is shown beside the paper's figure for the MuJoCo task of the same
+kind (dm-cartpole beside the paper's Cartpole), labelled as such in the tables, and Table 3's CartPole (the discrete gym CartPole of the sensor
 benchmark) is compared with our InvertedPendulum-v5 ``cartpole``, so read those columns as indicative only.
 
 Example:
@@ -33,6 +34,31 @@ TABLE7_DISTURBANCE = {"body_mass": "bm_factor", "action_factor": "act_factor", "
 REWARD_CHANGE = {
     "minor": {"Cartpole": 0.0, "HalfCheetah": 0.0, "Pusher": -0.01, "Reacher": -0.01},
     "severe": {"Cartpole": -0.02, "HalfCheetah": -0.15, "Pusher": -0.09, "Reacher": 0.12},
+}
+#: Tables 1 (minor) and 2 (severe) as printed: AUROC averaged over the disturbances, per detector. Table 7's
+#: ``avgs`` rows agree with them except HalfCheetah PEDM minor (Table 7: 0.54; Table 1: 0.53, which is also the
+#: rounded mean of Table 7's four per-disturbance values); the averages shown beside ours are these printed ones.
+TABLE12 = {
+    "minor": {
+        "Cartpole": {"GAUSSIAN": 0.27, "GMM": 0.25, "IFOREST": 0.23, "KNN": 0.27, "KNN+": 0.29, "LSTM": 0.35,
+                     "LSTM+": 0.30, "RIQN": 0.46, "PEDM": 0.55},
+        "HalfCheetah": {"GAUSSIAN": 0.48, "GMM": 0.47, "IFOREST": 0.47, "KNN": 0.50, "KNN+": 0.50, "LSTM": 0.49,
+                        "LSTM+": 0.50, "RIQN": 0.47, "PEDM": 0.53},
+        "Pusher": {"GAUSSIAN": 0.23, "GMM": 0.32, "IFOREST": 0.25, "KNN": 0.44, "KNN+": 0.44, "LSTM": 0.29,
+                   "LSTM+": 0.27, "RIQN": 0.25, "PEDM": 0.58},
+        "Reacher": {"GAUSSIAN": 0.43, "GMM": 0.42, "IFOREST": 0.39, "KNN": 0.60, "KNN+": 0.55, "LSTM": 0.31,
+                    "LSTM+": 0.31, "RIQN": 0.40, "PEDM": 0.47},
+    },
+    "severe": {
+        "Cartpole": {"GAUSSIAN": 0.39, "GMM": 0.48, "IFOREST": 0.42, "KNN": 0.49, "KNN+": 0.65, "LSTM": 0.55,
+                     "LSTM+": 0.64, "RIQN": 0.55, "PEDM": 0.96},
+        "HalfCheetah": {"GAUSSIAN": 0.69, "GMM": 0.75, "IFOREST": 0.76, "KNN": 0.92, "KNN+": 0.93, "LSTM": 0.84,
+                        "LSTM+": 0.84, "RIQN": 0.67, "PEDM": 0.93},
+        "Pusher": {"GAUSSIAN": 0.58, "GMM": 0.71, "IFOREST": 0.57, "KNN": 0.80, "KNN+": 0.81, "LSTM": 0.59,
+                   "LSTM+": 0.68, "RIQN": 0.42, "PEDM": 0.85},
+        "Reacher": {"GAUSSIAN": 0.50, "GMM": 0.66, "IFOREST": 0.49, "KNN": 0.78, "KNN+": 0.76, "LSTM": 0.55,
+                    "LSTM+": 0.57, "RIQN": 0.46, "PEDM": 0.90},
+    },
 }
 #: Table 3 ("ours" rows): (AUROC, reward) per sensor scenario; "nominal" has the nominal reward only
 TABLE3 = {
@@ -85,6 +111,8 @@ def paper_row(task: str, detector: str, severity: str, scenario: str | None = No
 
 
 def paper_auroc(task: str, detector: str, severity: str, scenario: str | None = None) -> float | None:
-    """The paper's AUROC for the same cell, or None where the paper has none."""
+    """The paper's AUROC for the same cell, or None where the paper has none (averages: Tables 1 and 2 as printed)."""
+    if scenario is None and severity in TABLE12:
+        return TABLE12[severity].get(SEMANTIC_ENV.get(task), {}).get(detector)
     row = paper_row(task, detector, severity, scenario)
     return None if row is None else row["auroc"]

@@ -84,11 +84,19 @@ def _pct(value):
     return None if value is None else f"{100 * value:+.0f}%"
 
 
+def _paper_column(task: str) -> str:
+    """Header of the paper's column beside ``task``: the paper's environment by name where it is another task."""
+    env = paper.SEMANTIC_ENV.get(task)
+    if env is None or env.lower() == task:
+        return f"{task} (paper)"
+    return f"paper's {env} (for {task})"
+
+
 def auroc_table(cells: list[dict], severity: str) -> Table:
     """Table 1 (``"minor"``) or 2 (``"severe"``): mean AUROC over the semantic scenarios per detector and task."""
     tasks = _tasks(_select(cells, severity=severity), SEMANTIC_SCENARIOS)
     detectors = list(dict.fromkeys(c["detector"] for c in cells if not c["detector"].startswith("PEDM-")))
-    header = ["AUROC"] + [h for t in tasks for h in (t, f"{t} (paper)")]
+    header = ["AUROC"] + [h for t in tasks for h in (t, _paper_column(t))]
     reward = ["reward"]
     for t in tasks:
         own = _select(cells, t, None, severity, SEMANTIC_SCENARIOS)
@@ -127,7 +135,7 @@ def sensor_table(cells: list[dict], detector: str = "PEDM") -> Table:
 def scoring_table(cells: list[dict]) -> Table:
     """Table 4: severe-average AUROC of PEDM's scoring techniques."""
     tasks = _tasks(_select(cells, severity="severe"), SEMANTIC_SCENARIOS)
-    header = ["AUROC"] + [h for t in tasks for h in (t, f"{t} (paper)")]
+    header = ["AUROC"] + [h for t in tasks for h in (t, _paper_column(t))]
     rows = []
     for name, label in SCORING_ROWS:
         row = [label]
@@ -141,7 +149,7 @@ def scoring_table(cells: list[dict]) -> Table:
 def f1_table(cells: list[dict], detector: str = "PEDM") -> Table:
     """Table 5: severe-average F1 at each threshold rule."""
     tasks = _tasks(_select(cells, severity="severe"), SEMANTIC_SCENARIOS)
-    header = ["F1"] + [h for t in tasks for h in (t, f"{t} (paper)")]
+    header = ["F1"] + [h for t in tasks for h in (t, _paper_column(t))]
     rows = []
     for rule, label in RULE_ROWS:
         row = [label]
