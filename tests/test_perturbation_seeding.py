@@ -3,6 +3,7 @@ import pytest
 import torch
 
 from torchrl_ood.envs import make_env
+from torchrl_ood.trainers import load_policy
 from torchrl_ood.transforms import ActionNoise, InjectionSchedule, SensorNoise
 from torchrl_ood.transforms.ar_noise import ARObservationNoise
 
@@ -29,13 +30,23 @@ def test_seed_none_does_not_draw_from_torch_global_generator(name):
 
 @pytest.mark.parametrize("scenario", ["action_noise", "sensor_noise", "sensor_shutdown"])
 def test_set_seed_replays_a_perturbed_env(scenario):
-    """Mutation caught: ``ReseedingEnv.set_seed`` not reseeding the perturbations (TorchRL's own ``set_seed`` only
-    seeds the base env: noise generators and onset counters then carry on and the second rollout differs)."""
-    env = make_env("cartpole", scenario, "severe", seed=0)
+    """Two rollouts after the same ``env.set_seed`` are equal, and they do perturb steps.
+
+    The shipped cartpole policy keeps episodes long enough (up to 200 steps) to reach the suite's onsets, drawn in
+    [2, 200): a random policy's episodes end after about 6 steps, before every onset, and would perturb nothing.
+    Mutation caught (checked): ``ReseedingEnv.set_seed`` not reseeding the perturbations (TorchRL's own
+    ``set_seed`` only seeds the base env: noise generators and onset draws then carry on and the second rollout
+    differs)."""
+    policy = load_policy("cartpole")
+    env, nominal = make_env("cartpole", scenario, "severe", seed=0), make_env("cartpole", seed=0)
     runs = []
-    for _ in range(2):
-        env.set_seed(7)
-        torch.manual_seed(0)
-        td = env.rollout(30, break_when_any_done=False)
-        runs.append((td["next", "observation"], td["next", "ood_label"]))
-    assert torch.equal(runs[0][0], runs[1][0]) and torch.equal(runs[0][1], runs[1][1])
+    with torch.no_grad():
+        for e in (env, env, nominal):
+            e.set_seed(7)
+            torch.manual_seed(0)
+            td = e.rollout(400, policy, break_when_any_done=False)
+            runs.append((td["next", "observation"], td["next", "ood_label"] if e is env else None))
+    (obs_a, label_a), (obs_b, label_b), (obs_nominal, _) = runs
+    assert int(label_a.sum()) >= 5, "the rollout never reached an onset: nothing was perturbed"
+    assert not torch.equal(obs_a, obs_nominal)  # the perturbation acted
+    assert torch.equal(label_a, label_b) and torch.equal(obs_a, obs_b)
