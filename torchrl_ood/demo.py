@@ -62,12 +62,31 @@ def machine_description() -> str:
             f"{torch.get_num_threads()} torch thread(s), {gpu}")
 
 
+#: what each column of the demo's table means, for the columns a recorded run printed (this demo's and earlier ones)
+COLUMN_MEANINGS = {
+    "detected": "share of perturbed episodes whose first alarm comes at or after the onset",
+    "median delay": "steps from the onset to the first alarm, over detected episodes (`nan`: none detected)",
+    "held-out false alarms": "share of the held-out nominal episodes with any alarm (the budget is "
+                             "`--false-alarm-rate`)",
+    "alarmed before onset": "share of perturbed episodes alarmed before the fault started: false alarms too",
+    "AUROC": "how well the scores rank perturbed steps above the steps before the onset (0.5 = chance)",
+    "AP": "average precision of the same ranking",
+    "flags before": "share of the steps before the onset that were flagged (false flags)",
+    "flags after": "share of the steps from the onset on that were flagged",
+    "return": "mean episode return under the perturbation",
+}
+
+
 def render_record(data: dict) -> str:
-    """The docs block of a ``--record`` file: where and when it ran, then what it printed."""
+    """The docs block of a ``--record`` file: where and when it ran, what it printed, and what its columns mean."""
     policies = "; ".join(f"policy `{name}` SHA-256 `{sha[:12]}…`" for name, sha in data["policies"].items())
+    header = next((line for line in data["output"] if line.startswith("scenario |")), "")
+    columns = [c.strip() for c in header.split("|")[1:] if c.strip() in COLUMN_MEANINGS]
+    glossary = ["", "", "The columns of this recorded output:", "", "| column | meaning |", "|---|---|",
+                *(f"| {c} | {COLUMN_MEANINGS[c]} |" for c in columns)] if columns else []
     return (f"What `{data['command']}` printed on {data['date']} ({data['machine']}; torch "
             f"{data['versions']['torch']}; {policies or 'random actions'}):\n\n```text\n"
-            + "\n".join(data["output"]) + "\n```")
+            + "\n".join(data["output"]) + "\n```" + "\n".join(glossary))
 
 
 def resolve_policy(task: str, policy: str):

@@ -4,7 +4,7 @@ Per (task, row, condition) :func:`summarise` gives the mean return with its 95 %
 episodes with an unsafe event (95 % Wilson interval) and the median steps from the fault onset to it, the share
 of episodes the fallback took over, the *false* take-overs (before the onset; every take-over of a nominal
 episode) and the share of steps on the fallback. :func:`aims` checks the guarded-with-robust-fallback condition
-against the issue's aims; :func:`render` writes the page block from the result data.
+against the fallback's aims; :func:`render` writes the page block from the result data.
 
 Example:
     >>> ep = lambda ret, unsafe, take: {"return": ret, "steps": 100, "onset": 50, "unsafe_at": unsafe,
@@ -28,7 +28,7 @@ from torchrl_ood.envs.safety import UNSAFE_EVENTS
 LABELS = {"primary": "primary", "robust": "robust", "guarded:robust": "guarded: robust",
           "guarded:neutral": "guarded: neutral", "guarded:hold": "guarded: hold",
           "guarded:damping": "guarded: damping", "switch:robust": "CPS: robust"}
-#: the aims (issue 20): nominal return within 2 % and take-overs on <= 5 % of episodes; under a fault the
+#: the fallback's aims: nominal return within 2 % and take-overs on <= 5 % of episodes; under a fault the
 #: return >= max(primary, robust) - 2 % and the unsafe share <= half of the primary's.
 RETURN_TOLERANCE, TAKEOVER_LIMIT, UNSAFE_RATIO = 0.02, 0.05, 0.5
 

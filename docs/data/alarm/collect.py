@@ -1,4 +1,7 @@
-"""Collect episodes for issue 14's measurement (cached per cell, resumable). Not committed.
+"""Collect the episodes of the alarm measurement (``docs/data/alarm.json``, computed from them by ``measure.py``).
+
+Cached per cell and resumable. This script is committed beside the data; the episodes it writes (under ``ROOT``,
+``/work/runs/alarm/episodes``) are not, so ``measure.py`` can only be rerun after collecting them again.
 
 usage: collect.py TASK POLICY [conditions...]
 POLICY: shipped | random | noisy (shipped + N(0, 0.3) action noise) | slow (random, smoothed)
