@@ -89,7 +89,7 @@ def _paper_column(task: str) -> str:
     env = paper.SEMANTIC_ENV.get(task)
     if env is None or env.lower() == task:
         return f"{task} (paper)"
-    return f"paper's {env} (for {task})"
+    return f"{env} (paper), for {task}"
 
 
 def auroc_table(cells: list[dict], severity: str) -> Table:
