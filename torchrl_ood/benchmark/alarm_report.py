@@ -12,6 +12,9 @@ Example:
     ...              episodes=20, detected=0.95, median_delay=2.0, pre_onset=0.0, auroc=0.99)]
     >>> print(render({"rows": rows, "suite": ["t"]}).splitlines()[5])
     | t | f | **95 %** · 2 · 0.99 | – | – |
+    >>> rows[1]["auroc"] = 0.85
+    >>> print(render({"rows": rows, "suite": ["t"], "config": {"false_alarm_rate": 0.01}}).splitlines()[-1])
+    Aims of the Residual monitor, over the 1 severe cells measured here: detected in ≥ 90 % of episodes — missed on 0 of 1; AUROC ≥ 0.90 — missed on 1 of 1: t f (0.85); held-out nominal false alarms ≤ 1 % — exceeded on 1 of 1 (task, policy) pairs: t (1/40, interval 0–13 %).
 """
 from __future__ import annotations
 

@@ -11,6 +11,8 @@ Example:
     >>> from torchrl_ood.benchmark.paper import paper_auroc
     >>> paper_auroc("cartpole", "PEDM", "severe")
     0.96
+    >>> paper_auroc("halfcheetah", "PEDM", "minor"), paper_row("halfcheetah", "PEDM", "minor")["auroc"]  # Table 1, 7
+    (0.53, 0.54)
     >>> paper_auroc("cartpole", "PEDM", "severe", "force"), paper_auroc("cartpole", "PEDM", "severe", "action_offset")
     (1.0, None)
 """
