@@ -34,7 +34,12 @@ statistic at that step (at its largest time scale): the dimensions whose residua
 
 Online use in ``OODTransform`` keeps one [features, alphas] state per sub-env, reset with the episode (partial
 resets included); offline ``score(td)`` runs each episode in time order (as :class:`SequentialDetector`) and
-equals the online values. A NaN/Inf input makes the score ``+inf`` and latches it until the episode is reset.
+equals the online values. Safety: a step the model cannot judge — NaN/Inf in s, a or s', an s or a more than
+:data:`MAX_INPUT_Z` training standard deviations out (the members' disagreement grows with such an input and
+would whiten the residual back to a nominal size), or a predicted mean or variance that overflows float32 (inputs
+from about 2e19 up: the residual would be whitened to 0, i.e. "nominal") — scores ``+inf`` (flagged), and every statistic of that episode stays ``+inf``
+(latched) until the episode is reset: one unjudgeable value is an alarm for the rest of the episode, online and
+offline alike.
 
 Example:
     >>> import torch
@@ -68,6 +73,9 @@ FEATURES = ("magnitude", "motion", "action", "offset")
 ALPHAS = (1.0, 0.3, 0.1, 0.03, 0.01)
 _CHUNK = 8192
 _TINY = 1e-6
+#: An input (s or a) farther than this many training standard deviations from the training mean scores +inf:
+#: the model cannot judge it (no sensor or actuator reading is nominal a million standard deviations out).
+MAX_INPUT_Z = 1e6
 
 
 class ResidualDetector(EpisodeCalibration, OODDetector):
@@ -164,7 +172,14 @@ class ResidualDetector(EpisodeCalibration, OODDetector):
         out = [f.unsqueeze(-1) for f in out]
         if "offset" in self.features:
             out.append(w)
-        return torch.cat(out, -1)
+        out = torch.cat(out, -1)
+        # No evidence of nominal behaviour, so the whole row is +inf ("maximally anomalous"): a prediction that
+        # overflowed float32 (inputs from about 2e19 up: the variance is inf, so w = 0), any NaN / Inf on the way,
+        # or an input so far out (> MAX_INPUT_Z training stds) that the members' disagreement, which grows with
+        # it, would whiten the residual back to nominal size
+        far = ((torch.cat([data.observation, data.action], -1) - b.input_mean) / b.input_std).abs() > MAX_INPUT_Z
+        finite = torch.isfinite(torch.cat([out, m, sd], -1)).all(-1, keepdim=True)
+        return torch.where(finite & ~far.any(-1, keepdim=True), out, math.inf)
 
     def _features(self, data: Transitions) -> torch.Tensor:
         """Standardised features [N, F] (float32) of any transitions; +inf where s, a or s' is non-finite."""
@@ -176,7 +191,8 @@ class ResidualDetector(EpisodeCalibration, OODDetector):
                 raw = torch.cat([self._raw_features(data.select(slice(i, i + _CHUNK)))
                                  for i in range(0, len(data), _CHUNK)])
         z = raw if self.feature_mean_ is None else (raw - self.feature_mean_) / self.feature_std_
-        z = z.float().cpu().nan_to_num(nan=math.inf)
+        # keep inf as inf (a bare nan_to_num turns it into 3.4e38, a finite value the EWMAs would not latch)
+        z = z.float().cpu().nan_to_num(nan=math.inf, posinf=math.inf, neginf=-math.inf)
         if finite is not None:
             z = torch.where(finite.cpu().unsqueeze(-1), z, math.inf)
         return z
@@ -197,13 +213,15 @@ class ResidualDetector(EpisodeCalibration, OODDetector):
         return state.masked_fill(mask.reshape(state.shape[:-2]).cpu()[..., None, None], 0.0)
 
     def _advance(self, state: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        """One EWMA step: ``state`` [*b, F, A], ``z`` [*b, F] -> new state; +inf latches (never NaN)."""
+        """One EWMA step: ``state`` [*b, F, A], ``z`` [*b, F] -> new state. A step with any non-finite feature
+        sets every statistic of its sub-env to +inf, which stays (latched) until the episode is reset."""
         alphas, keep, smoothed = self._alpha_tensors
+        bad = ~torch.isfinite(z).all(-1) | torch.isinf(state).flatten(-2).any(-1)
         z = z.unsqueeze(-1).expand(*z.shape, len(self.alphas))
         if self.clip is not None:  # the smoothed statistics see bounded steps; the per-step one the raw value
             z = torch.where(smoothed, z.clamp(-self.clip, self.clip), z)
         state = keep * state + alphas * z
-        return torch.where(torch.isnan(state), math.inf, state)
+        return torch.where(bad[..., None, None], math.inf, state)
 
     def _n_scalar(self) -> int:
         return len(self.features) - ("offset" in self.features)
