@@ -63,3 +63,72 @@ def test_online_equals_offline_on_huge_values(monitor, onset, stuck):
     assert (offline[first:] == math.inf).all() and torch.isfinite(offline[:first]).all()
     torch.testing.assert_close(online, offline, **SCORE_TOLERANCE)
     assert int((online > monitor.threshold_).sum()) == int((offline > monitor.threshold_).sum())
+
+
+# ----------------------------------------------------------------------------- numeric arguments
+@pytest.mark.parametrize("rate", [np.float32(0.05), np.float64(0.05), torch.tensor(0.05), 0.05])
+def test_false_alarm_rate_of_any_number_type_fits_and_saves(pedm, rate, tmp_path):
+    """Catches: a numpy / torch rate stored as such in calibration_ (save: 'float32 is not JSON serializable')."""
+    monitor = fit_monitor(None, linear_episodes(30, seed=1), rate, base=pedm)
+    assert type(monitor.calibration_["target"]) is float
+    monitor.save(tmp_path / "monitor.safetensors")
+    loaded = OODDetector.load(tmp_path / "monitor.safetensors")
+    assert loaded.calibration_["target"] == pytest.approx(0.05)
+
+
+@pytest.mark.parametrize("rate", ["0.05", True, np.array([0.05, 0.1]), 1.0, 0.0, math.nan])
+def test_false_alarm_rate_that_is_not_a_probability_is_refused(pedm, rate):
+    with pytest.raises(ValueError, match="false_alarm_rate must be"):
+        fit_monitor(None, linear_episodes(30, seed=1), rate, base=pedm)
+
+
+# ----------------------------------------------------------------------------- validation before training
+@pytest.fixture
+def no_training(monkeypatch):
+    """Makes any PEDM training fail loudly: an input error must come before it."""
+    def trained(*args, **kwargs):
+        raise AssertionError("PEDM was trained before the inputs were validated")
+    monkeypatch.setattr(PEDM, "_fit", trained)
+
+
+def _with_nan(td):
+    td = td.clone()
+    td["next", "observation"][3, 7, 0] = math.nan
+    return td
+
+
+def _other_dims(td):
+    return td.set("observation", torch.cat([td["observation"], td["observation"][..., :1]], -1)).set(
+        ("next", "observation"), torch.cat([td["next", "observation"], td["next", "observation"][..., :1]], -1))
+
+
+@pytest.mark.parametrize("case, error, match", [
+    ("nan calibration", ValueError, "nominal_calibration transitions contain NaN/Inf"),
+    ("nan train", ValueError, "nominal_train transitions contain NaN/Inf"),
+    ("dims", ValueError, "dims differ"),
+    ("missing key", KeyError, "action"),
+    ("misspelt option", TypeError, "did you mean 'hidden'"),
+    ("bad alphas", ValueError, "alphas"),
+])
+def test_fit_monitor_refuses_bad_inputs_before_training(no_training, case, error, match):
+    """Catches: calibration episodes checked only after the PEDM fit (minutes wasted at real sizes)."""
+    train, calibration, options = linear_episodes(4, seed=0), linear_episodes(30, seed=1), {}
+    if case == "nan calibration":
+        calibration = _with_nan(calibration)
+    elif case == "nan train":
+        train = _with_nan(train)
+    elif case == "dims":
+        calibration = _other_dims(calibration)
+    elif case == "missing key":
+        calibration = calibration.exclude("action")
+    elif case == "misspelt option":
+        options = {"hiden": (8,)}
+    else:
+        options = {"alphas": (0.0,)}
+    with pytest.raises(error, match=match):
+        fit_monitor(train, calibration, **options)
+
+
+def test_fit_monitor_refuses_calibration_of_other_dims_than_its_base(pedm):
+    with pytest.raises(ValueError, match="the base PEDM 2 / 1, nominal_calibration 3 / 1"):
+        fit_monitor(None, _other_dims(linear_episodes(30, seed=1)), base=pedm)

@@ -47,9 +47,10 @@ from typing import Sequence
 import torch
 from tensordict import TensorDictBase
 
-from torchrl_ood.data import episode_ids
+from torchrl_ood.data import episode_ids, read_transitions
 from torchrl_ood.detectors import PEDM, ResidualDetector
-from torchrl_ood.detectors.episodic import EPISODE_RULE, required_episodes
+from torchrl_ood.detectors.base import _check_options, _init_param_names
+from torchrl_ood.detectors.episodic import EPISODE_RULE, probability, required_episodes
 from torchrl_ood.detectors.residual import FEATURES
 from torchrl_ood.envs import get_task
 
@@ -67,7 +68,8 @@ def fit_monitor(nominal_train: TensorDictBase | None, nominal_calibration: Tenso
         nominal_train: nominal episodes that train the PEDM ensemble (ignored when ``base`` is given).
         nominal_calibration: other nominal episodes (``[E, T]`` split at ``done`` or ``("collector",
             "traj_ids")``), split here into standardisation and threshold episodes.
-        false_alarm_rate: the target probability that a nominal episode ever raises an alarm, in (0, 1).
+        false_alarm_rate: the target probability that a nominal episode ever raises an alarm, in (0, 1) (any
+            real number type: numpy and 0-dim torch values are stored as a Python float).
         base: an already fitted :class:`PEDM` to reuse (it must not have been trained on the calibration episodes).
         task: a suite task name: its paper network sizes (``get_task(task).pedm_kwargs()``) for the PEDM.
         alphas, features: the :class:`ResidualDetector`'s EWMA weights and residual features.
@@ -77,23 +79,53 @@ def fit_monitor(nominal_train: TensorDictBase | None, nominal_calibration: Tenso
 
     Returns:
         the fitted, calibrated :class:`ResidualDetector`; ``calibration_`` records the episodes of each part.
+
+    Raises:
+        ValueError / TypeError / KeyError before any training: a rate outside (0, 1), too few calibration
+        episodes, a missing key, NaN/Inf in the episodes, dims that differ between train, calibration and ``base``,
+        or an invalid PEDM / ResidualDetector option.
     """
-    if not 0.0 < false_alarm_rate < 1.0:
-        raise ValueError(f"false_alarm_rate must be a probability in (0, 1), got {false_alarm_rate}")
-    standardise, threshold = split_calibration(nominal_calibration, false_alarm_rate, seed)
-    if base is None:
-        if nominal_train is None:
-            raise ValueError("fit_monitor needs nominal_train episodes to fit the PEDM, or a fitted base=")
-        options = {**(get_task(task).pedm_kwargs() if task else {}), "seed": seed, "progress": progress,
-                   **pedm_options}
-        base = PEDM.fit(nominal_train, **options)
-    elif not isinstance(base, PEDM) or not base.is_fitted:
+    false_alarm_rate = probability("false_alarm_rate", false_alarm_rate)
+    if base is not None and (not isinstance(base, PEDM) or not base.is_fitted):
         raise ValueError(f"base must be a fitted PEDM, got {type(base).__name__}"
                          f"{'' if not isinstance(base, PEDM) else ' (not fitted)'}")
+    if base is None and nominal_train is None:
+        raise ValueError("fit_monitor needs nominal_train episodes to fit the PEDM, or a fitted base=")
+    options = {**(get_task(task).pedm_kwargs() if task else {}), "seed": seed, "progress": progress, **pedm_options}
+    if base is None:  # a misspelt or invalid PEDM option fails here, before anything is trained
+        _check_options(PEDM, options, _init_param_names(PEDM), _init_param_names(PEDM))
+    unfitted = base if base is not None else PEDM(**options)
+    ResidualDetector(unfitted, alphas=alphas, features=features)  # refuses bad alphas / features likewise
+    _check_inputs(unfitted, None if base is not None else nominal_train, nominal_calibration)
+    standardise, threshold = split_calibration(nominal_calibration, false_alarm_rate, seed)
+    if base is None:
+        base = unfitted.fit(nominal_train)
     detector = ResidualDetector(base, alphas=alphas, features=features).fit(standardise)
     detector.calibrate(threshold, rule=EPISODE_RULE, target=false_alarm_rate)
     detector.calibration_["standardisation_episodes"] = int(episode_ids(standardise).unique().numel())
     return detector
+
+
+def _check_inputs(base: PEDM, train: TensorDictBase | None, calibration: TensorDictBase) -> None:
+    """Refuse, before any training, episodes that miss a key, hold NaN/Inf, or whose dims differ (between the
+    train and calibration episodes, or from a fitted ``base``): the errors fitting would raise minutes later."""
+    dims = {} if not base.is_fitted else {"the base PEDM": (base.observation_dim_, base.action_dim_)}
+    for name, td in (("nominal_train", train), ("nominal_calibration", calibration)):
+        if td is None:
+            continue
+        if not isinstance(td, TensorDictBase):
+            raise TypeError(f"{name} must be a TensorDict of nominal episodes, got {type(td).__name__}")
+        data = read_transitions(td, base.keys)
+        if len(data) == 0:
+            raise ValueError(f"{name} holds no transitions")
+        bad = ~data.finite_mask()
+        if bad.any():
+            raise ValueError(f"{int(bad.sum())} of {len(data)} {name} transitions contain NaN/Inf in s, a or s'; "
+                             "clean or drop those episodes before fitting")
+        dims[name] = (data.observation.shape[-1], data.action.shape[-1])
+    if len(set(dims.values())) > 1:
+        raise ValueError("observation / action dims differ: " + ", ".join(f"{k} {o} / {a}" for k, (o, a) in dims.items())
+                         + "; train and calibrate on episodes of the same env")
 
 
 def split_calibration(nominal: TensorDictBase, false_alarm_rate: float, seed: int = 0

@@ -326,6 +326,7 @@ class OODDetector(TensorDictModuleBase):
         paper's choice), ``"k_max"`` (``k`` times it), ``"mean"``, ``"quantile"`` (the ``q``-quantile: about
         ``1 - q`` of nominal steps are flagged). ``calibration_`` records the rule and the score summary.
         """
+        k, q = float(k), float(q)  # numpy / torch numbers would make the header unserialisable at save()
         scores = self.score(validation)
         self.threshold_ = compute_threshold(scores, rule, k=k, q=q)
         self.calibration_ = {"rule": rule, "k": k, "q": q, "n": int(scores.numel()),

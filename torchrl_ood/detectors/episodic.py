@@ -26,6 +26,26 @@ from torchrl_ood.detectors.base import NotFittedError
 EPISODE_RULE = "episode_false_alarm"
 
 
+def probability(name: str, value) -> float:
+    """``value`` (a Python, numpy or 0-dim torch number) as a Python float in (0, 1); ``ValueError`` otherwise.
+
+    Example:
+        >>> import numpy as np
+        >>> from torchrl_ood.detectors.episodic import probability
+        >>> probability("false_alarm_rate", np.float32(0.25))
+        0.25
+    """
+    try:
+        if isinstance(value, (bool, str, bytes)) or getattr(value, "ndim", 0) != 0:
+            raise TypeError
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number in (0, 1), got {value!r} ({type(value).__name__})") from None
+    if not 0.0 < number < 1.0:
+        raise ValueError(f"{name} must be a probability in (0, 1), got {value!r}")
+    return number
+
+
 def required_episodes(target: float) -> int:
     """Fewest nominal episodes whose conformal threshold guarantees a per-episode false-alarm rate ``target``."""
     return math.ceil(1.0 / target - 1.0 - 1e-9)
@@ -66,8 +86,7 @@ class EpisodeCalibration:
         """
         if rule != EPISODE_RULE:
             return super().calibrate(validation, rule, k=k, q=q)
-        if not 0.0 < target < 1.0:
-            raise ValueError(f"target must be a false-alarm probability in (0, 1), got {target}")
+        target = probability("target", target)
         maxima = self.episode_maxima(validation).double()
         n = maxima.numel()
         if n == 0:
