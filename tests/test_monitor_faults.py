@@ -132,3 +132,24 @@ def test_fit_monitor_refuses_bad_inputs_before_training(no_training, case, error
 def test_fit_monitor_refuses_calibration_of_other_dims_than_its_base(pedm):
     with pytest.raises(ValueError, match="the base PEDM 2 / 1, nominal_calibration 3 / 1"):
         fit_monitor(None, _other_dims(linear_episodes(30, seed=1)), base=pedm)
+
+
+# ----------------------------------------------------------------------------- checkpoint header vs tensors
+@pytest.mark.parametrize("edit, match", [
+    (lambda meta: meta["params"].update(features=["magnitude"]), "'standardisation' has shape"),
+    (lambda meta: meta["params"].update(alphas=[1.0, 0.1]), "'statistic_scale' has shape"),
+    (lambda meta: meta["params"].update(features=["magnitude", "motion", "action"]), r"shape \[2, 5\].*need \[2, 3\]"),
+    (lambda meta: meta.update(observation_dim=3), "differ from the monitor's 3"),
+])
+def test_checkpoint_whose_header_disagrees_with_its_tensors_is_refused(monitor, tmp_path, edit, match):
+    """A header edited and its digests recomputed (written again through save_tensors). Catches: loading
+    features=['magnitude'] against 7-feature tensors and scoring without error."""
+    from torchrl_ood.checkpoint import CheckpointError, load_tensors, save_tensors
+
+    path = tmp_path / "monitor.safetensors"
+    monitor.save(path)
+    tensors, meta = load_tensors(path, kind="ood-detector")
+    edit(meta)
+    save_tensors(path, tensors, kind="ood-detector", metadata=meta)
+    with pytest.raises(CheckpointError, match=match):
+        OODDetector.load(path)

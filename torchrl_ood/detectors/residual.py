@@ -360,11 +360,33 @@ class ResidualDetector(EpisodeCalibration, OODDetector):
     def _load_state_tensors(self, tensors: dict[str, torch.Tensor]) -> None:
         if self._pending_base_dims is not None:
             self.base.observation_dim_, self.base.action_dim_ = self._pending_base_dims
+        self._check_header(tensors)
         self.base._load_state_tensors({k[len("base."):]: v for k, v in tensors.items() if k.startswith("base.")})
         self.feature_mean_, self.feature_std_ = tensors["standardisation"].double().unbind(0)
         self.statistic_scale_ = tensors["statistic_scale"].float()
         self.offset_rms_ = tensors.get("offset_rms")
         self._pending_base_dims = None
+
+    def _check_header(self, tensors: dict[str, torch.Tensor]) -> None:
+        """``ValueError`` naming the first tensor whose shape disagrees with the parameters (``features``,
+        ``alphas``) and dims of the header: digests prove a file unchanged since written, not consistent."""
+        dims = (self.observation_dim_, self.action_dim_)
+        if (self.base.observation_dim_, self.base.action_dim_) != dims:
+            raise ValueError(f"the base PEDM's dims {self.base.observation_dim_} / {self.base.action_dim_} differ from "
+                             f"the monitor's {dims[0]} / {dims[1]}")
+        width, n_alphas = self.init_state(torch.Size()).shape
+        expected = {"standardisation": (2, width), "statistic_scale": (self._n_scalar() + ("offset" in self.features),
+                                                                        n_alphas)}
+        if "offset" in self.features:
+            expected["offset_rms"] = (self.observation_dim_, n_alphas)
+        for name, shape in expected.items():
+            if name not in tensors:
+                raise ValueError(f"no {name!r} tensor (features {self.features}, {n_alphas} alphas need one)")
+            if tuple(tensors[name].shape) != shape:
+                raise ValueError(f"{name!r} has shape {list(tensors[name].shape)}, but features {self.features} "
+                                 f"and {n_alphas} alphas on {dims[0]} state dims need {list(shape)}")
+        if "offset_rms" in tensors and "offset" not in self.features:
+            raise ValueError(f"the file holds offset statistics but its features {self.features} have no 'offset'")
 
 
 def _concat(a: Transitions, b: Transitions) -> Transitions:
