@@ -67,3 +67,26 @@ def test_one_small_group_runs_and_resumes(tmp_path):
     rows = dexter_bench.run_group(run, "reacher", "arns-light")
     assert {r["detector"] for r in rows} == set(dexter_bench.DETECTORS) and len(rows) == 2 * len(dexter_bench.DETECTORS)
     assert dexter_bench.run_group(run, "reacher", "arns-light") == rows  # cached
+
+
+def test_episode_cache_uses_the_package_file_format_and_never_unpickles(tmp_path, monkeypatch):
+    """Catches: the run cache written with torch.save and read with torch.load(weights_only=False), the one
+    loader of the package that would run a pickle payload."""
+    from tensordict import TensorDict
+
+    episodes = TensorDict({"observation": torch.randn(2, 5, 3), "action": torch.randn(2, 5, 1),
+                           "next": {"observation": torch.randn(2, 5, 3),
+                                    "done": torch.zeros(2, 5, 1, dtype=torch.bool)}}, [2, 5])
+    monkeypatch.setattr(dexter_bench, "_env", lambda *args: None)
+    monkeypatch.setattr(dexter_bench, "load_policy", lambda *args, **kwargs: None)
+    monkeypatch.setattr(dexter_bench, "collect_episodes", lambda *args: episodes.clone())
+    run = dexter_bench._Run(tmp_path, {})
+    first = run.episodes("reacher", "clean", "fit", None, 2, 0)
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the cache must not be collected again or read with torch.load")
+    monkeypatch.setattr(dexter_bench, "collect_episodes", refuse)
+    monkeypatch.setattr(torch, "load", refuse)
+    cached = run.episodes("reacher", "clean", "fit", None, 2, 0)
+    assert (tmp_path / "episodes" / "reacher" / "clean" / "fit.safetensors").is_file()
+    assert cached.batch_size == first.batch_size and (cached == first).all()

@@ -35,11 +35,12 @@ import time
 from pathlib import Path
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import TransformedEnv
 
 from torchrl_ood import metrics
-from torchrl_ood.checkpoint import atomic_writer
+from torchrl_ood.benchmark.store import EPISODES_KIND
+from torchrl_ood.checkpoint import load_state, save_state
 from torchrl_ood.detectors.base import OODDetector
 from torchrl_ood.detectors.classical import KNNDetector
 from torchrl_ood.detectors.dexter import DEXTER, DEXTERCusum
@@ -89,15 +90,17 @@ class _Run:
         self.root.mkdir(parents=True, exist_ok=True)
 
     def episodes(self, task: str, group: str, name: str, condition: str | None, n: int, seed: int) -> TensorDictBase:
-        path = self.root / "episodes" / task / group / f"{name}.pt"
+        """The ``n`` episodes of ``condition``, collected once and stored in the package's one file format
+        (:func:`~torchrl_ood.checkpoint.save_state`: safetensors, checksummed, atomic; never a pickle)."""
+        path = self.root / "episodes" / task / group / f"{name}.safetensors"
         if path.is_file():
-            return torch.load(path, weights_only=False)
+            payload = load_state(path, kind=EPISODES_KIND)
+            return TensorDict(payload["data"], batch_size=payload["batch"])
         env = _env(task, group, condition, seed)
         with torch.no_grad():
             data = collect_episodes(env, load_policy(task, env=env), n, get_task(task).horizon)
         path.parent.mkdir(parents=True, exist_ok=True)
-        with atomic_writer(path) as f:  # an interrupted run leaves no truncated file behind
-            torch.save(data, f)
+        save_state(path, {"data": data.to_dict(), "batch": list(data.batch_size)}, kind=EPISODES_KIND)
         return data
 
     def model(self, task: str, group: str, name: str, build) -> OODDetector:
