@@ -39,3 +39,28 @@ def test_set_seed_replays_a_perturbed_env(scenario):
         td = env.rollout(30, break_when_any_done=False)
         runs.append((td["next", "observation"], td["next", "ood_label"]))
     assert torch.equal(runs[0][0], runs[1][0]) and torch.equal(runs[0][1], runs[1][1])
+
+
+def test_hand_built_env_replays_only_after_reseeding_its_perturbations_as_the_docs_say():
+    """``set_seed`` on a hand-built ``TransformedEnv(base, ActionNoise(seed=0))`` does not replay (TorchRL seeds only
+    the base env, and gives transforms no seeding hook); ``reseed`` on the perturbation does. Catches: the
+    perturbations page promising that any seeded run replays exactly, without that condition."""
+    from pathlib import Path
+
+    from torchrl.envs import TransformedEnv
+
+    noise = ActionNoise(1.0, seed=0)
+    env = TransformedEnv(make_env("cartpole"), noise, auto_unwrap=False)
+
+    def run(reseed: bool):
+        env.set_seed(7)
+        if reseed:
+            noise.reseed(7)
+        torch.manual_seed(0)
+        return env.rollout(20, break_when_any_done=False)["next", "observation"]
+
+    assert not torch.equal(run(False), run(False))
+    assert torch.equal(run(True), run(True))
+    page = " ".join((Path(__file__).parents[1] / "docs" / "perturbations.md").read_text().split())
+    sentence = next(s for s in page.split(". ") if "replays exactly" in s)
+    assert "make_env" in sentence and "reseed(s)" in sentence, sentence
