@@ -1,0 +1,155 @@
+"""The monitor's failure modes probed through the public API (issue 24, section 3): huge finite inputs,
+online == offline on them, numeric arguments that are not Python floats, input validation before training,
+checkpoint headers that disagree with their tensors, and what the attribution points at."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from torchrl_ood import PEDM, SCORE_TOLERANCE, OODDetector, fit_monitor
+
+from test_residual import HORIZON, linear_episodes
+
+
+@pytest.fixture(scope="module")
+def pedm():
+    return PEDM.fit(linear_episodes(12, seed=0), hidden=(16,), max_epochs=30, patience=5, particles=20,
+                    progress=False)
+
+
+@pytest.fixture(scope="module")
+def monitor(pedm):
+    return fit_monitor(None, linear_episodes(30, seed=1), base=pedm)
+
+
+def online_scores(detector, episode):
+    """Scores of one [T] episode stepped through the detector's step scorer, as ``OODTransform`` runs it."""
+    step, state, scores = detector.step_scorer(torch.Size([])), None, []
+    for t in range(episode.shape[0]):
+        score, state = step(episode["observation"][t], episode["action"][t], episode["next", "observation"][t],
+                            state)
+        scores.append(float(score))
+    return torch.tensor(scores)
+
+
+# ----------------------------------------------------------------------------- huge finite inputs
+@pytest.mark.parametrize("key, dim", [("observation", 0), ("action", 0)])
+@pytest.mark.parametrize("value", [1e8, 3e19, 1e30])
+def test_huge_finite_input_is_maximally_anomalous(monitor, key, dim, value):
+    """Catches: a float32 overflow of the predicted variance whitening the residual to 0 ("nominal"), checking
+    only that the inputs are finite, turning inf into 3.4e38 with a bare nan_to_num, or a far-out input whose
+    ensemble disagreement whitens the residual back to nominal size (3e19 in the action scored 1.50 < 2.08)."""
+    episode = linear_episodes(1, seed=5)[0]
+    episode[key][10, dim] = value
+    scores = monitor.score(episode)
+    assert torch.isfinite(scores[:10]).all() and (scores[10:] == math.inf).all()
+    assert monitor.predict(episode)[10:].all()
+    assert monitor.base.score(episode)[10] > 1e10  # the base PEDM: +inf or a huge error
+
+
+@pytest.mark.parametrize("onset, stuck", [(40, True), (40, False)])
+def test_online_equals_offline_on_huge_values(monitor, onset, stuck):
+    """One observation dim stuck at 1e30 from ``onset``, or a single 1e30 value: online and offline agree and
+    both latch +inf until the episode ends. Catches: the offline path not latching (finite from the next step)."""
+    episode = linear_episodes(1, seed=6)[0]
+    if stuck:
+        episode["observation"][onset:, 0] = 1e30
+        episode["next", "observation"][onset - 1:, 0] = 1e30
+    else:
+        episode["next", "observation"][onset, 0] = 1e30
+    offline, online = monitor.score(episode), online_scores(monitor, episode)
+    first = onset - 1 if stuck else onset
+    assert (offline[first:] == math.inf).all() and torch.isfinite(offline[:first]).all()
+    torch.testing.assert_close(online, offline, **SCORE_TOLERANCE)
+    assert int((online > monitor.threshold_).sum()) == int((offline > monitor.threshold_).sum())
+
+
+# ----------------------------------------------------------------------------- numeric arguments
+@pytest.mark.parametrize("rate", [np.float32(0.05), np.float64(0.05), torch.tensor(0.05), 0.05])
+def test_false_alarm_rate_of_any_number_type_fits_and_saves(pedm, rate, tmp_path):
+    """Catches: a numpy / torch rate stored as such in calibration_ (save: 'float32 is not JSON serializable')."""
+    monitor = fit_monitor(None, linear_episodes(30, seed=1), rate, base=pedm)
+    assert type(monitor.calibration_["target"]) is float
+    monitor.save(tmp_path / "monitor.safetensors")
+    loaded = OODDetector.load(tmp_path / "monitor.safetensors")
+    assert loaded.calibration_["target"] == pytest.approx(0.05)
+
+
+@pytest.mark.parametrize("rate", ["0.05", True, np.array([0.05, 0.1]), 1.0, 0.0, math.nan])
+def test_false_alarm_rate_that_is_not_a_probability_is_refused(pedm, rate):
+    with pytest.raises(ValueError, match="false_alarm_rate must be"):
+        fit_monitor(None, linear_episodes(30, seed=1), rate, base=pedm)
+
+
+# ----------------------------------------------------------------------------- validation before training
+@pytest.fixture
+def no_training(monkeypatch):
+    """Makes any PEDM training fail loudly: an input error must come before it."""
+    def trained(*args, **kwargs):
+        raise AssertionError("PEDM was trained before the inputs were validated")
+    monkeypatch.setattr(PEDM, "_fit", trained)
+
+
+def _with_nan(td):
+    td = td.clone()
+    td["next", "observation"][3, 7, 0] = math.nan
+    return td
+
+
+def _other_dims(td):
+    return td.set("observation", torch.cat([td["observation"], td["observation"][..., :1]], -1)).set(
+        ("next", "observation"), torch.cat([td["next", "observation"], td["next", "observation"][..., :1]], -1))
+
+
+@pytest.mark.parametrize("case, error, match", [
+    ("nan calibration", ValueError, "nominal_calibration transitions contain NaN/Inf"),
+    ("nan train", ValueError, "nominal_train transitions contain NaN/Inf"),
+    ("dims", ValueError, "dims differ"),
+    ("missing key", KeyError, "action"),
+    ("misspelt option", TypeError, "did you mean 'hidden'"),
+    ("bad alphas", ValueError, "alphas"),
+])
+def test_fit_monitor_refuses_bad_inputs_before_training(no_training, case, error, match):
+    """Catches: calibration episodes checked only after the PEDM fit (minutes wasted at real sizes)."""
+    train, calibration, options = linear_episodes(4, seed=0), linear_episodes(30, seed=1), {}
+    if case == "nan calibration":
+        calibration = _with_nan(calibration)
+    elif case == "nan train":
+        train = _with_nan(train)
+    elif case == "dims":
+        calibration = _other_dims(calibration)
+    elif case == "missing key":
+        calibration = calibration.exclude("action")
+    elif case == "misspelt option":
+        options = {"hiden": (8,)}
+    else:
+        options = {"alphas": (0.0,)}
+    with pytest.raises(error, match=match):
+        fit_monitor(train, calibration, **options)
+
+
+def test_fit_monitor_refuses_calibration_of_other_dims_than_its_base(pedm):
+    with pytest.raises(ValueError, match="the base PEDM 2 / 1, nominal_calibration 3 / 1"):
+        fit_monitor(None, _other_dims(linear_episodes(30, seed=1)), base=pedm)
+
+
+# ----------------------------------------------------------------------------- checkpoint header vs tensors
+@pytest.mark.parametrize("edit, match", [
+    (lambda meta: meta["params"].update(features=["magnitude"]), "'standardisation' has shape"),
+    (lambda meta: meta["params"].update(alphas=[1.0, 0.1]), "'statistic_scale' has shape"),
+    (lambda meta: meta["params"].update(features=["magnitude", "motion", "action"]), r"shape \[2, 5\].*need \[2, 3\]"),
+    (lambda meta: meta.update(observation_dim=3), "differ from the monitor's 3"),
+])
+def test_checkpoint_whose_header_disagrees_with_its_tensors_is_refused(monitor, tmp_path, edit, match):
+    """A header edited and its digests recomputed (written again through save_tensors). Catches: loading
+    features=['magnitude'] against 7-feature tensors and scoring without error."""
+    from torchrl_ood.checkpoint import CheckpointError, load_tensors, save_tensors
+
+    path = tmp_path / "monitor.safetensors"
+    monitor.save(path)
+    tensors, meta = load_tensors(path, kind="ood-detector")
+    edit(meta)
+    save_tensors(path, tensors, kind="ood-detector", metadata=meta)
+    with pytest.raises(CheckpointError, match=match):
+        OODDetector.load(path)
