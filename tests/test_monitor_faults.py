@@ -48,21 +48,20 @@ def test_huge_finite_input_is_maximally_anomalous(monitor, key, dim, value):
     assert monitor.base.score(episode)[10] > 1e10  # the base PEDM: +inf or a huge error
 
 
-@pytest.mark.parametrize("onset, stuck", [(40, True), (40, False)])
-def test_online_equals_offline_on_huge_values(monitor, onset, stuck):
-    """One observation dim stuck at 1e30 from ``onset``, or a single 1e30 value: online and offline agree and
-    both latch +inf until the episode ends. Catches: the offline path not latching (finite from the next step)."""
-    episode = linear_episodes(1, seed=6)[0]
-    if stuck:
-        episode["observation"][onset:, 0] = 1e30
-        episode["next", "observation"][onset - 1:, 0] = 1e30
-    else:
-        episode["next", "observation"][onset, 0] = 1e30
+@pytest.mark.parametrize("stuck", [True, False])
+def test_online_equals_offline_on_huge_values(monitor, stuck):
+    """One observation dim stuck at 1e30 from step 40, or a single 1e30 reading at step 40 (s' of transition 39,
+    s of transition 40): online and offline agree, transition 39 is flagged, and from 40 on both stay +inf
+    (latched) to the episode's end. Catches: offline finite again from the next step while online stays +inf."""
+    episode, onset = linear_episodes(1, seed=6)[0], 40
+    stop = HORIZON if stuck else onset + 1
+    episode["observation"][onset:stop, 0] = 1e30
+    episode["next", "observation"][onset - 1:stop - 1, 0] = 1e30
     offline, online = monitor.score(episode), online_scores(monitor, episode)
-    first = onset - 1 if stuck else onset
-    assert (offline[first:] == math.inf).all() and torch.isfinite(offline[:first]).all()
+    assert torch.isfinite(offline[:onset - 1]).all() and offline[onset - 1] > monitor.threshold_
+    assert (offline[onset:] == math.inf).all()
     torch.testing.assert_close(online, offline, **SCORE_TOLERANCE)
-    assert int((online > monitor.threshold_).sum()) == int((offline > monitor.threshold_).sum())
+    assert torch.equal(online > monitor.threshold_, offline > monitor.threshold_)
 
 
 # ----------------------------------------------------------------------------- numeric arguments
@@ -153,3 +152,28 @@ def test_checkpoint_whose_header_disagrees_with_its_tensors_is_refused(monitor, 
     save_tensors(path, tensors, kind="ood-detector", metadata=meta)
     with pytest.raises(CheckpointError, match=match):
         OODDetector.load(path)
+
+
+# ----------------------------------------------------------------------------- online == offline off-nominal
+def test_online_equals_offline_under_a_noisy_policy(fitted_pedm, pendulum_data):
+    """An unbatched env driven by a noisy policy (action noise std 1.5), 6 seeds: the rollout's online scores
+    equal the offline ones within SCORE_TOLERANCE, and in fact to the float32 rounding of the score. Catches:
+    the features computed in float32, where the cancellation in the action effect m(s, a) - m(s, 0) and the
+    projections amplified the kernels' different summation orders (3 of 6 seeds out of tolerance, 3.7e-4 at a
+    score of 2.93 in issue 24's probe; 2e-6 relative here, within the tolerance but 2x this bound)."""
+    from torchrl.envs import GymEnv, TransformedEnv
+
+    from torchrl_ood import OODTransform, ResidualDetector
+
+    monitor = ResidualDetector(fitted_pedm).fit(pendulum_data).calibrate(pendulum_data, target=0.2)
+    env = TransformedEnv(GymEnv("InvertedPendulum-v5"), OODTransform(monitor))
+    worst = 0.0
+    for seed in range(6):
+        env.set_seed(seed)
+        noise = torch.Generator().manual_seed(seed)
+        rollout = env.rollout(60, lambda td: td.set("action", (1.5 * torch.randn(1, generator=noise)).clamp(-3, 3)),
+                              break_when_any_done=False)
+        online, offline = rollout["next", "ood_score"].squeeze(-1), monitor.score(rollout)
+        torch.testing.assert_close(online, offline, **SCORE_TOLERANCE)
+        worst = max(worst, float(((online - offline).abs() / offline.abs().clamp_min(1.0)).max()))
+    assert worst <= 1e-6, worst

@@ -49,7 +49,10 @@ StepScorer = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, Any], tuple[tor
 #: Measured on 1000-step HalfCheetah-v5 rollouts and 200-step InvertedPendulum-v5 ones (1 thread, CPU): PEDM at
 #: most 5.4e-7 absolute, LSTM / LSTM+ 4.8e-7, RIQN 1.2e-7, a SequentialDetector's CUSUM statistic, which sums the
 #: per-step differences over an episode, 1.9e-5 at values up to 60 (relative 3e-7); the scikit-learn baselines
-#: (float64) are bit-identical. Effect on flags: a step whose score is within ``atol + rtol * |threshold|`` of the
+#: (float64) are bit-identical. The monitor (``ResidualDetector``) computes its features in float64: in float32 their
+#: cancellations (the action effect m(s, a) - m(s, 0), projections on small directions) amplified the kernels'
+#: rounding to 3.7e-4 at a score of 2.93 under a noisy policy; in float64 online and offline agree to float32
+#: rounding of the score (bit-identical on the pendulum rollouts of tests/test_monitor_faults.py). Effect on flags: a step whose score is within ``atol + rtol * |threshold|`` of the
 #: threshold may be flagged online and not offline, or the reverse; every other step gets the same flag.
 SCORE_TOLERANCE: dict[str, float] = {"rtol": 1e-5, "atol": 1e-5}
 

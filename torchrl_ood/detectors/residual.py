@@ -34,12 +34,15 @@ statistic at that step (at its largest time scale): the dimensions whose residua
 
 Online use in ``OODTransform`` keeps one [features, alphas] state per sub-env, reset with the episode (partial
 resets included); offline ``score(td)`` runs each episode in time order (as :class:`SequentialDetector`) and
-equals the online values. Safety: a step the model cannot judge — NaN/Inf in s, a or s', an s or a more than
-:data:`MAX_INPUT_Z` training standard deviations out (the members' disagreement grows with such an input and
-would whiten the residual back to a nominal size), or a predicted mean or variance that overflows float32 (inputs
-from about 2e19 up: the residual would be whitened to 0, i.e. "nominal") — scores ``+inf`` (flagged), and every statistic of that episode stays ``+inf``
-(latched) until the episode is reset: one unjudgeable value is an alarm for the rest of the episode, online and
-offline alike.
+equals the online values within ``SCORE_TOLERANCE`` (the features are computed in float64, see
+``_ensemble64``).
+
+Safety: a step the model cannot judge scores ``+inf`` (flagged), and every statistic of its episode then stays
+``+inf`` (latched) until the episode is reset — one unjudgeable value is an alarm for the rest of the episode,
+online and offline alike. Unjudgeable: NaN/Inf in s, a or s'; an s or a more than :data:`MAX_INPUT_Z` training
+standard deviations out (the members' disagreement grows with such an input and would whiten the residual back
+to a nominal size; in float32 the predicted variance overflows from about 2e19, whitening it to 0); a predicted
+mean or variance that is not finite.
 
 Example:
     >>> import torch
@@ -65,6 +68,7 @@ from tensordict import TensorDictBase
 
 from torchrl_ood.data import Transitions, read_transitions
 from torchrl_ood.detectors.base import NotFittedError, OODDetector, _sub_env_index
+from torchrl_ood.detectors.ensemble import gaussian_output
 from torchrl_ood.detectors.episodic import EpisodeCalibration
 from torchrl_ood.detectors.pedm import PEDM
 from torchrl_ood.detectors.sequential import base_from_spec, base_spec, episode_steps
@@ -129,6 +133,7 @@ class ResidualDetector(EpisodeCalibration, OODDetector):
         self.statistic_scale_: torch.Tensor | None = None
         self.offset_rms_: torch.Tensor | None = None
         self._pending_base_dims = pending_dims
+        self._cache64 = None
 
     # ----------------------------------------------------------------------------------------- parameters
     def get_params(self) -> dict[str, Any]:
@@ -146,24 +151,51 @@ class ResidualDetector(EpisodeCalibration, OODDetector):
             raise NotFittedError("this ResidualDetector is not fitted yet: call fit(nominal transitions) first")
 
     # ----------------------------------------------------------------------------------------- features
-    def _raw_features(self, data: Transitions, first_layer=None) -> torch.Tensor:
-        """Per-step residual features [N, F] of finite transitions (see the module docstring)."""
+    def _ensemble64(self):
+        """The base ensemble's layers in float64 (first layer with its input z-scoring folded in) and its
+        log-variance bounds: cached, rebuilt when a source tensor changes.
+
+        The features run in float64 because they cancel: the action effect m(s, a) - m(s, 0) and the projections
+        divide differences of nearly equal predictions by their norm. In float32 the rounding of one kernel order
+        (a rollout's single-row products online, its batched product offline) was amplified up to 3.7e-4 at a
+        score of 2.93 under a noisy policy, ten times ``SCORE_TOLERANCE``; in float64 it stays at float32's
+        own rounding of the result.
+        """
+        b = self.base
+        (weight, bias), _ = b._inference_tensors()
+        layers, net = b.net.layers[1:], b.net
+        sources = (weight, bias, *(t for layer in layers for t in (layer.weight, layer.bias)), net.max_logvar,
+                   net.min_logvar)
+        key = tuple((t.data_ptr(), t._version) for t in sources)
+        if self._cache64 is None or self._cache64[0] != key:
+            with torch.no_grad():
+                params = [(weight.double(), bias.double())]
+                params += [(layer.weight.detach().double(), layer.bias.detach().double()) for layer in layers]
+                bounds = (net.max_logvar.detach().double(), net.min_logvar.detach().double()) \
+                    if b.probabilistic else None
+            self._cache64 = key, (params, bounds)
+        return self._cache64[1]
+
+    def _raw_features(self, data: Transitions, ensemble=None) -> torch.Tensor:
+        """Per-step residual features [N, F] (float64) of finite transitions (see the module docstring)."""
         b, n = self.base, len(data)
-        first_layer = b._inference_tensors()[0] if first_layer is None else first_layer
-        inputs = data
+        params, bounds = self._ensemble64() if ensemble is None else ensemble
+        x = torch.cat([data.observation, data.action], -1).double()
         if "action" in self.features:  # the same states with zero action, in the same batched forward pass
-            inputs = Transitions(torch.cat([data.observation, data.observation]),
-                                 torch.cat([data.action, torch.zeros_like(data.action)]), None, None)
-        mean, var = b._predict(inputs, first_layer)
+            x = torch.cat([x, torch.cat([data.observation.double(), torch.zeros_like(data.action, dtype=x.dtype)],
+                                        -1)])
+        mean, logvar = gaussian_output(x.unsqueeze(0).expand(b.members, -1, -1), params, bounds, b.observation_dim_,
+                                       inplace=True)
+        var = logvar.exp()
         m = mean[:, :n].mean(0)
         sd = (var[:, :n].mean(0) + mean[:, :n].var(0, unbiased=False)).sqrt().clamp_min(_TINY)
-        w = (b._targets(data) - m) / sd
+        w = (b._targets(data).double() - m) / sd
         out = []
         if "magnitude" in self.features:
             out.append(w.square().mean(-1).pow(1.0 / 3.0))  # Wilson-Hilferty: a chi^2 / D near normal
         directions = []
         if "motion" in self.features:
-            directions.append(m + b.delta_mean / b.delta_std)
+            directions.append(m + (b.delta_mean / b.delta_std).double())
         if "action" in self.features:
             directions.append(m - mean[:, n:].mean(0))
         if directions:  # both projections in one pass: [N, P, D]
@@ -199,7 +231,7 @@ class ResidualDetector(EpisodeCalibration, OODDetector):
 
     def _empty_features(self) -> torch.Tensor:
         width = len(self.features) + (self.observation_dim_ - 1 if "offset" in self.features else 0)
-        return torch.empty(0, width, device=self.device)
+        return torch.empty(0, width, dtype=torch.float64, device=self.device)
 
     # ----------------------------------------------------------------------------------------- statistic
     def init_state(self, batch_shape: torch.Size) -> torch.Tensor:
@@ -321,8 +353,8 @@ class ResidualDetector(EpisodeCalibration, OODDetector):
             raise ValueError(f"ResidualDetector has only the 'torch' step scorer, got backend={backend!r}")
         batch = torch.Size(batch_shape)
         n = batch.numel()
-        first_layer = self.base._inference_tensors()[0]
-        mean, std = self.feature_mean_.float().to(self.device), self.feature_std_.float().to(self.device)
+        ensemble = self._ensemble64()
+        mean, std = self.feature_mean_.to(self.device), self.feature_std_.to(self.device)
 
         def step(observation, action, next_observation, state=None):
             if state is None:
@@ -330,7 +362,7 @@ class ResidualDetector(EpisodeCalibration, OODDetector):
             data = Transitions(observation.reshape(n, -1), action.reshape(n, -1), next_observation.reshape(n, -1),
                                None)
             with torch.no_grad():
-                z = ((self._raw_features(data, first_layer) - mean) / std).cpu()
+                z = ((self._raw_features(data, ensemble) - mean) / std).float().cpu()
                 state = self._advance(state.reshape(n, *state.shape[-2:]), z)
             return self._score_of(state).reshape(batch), state.reshape(*batch, *state.shape[-2:])
 
