@@ -2,10 +2,12 @@
 online == offline on them, numeric arguments that are not Python floats, input validation before training,
 checkpoint headers that disagree with their tensors, and what the attribution points at."""
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from tensordict import TensorDict
 
 from torchrl_ood import PEDM, SCORE_TOLERANCE, OODDetector, fit_monitor
 
@@ -177,3 +179,55 @@ def test_online_equals_offline_under_a_noisy_policy(fitted_pedm, pendulum_data):
         torch.testing.assert_close(online, offline, **SCORE_TOLERANCE)
         worst = max(worst, float(((online - offline).abs() / offline.abs().clamp_min(1.0)).max()))
     assert worst <= 1e-6, worst
+
+
+# ----------------------------------------------------------------------------- what the attribution points at
+COUPLING = torch.tensor([[0.9, 0.0, 0.0], [0.0, 0.9, 0.0], [0.8, 0.0, 0.9]])  # s_0 drives s_2's motion
+PUSH = torch.tensor([[0.0, 1.0, 0.0]])  # the actuator moves s_1
+
+
+def coupled_episodes(n: int, seed: int, sensor_offset: float = 0.0, gain: float = 1.0, onset: int = 30,
+                     horizon: int = 80):
+    """[n, horizon] episodes of s' = COUPLING s + gain * PUSH a + noise. From ``onset`` on, the actuator has ``gain``
+    (a physics fault on s_1) and the sensor of s_0 reads ``sensor_offset`` too high (a sensor fault on s_0: the
+    reported s' of transition onset - 1 and every later s and s')."""
+    g = torch.Generator().manual_seed(seed)
+    s, obs, act, nxt = torch.randn(n, 3, generator=g), [], [], []
+    for t in range(horizon):
+        a = torch.randn(n, 1, generator=g)
+        s_next = s @ COUPLING.T + (gain if t >= onset else 1.0) * a @ PUSH + 0.05 * torch.randn(n, 3, generator=g)
+        obs.append(s.clone()), act.append(a), nxt.append(s_next.clone())
+        s = s_next
+    obs, act, nxt = (torch.stack(x, 1) for x in (obs, act, nxt))
+    obs[:, onset:, 0] += sensor_offset
+    nxt[:, onset - 1:, 0] += sensor_offset
+    return TensorDict({"observation": obs, "action": act, "next": {"observation": nxt}}, [n, horizon])
+
+
+@pytest.fixture(scope="module")
+def coupled_monitor():
+    pedm = PEDM.fit(coupled_episodes(12, seed=0), hidden=(32,), max_epochs=150, patience=10, particles=20,
+                    progress=False)
+    return fit_monitor(None, coupled_episodes(30, seed=1), base=pedm)
+
+
+def test_attribution_names_the_mispredicted_dimension_not_the_corrupted_input(coupled_monitor):
+    """A sensor offset on s_0: at its onset transition the reported s_0 jumps, so s_0's residual leads; afterwards
+    the corrupted *input* s_0 makes the model mispredict s_2's motion, which s_0 drives, and the attribution names
+    s_2 — what the docs say it measures (the residual dimensions), not the faulty sensor."""
+    onset, episodes = 30, coupled_episodes(6, seed=2, sensor_offset=2.0)
+    shares, flags = coupled_monitor.attribute(episodes), coupled_monitor.predict(episodes)
+    assert (shares[:, onset - 1].argmax(-1) == 0).all() and flags[:, onset - 1].all()
+    later = shares[:, onset + 2:][flags[:, onset + 2:]]
+    assert len(later) > 50 and (later.argmax(-1) == 2).float().mean() > 0.9
+    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    claim = next(line for line in readme.splitlines() if '"ood_attribution"]' in line)
+    assert "mispredict" in claim and "drive the alarm" not in claim, claim  # the README says what it measures
+
+
+def test_attribution_names_the_dimension_a_physics_fault_moves(coupled_monitor):
+    """A stronger actuator, which moves s_1 only: the flagged steps after the onset point at s_1."""
+    onset, episodes = 30, coupled_episodes(6, seed=3, gain=3.0)
+    shares, flags = coupled_monitor.attribute(episodes), coupled_monitor.predict(episodes)
+    later = shares[:, onset:][flags[:, onset:]]
+    assert len(later) > 50 and (later.argmax(-1) == 1).float().mean() > 0.9

@@ -30,7 +30,12 @@ to train the ensemble: :func:`torchrl_ood.fit_monitor` does it.
 
 Attribution: with the ``"offset"`` feature, :meth:`ResidualDetector.attribute` (and ``OODTransform`` online, as
 ``("next", "ood_attribution")``) gives each state dimension's share (summing to 1) of the multivariate offset
-statistic at that step (at its largest time scale): the dimensions whose residuals left their nominal range.
+statistic at that step (at its largest time scale): the dimensions of the state *change* whose whitened residual
+left its nominal range, i.e. what the model mispredicts — not the input that caused it. A physics fault shows where
+it acts (a stronger actuator on s_1: s_1). A sensor fault on s_k shows at s_k at its onset (the reported s_k jumps),
+then at the dimensions whose predicted motion depends on s_k: the corrupted *input* s_k makes the model mispredict
+them (tests/test_monitor_faults.py: an offset on s_0 of a system where s_0 drives s_2: s_0 at the onset in 6/6
+episodes, then s_2 on 282 of 288 flagged steps).
 
 Online use in ``OODTransform`` keeps one [features, alphas] state per sub-env, reset with the episode (partial
 resets included); offline ``score(td)`` runs each episode in time order (as :class:`SequentialDetector`) and
@@ -327,7 +332,8 @@ class ResidualDetector(EpisodeCalibration, OODDetector):
         return self._guard_scores(self._score_of(self._states(data)), None)
 
     def attribute(self, transitions: TensorDictBase) -> torch.Tensor:
-        """Each state dimension's share of the alarm at every step: [*batch, observation_dim] (rows sum to 1)."""
+        """Each state dimension's share of the residual offset statistic at every step: [*batch, observation_dim]
+        (rows sum to 1): the dimensions the model mispredicts, not the corrupted input (see the module docstring)."""
         self._require_fitted()
         data = read_transitions(transitions, self.keys)
         return self.state_attribution(self._states(data)).reshape(*transitions.batch_size, -1)
