@@ -124,8 +124,8 @@ def _check_inputs(base: PEDM, train: TensorDictBase | None, calibration: TensorD
                              "clean or drop those episodes before fitting")
         dims[name] = (data.observation.shape[-1], data.action.shape[-1])
     if len(set(dims.values())) > 1:
-        raise ValueError("observation / action dims differ: " + ", ".join(f"{k} {o} / {a}" for k, (o, a) in dims.items())
-                         + "; train and calibrate on episodes of the same env")
+        found = ", ".join(f"{name} {obs} / {act}" for name, (obs, act) in dims.items())
+        raise ValueError(f"observation / action dims differ: {found}; train and calibrate on episodes of the same env")
 
 
 def split_calibration(nominal: TensorDictBase, false_alarm_rate: float, seed: int = 0
