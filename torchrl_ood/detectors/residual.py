@@ -210,10 +210,10 @@ class ResidualDetector(EpisodeCalibration, OODDetector):
         if "offset" in self.features:
             out.append(w)
         out = torch.cat(out, -1)
-        # No evidence of nominal behaviour, so the whole row is +inf ("maximally anomalous"): a prediction that
-        # overflowed float32 (inputs from about 2e19 up: the variance is inf, so w = 0), any NaN / Inf on the way,
-        # or an input so far out (> MAX_INPUT_Z training stds) that the members' disagreement, which grows with
-        # it, would whiten the residual back to nominal size
+        # No evidence of nominal behaviour, so the whole row is +inf ("maximally anomalous"): an input so far out
+        # (> MAX_INPUT_Z training stds) that the members' disagreement, which grows with it, would whiten the
+        # residual back to nominal size (or, in float32 from about 2e19, overflow and whiten it to 0), or any
+        # NaN / Inf in the prediction or on the way
         far = ((torch.cat([data.observation, data.action], -1) - b.input_mean) / b.input_std).abs() > MAX_INPUT_Z
         finite = torch.isfinite(torch.cat([out, m, sd], -1)).all(-1, keepdim=True)
         return torch.where(finite & ~far.any(-1, keepdim=True), out, math.inf)
