@@ -81,9 +81,10 @@ def fit_monitor(nominal_train: TensorDictBase | None, nominal_calibration: Tenso
         the fitted, calibrated :class:`ResidualDetector`; ``calibration_`` records the episodes of each part.
 
     Raises:
-        ValueError / TypeError / KeyError before any training: a rate outside (0, 1), too few calibration
-        episodes, a missing key, NaN/Inf in the episodes, dims that differ between train, calibration and ``base``,
-        or an invalid PEDM / ResidualDetector option.
+        ValueError: before any training, for a rate outside (0, 1), too few calibration episodes, NaN/Inf in the
+            episodes, dims that differ between train, calibration and ``base``, or invalid ``alphas`` / ``features``.
+        TypeError: before any training, for episodes that are not TensorDicts or a misspelt PEDM option.
+        KeyError: before any training, for episodes that lack the observation, action or next-observation key.
     """
     false_alarm_rate = probability("false_alarm_rate", false_alarm_rate)
     if base is not None and (not isinstance(base, PEDM) or not base.is_fitted):
