@@ -180,7 +180,9 @@ def test_sigkilled_benchmark_cli_resumes_without_recomputing(tmp_path):
     assert _kill_when(_start(out), lambda: any((out / "episodes").rglob("*.safetensors")))
     first = _snapshot(out)
     assert not store.cells()
-    assert _kill_when(_start(out), lambda: len(list((out / "cells").rglob("*.json"))) >= 1)
+    # finished cells only: rglob would also match a cell being written (.NAME.<random>.tmp/NAME), a race seen
+    # under load (killed while writing the first cell: 0 finished)
+    assert _kill_when(_start(out), lambda: len(list((out / "cells").glob("*/*/*.json"))) >= 1)
     second = _snapshot(out)
     done = len(store.cells())
     assert 1 <= done < _CELLS, f"{done} cells at the kill: not mid-sweep"

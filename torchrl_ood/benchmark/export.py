@@ -2,8 +2,8 @@
 
 One file per task holds the run's config and its SHA-256, the policy's SHA-256, the env seeds, the SHA-256 and the
 step count of the stored episodes of every condition, one row per (condition, detector) with every metric of the
-tables (the ROC curve thinned to ``ROC_KEEP`` points), and ``runs``: each invocation's wall time per phase, load
-averages, machine and versions (``timing.jsonl`` of the run directory). Stored episodes stay out of git: the hashes let a test recollect a cell from
+tables (the ROC curve thinned to ``ROC_KEEP`` points), ``runs``: each invocation's wall time per phase, load
+averages, machine and versions (``timing.jsonl`` of the run directory), and their ``provenance``. Stored episodes stay out of git: the hashes let a test recollect a cell from
 its seeds and check it (``tests/test_benchmark_data.py``). The results pages render from these files
 (:mod:`torchrl_ood.benchmark.report`).
 
@@ -63,6 +63,27 @@ def compact_row(cell: dict) -> dict:
     return row
 
 
+def run_provenance(runs: list[dict]) -> dict:
+    """A record's ``provenance`` from its runs (``timing.jsonl``): their machine and versions, and every load seen.
+
+    Example:
+        >>> run = {"machine": {"cpu": "x"}, "versions": {"torch": "2"}, "load_average_start": [1.0],
+        ...        "load_average_end": [2.0]}
+        >>> run_provenance([run, run])["load_average"]
+        [1.0, 2.0, 1.0, 2.0]
+    """
+    made = [r for r in runs if "machine" in r]
+    if not made:
+        return {"machine": None, "versions": None, "load_average": None, "note": "no run recorded its machine"}
+    machines = {json.dumps(r["machine"], sort_keys=True) for r in made}
+    versions = {json.dumps(r["versions"], sort_keys=True) for r in made}
+    info = {"machine": made[0]["machine"], "versions": made[0]["versions"],
+            "load_average": [x for r in made for x in (*r["load_average_start"], *r["load_average_end"])]}
+    if len(machines) > 1 or len(versions) > 1:
+        info["note"] = f"resumed on {len(machines)} machines / {len(versions)} version sets: see runs"
+    return info
+
+
 def export_task(store: RunStore, task: str) -> dict:
     """The committed record of ``task``'s cells in ``store`` (see the module docstring)."""
     cells = [c for c in store.cells() if c["task"] == task]
@@ -82,6 +103,7 @@ def export_task(store: RunStore, task: str) -> dict:
         "episodes": episodes,
         "rows": [compact_row(c) for c in cells],
         "runs": store.runs(),
+        "provenance": run_provenance(store.runs()),
     }
 
 
