@@ -33,7 +33,8 @@ import torch
 from torchrl.envs import Compose, EnvBase, TransformedEnv
 
 from torchrl_ood.envs.scenarios import SEMANTIC_SCENARIOS, get_scenario
-from torchrl_ood.envs.tasks import _make_nominal, get_task
+from torchrl_ood.envs.make import _make_nominal
+from torchrl_ood.envs.tasks import get_task
 from torchrl_ood.transforms import (
     ActionFactor,
     ActionNoise,
