@@ -8,13 +8,13 @@ from pathlib import Path
 
 import pytest
 
-from torchrl_ood.apps.docs_pages import shipped_policy_sha256
 from torchrl_ood.benchmark.config import BenchmarkConfig
-from torchrl_ood.benchmark.episodes import collect_episodes_for, resolve_policy
+from torchrl_ood.benchmark.episodes import collect_episodes_for
 from torchrl_ood.benchmark.export import episode_steps, export_task
 from torchrl_ood.benchmark.protocol import run_benchmark
 from torchrl_ood.benchmark.reproduce import TOLERANCES, deviations, out_of_tolerance
 from torchrl_ood.benchmark.store import RunStore
+from torchrl_ood.trainers.loader import policy_sha256, resolve_policy
 
 DATA = Path(__file__).resolve().parents[1] / "docs" / "data"
 REFERENCE = DATA / "reference" / "benchmark" / "cartpole.json"
@@ -55,7 +55,7 @@ def test_committed_record_is_self_consistent(record):
     """Catches: a record whose config hash, policy hash or condition list was edited by hand or went stale."""
     data = json.loads(record.read_text())
     assert data["config_sha256"] == hashlib.sha256(json.dumps(data["config"], sort_keys=True).encode()).hexdigest()
-    assert data["policy_sha256"] == shipped_policy_sha256(data["task"]), "policy re-shipped: rerun and re-export"
+    assert data["policy_sha256"] == policy_sha256(data["task"]), "policy re-shipped: rerun and re-export"
     assert {row["condition"] for row in data["rows"]} <= set(data["episodes"])
     assert "nominal-fit" in data["episodes"]
 

@@ -7,8 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from torchrl_ood.apps.docs_pages import REQUIRED_FIELDS, StaleDocsError, shipped_policy_sha256, stale_pages
+from torchrl_ood.apps.docs_pages import REQUIRED_FIELDS, StaleDocsError, stale_pages
 from torchrl_ood.cli import main
+from torchrl_ood.trainers.loader import policy_sha256
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 
@@ -49,7 +50,7 @@ def test_check_reports_and_write_mends_a_stale_block(tmp_path):
 
 def test_a_block_made_with_a_policy_no_longer_shipped_is_refused(tmp_path):
     """Catches: a re-shipped policy whose dependent pages were not regenerated (hash check skipped)."""
-    shipped = shipped_policy_sha256("cartpole")
+    shipped = policy_sha256("cartpole")
     assert shipped is not None
     assert stale_pages(_fake_docs(tmp_path / "a", {"cartpole": shipped}), write=True)
     with pytest.raises(StaleDocsError, match="cartpole"):

@@ -9,14 +9,13 @@ import torch
 from tensordict.nn import TensorDictModule
 
 from torchrl_ood.apps import fallback_report as report
-from torchrl_ood.apps.docs_pages import shipped_policy_sha256
 from torchrl_ood.apps.fallback_eval import DATA, onset_of, robust_stem, run_batched, run_switch
 from torchrl_ood.cli import build_parser
 from torchrl_ood.detectors.pedm import PEDM
 from torchrl_ood.envs import list_scenarios, make_env
 from torchrl_ood.evaluation import collect_episodes
 from torchrl_ood.fallback import FALLBACKS
-from torchrl_ood.trainers.loader import shipped_policies
+from torchrl_ood.trainers.loader import policy_sha256, shipped_policies
 
 torch.set_num_threads(1)
 PAGE = Path(__file__).resolve().parents[1] / "docs" / "fallback-results.md"
@@ -35,7 +34,7 @@ def test_committed_policy_hashes_are_the_shipped_policies(results):
         stems = [s for s in (res["task"], robust_stem(res["task"])) if s in shipped_policies()]
         assert sorted(res["policies"]) == sorted(stems)
         for stem, sha in res["policies"].items():
-            assert shipped_policy_sha256(stem) == sha, f"{stem} was re-shipped: rerun `{res['command']}`"
+            assert policy_sha256(stem) == sha, f"{stem} was re-shipped: rerun `{res['command']}`"
             assert results["policies"][stem] == sha
 
 

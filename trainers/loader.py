@@ -1,9 +1,10 @@
-"""Load a shipped (or user-trained) TD3 actor as a TorchRL policy module.
+"""Load a shipped (or user-trained) TD3 actor as a TorchRL policy module, and name the policy file that ran.
 
 Shipped policies live in ``trainers/policies/<task>.safetensors`` (actor weights only, safetensors: loading
 never executes code) next to a ``<task>.json`` model card. :func:`load_policy` rebuilds the deterministic actor
 and refuses files that do not fit the env: wrong observation/action sizes or action bounds, unknown task names,
-truncated or corrupted files.
+truncated or corrupted files. :func:`resolve_policy` turns a command's ``--policy`` value (``"shipped"``,
+``"random"`` or a file) into a policy; :func:`policy_sha256` is the fingerprint results record.
 
 Example:
     >>> from torchrl_ood.envs import make_env
@@ -14,19 +15,24 @@ Example:
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import os
+import warnings
 from pathlib import Path
 
 import torch
 from tensordict.nn import TensorDictModule
 
 from torchrl_ood.checkpoint import CheckpointError, load_tensors
-from torchrl_ood.envs import TASKS
+from torchrl_ood.envs import TASKS, get_task, make_env
+from torchrl_ood.trainers.networks import build_actor
 
 POLICY_DIR = Path(__file__).resolve().parent / "policies"
 ACTOR_KIND = "td3-actor"
 
-__all__ = ["load_policy", "shipped_tasks", "shipped_policies", "POLICY_DIR", "policy_card"]
+__all__ = ["load_policy", "shipped_tasks", "shipped_policies", "POLICY_DIR", "policy_card", "resolve_policy",
+           "policy_sha256"]
 
 
 def shipped_policies() -> list[str]:
@@ -57,8 +63,6 @@ def policy_card(task: str) -> dict:
         >>> if "cartpole" in shipped_tasks():
         ...     assert "eval_return_mean" in policy_card("cartpole")
     """
-    import json
-
     path = POLICY_DIR / f"{task}.json"
     if not path.is_file():
         raise ValueError(f"no model card for task {task!r}; shipped: {', '.join(shipped_tasks()) or 'none'}")
@@ -94,9 +98,6 @@ def load_policy(task: str | None = None, *, path: str | os.PathLike | None = Non
         ...
         ValueError: unknown task 'no-such-task'; valid tasks: cartpole, halfcheetah, pusher, reacher, dm-cartpole, dm-cheetah, dm-reacher, hopper, walker2d, ant
     """
-    from torchrl_ood.envs import get_task, make_env
-    from torchrl_ood.trainers.networks import build_actor
-
     if task is None and path is None:
         raise ValueError("load_policy needs a task name or a path")
     if task is not None:
@@ -108,8 +109,6 @@ def load_policy(task: str | None = None, *, path: str | os.PathLike | None = Non
                              " (train one with `torchrl-ood train-policy --task ...` and pass path=...)")
         card = POLICY_DIR / f"{task}.json"
         if card.is_file() and policy_card(task).get("solved") is False:
-            import warnings
-
             c = policy_card(task)
             warnings.warn(f"the shipped {task!r} policy is under-trained: eval return {c['eval_return_mean']:.1f} "
                           f"< solved threshold {c['reference'].get('solved_threshold')} after {c['frames']} frames "
@@ -143,3 +142,32 @@ def load_policy(task: str | None = None, *, path: str | os.PathLike | None = Non
     for p in actor.parameters():
         p.requires_grad_(False)
     return actor
+
+
+def resolve_policy(task: str, policy: str) -> tuple[TensorDictModule | None, str]:
+    """``"shipped"`` (the task's shipped TD3 actor), ``"random"`` (uniform actions) or a path to a policy file:
+    ``(policy module or None for random actions, what it is in words)``.
+
+    Example:
+        >>> resolve_policy("cartpole", "random")
+        (None, 'random actions')
+    """
+    if policy == "random":
+        return None, "random actions"
+    if policy == "shipped":
+        if task not in shipped_tasks():
+            print(f"note: no shipped policy for {task!r} yet (shipped: {shipped_tasks()}); using random actions")
+            return None, "random actions"
+        return load_policy(task), f"shipped TD3 policy for {task}"
+    return load_policy(path=policy, env=make_env(task)), f"policy file {policy}"
+
+
+def policy_sha256(stem: str | None = None, *, path: str | os.PathLike | None = None) -> str:
+    """The SHA-256 (hex) of a policy file: the shipped ``<stem>.safetensors``, or the file at ``path``.
+
+    Example:
+        >>> if "cartpole" in shipped_policies():
+        ...     assert len(policy_sha256("cartpole")) == 64
+    """
+    path = POLICY_DIR / f"{stem}.safetensors" if path is None else Path(path)
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()

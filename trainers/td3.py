@@ -4,11 +4,12 @@ Parts: ``torchrl.collectors.Collector`` (with ``init_random_frames`` warm-up) dr
 ``AdditiveGaussianModule`` exploration; transitions go to a ``TensorDictReplayBuffer`` on a
 ``LazyTensorStorage``; ``TD3Loss`` (clipped double-Q, target-policy smoothing) gives the critic and the delayed
 actor losses; ``SoftUpdate`` moves the target networks; a TorchRL logger (``CSVLogger`` by default) records
-training and evaluation scalars. Every ``checkpoint_every`` frames the complete training state (networks,
-targets, optimizers, replay contents, counters, RNG) is written atomically to
-``<out_dir>/checkpoint.safetensors`` (:func:`torchrl_ood.checkpoint.save_state`); ``train(cfg, resume=True)``
-continues from it, or from the ``checkpoint.pt`` of earlier versions. ``max_minutes`` stops a run cleanly at a wall-clock deadline:
-it evaluates, checkpoints and exports the best-evaluation actor to ``<out_dir>/best_actor.safetensors``.
+training and evaluation scalars. Every ``checkpoint_every`` frames the complete training state is written to
+``<out_dir>/checkpoint.safetensors`` (:mod:`torchrl_ood.trainers.resume`); ``train(cfg, resume=True)`` continues
+from it, or from the ``checkpoint.pt`` of earlier versions. ``max_minutes`` stops a run cleanly at a wall-clock
+deadline: it evaluates, checkpoints and exports the best-evaluation actor to ``<out_dir>/best_actor.safetensors``
+(:mod:`torchrl_ood.trainers.evaluation`). The command line is ``torchrl-ood train-policy``
+(:mod:`torchrl_ood.apps.train_policy`).
 
 Example:
     >>> import tempfile
@@ -24,7 +25,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import signal
 import sys
 import threading
@@ -38,25 +38,21 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.envs import ExplorationType, set_exploration_type
+from torchrl.envs import ExplorationType
 from torchrl.modules import AdditiveGaussianModule
 from torchrl.objectives import SoftUpdate, TD3Loss, ValueEstimators
 from torchrl.record.loggers import CSVLogger, TensorboardLogger
 from tqdm import tqdm
 
-from torchrl_ood.checkpoint import CheckpointError, load_legacy_torch, load_state, save_state, save_tensors
 from torchrl_ood.envs import get_task
-from torchrl_ood.envs.scenarios import SEMANTIC_SCENARIOS
 from torchrl_ood.hooks import OODEvalHook, pedm_refitter
 from torchrl_ood.trainers.config import TD3Config
+from torchrl_ood.trainers.evaluation import evaluate, export_actor
 from torchrl_ood.trainers.networks import build_actor, build_critic
+from torchrl_ood.trainers.resume import find_checkpoint, load_checkpoint, restore, save_checkpoint
 
-__all__ = ["TD3Config", "TD3Result", "train", "evaluate", "export_actor", "ACTOR_KIND", "register_cli"]
+__all__ = ["TD3Config", "TD3Result", "train"]
 
-ACTOR_KIND = "td3-actor"
-TRAINING_KIND = "td3-training"
-CHECKPOINT_NAME = "checkpoint.safetensors"
-LEGACY_CHECKPOINT_NAME = "checkpoint.pt"  # torch.save, written before issue 21: read to resume, never written
 _STORED_KEYS = ("observation", "action", ("next", "observation"), ("next", "reward"), ("next", "done"),
                 ("next", "terminated"))
 
@@ -93,97 +89,6 @@ class TD3Result:
     """Frames per second of this session's training loop (collection + updates + periodic evals and checkpoints;
     the final evaluation and export are excluded)."""
     evals: list = field(default_factory=list)
-
-
-def load_checkpoint(path: str | os.PathLike) -> dict:
-    """Load a training checkpoint: ``checkpoint.safetensors``, or the ``checkpoint.pt`` of earlier versions.
-
-    Neither executes pickle code: the first is a safetensors state file (:func:`torchrl_ood.checkpoint.load_state`),
-    the second is read with ``torch.load(weights_only=True)`` (its SHA-256 trailer checked where present) and
-    returned in the same layout. Raises :class:`torchrl_ood.checkpoint.CheckpointError` for a missing, truncated,
-    modified or foreign file.
-
-    Example:
-        >>> load_checkpoint("/nonexistent/checkpoint.safetensors")
-        Traceback (most recent call last):
-        ...
-        torchrl_ood.checkpoint.CheckpointError: /nonexistent/checkpoint.safetensors: no such checkpoint file
-    """
-    path = Path(path)
-    if path.suffix != ".pt":
-        return load_state(path, kind=TRAINING_KIND)
-    state = load_legacy_torch(path)
-    if not isinstance(state, dict) or state.get("kind") != TRAINING_KIND:
-        raise CheckpointError(f"{path}: not a torchrl-ood TD3 training checkpoint")
-    state = {k: v for k, v in state.items() if k != "kind"}
-    if isinstance(state.get("config"), str):
-        state["config"] = json.loads(state["config"])
-    if isinstance(state.get("evals"), torch.Tensor):  # rows (frames, mean, std) in a float64 tensor
-        state["evals"] = [{"frames": int(f), "mean": m, "std": s} for f, m, s in state["evals"].tolist()]
-    return state
-
-
-def evaluate(env, actor, episodes: int, max_steps: int) -> tuple[float, float, list[float]]:
-    """Deterministic returns of ``actor`` over ``episodes`` episodes of ``env``: ``(mean, std, returns)``.
-
-    Example:
-        >>> import torch
-        >>> from torchrl_ood.envs import make_env
-        >>> from torchrl_ood.trainers.networks import build_actor
-        >>> env = make_env("cartpole", seed=0)
-        >>> actor = build_actor(4, 1, (8,), env.action_spec.space.low, env.action_spec.space.high)
-        >>> mean, std, rets = evaluate(env, actor, episodes=2, max_steps=200)
-        >>> len(rets)
-        2
-    """
-    returns = []
-    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-        for _ in range(episodes):
-            td = env.rollout(max_steps, actor, break_when_any_done=True)
-            returns.append(float(td["next", "reward"].sum()))
-    t = torch.tensor(returns)
-    return float(t.mean()), float(t.std(unbiased=False)) if len(returns) > 1 else 0.0, returns
-
-
-def export_actor(path: str | os.PathLike, actor_state: dict[str, torch.Tensor], cfg: TD3Config, obs_dim: int,
-                 act_dim: int, metadata: dict[str, Any] | None = None) -> None:
-    """Write actor weights (only) to a safetensors file of kind ``"td3-actor"`` that :func:`load_policy` reads.
-
-    Example:
-        >>> import tempfile, os, torch
-        >>> from torchrl_ood.trainers.networks import build_actor
-        >>> a = build_actor(4, 1, (8,), torch.tensor([-3.0]), torch.tensor([3.0]))
-        >>> p = os.path.join(tempfile.mkdtemp(), "a.safetensors")
-        >>> export_actor(p, a.state_dict(), TD3Config(hidden_sizes=(8,)), 4, 1)
-    """
-    task = get_task(cfg.task)
-    meta = {"task": cfg.task, "env_id": task.env_id, "backend": task.backend, "horizon": task.horizon,
-            "obs_dim": obs_dim, "act_dim": act_dim, "hidden_sizes": list(cfg.hidden_sizes),
-            "activation": "relu", "seed": cfg.seed}
-    meta.update(metadata or {})
-    save_tensors(path, {k: v for k, v in actor_state.items()}, kind=ACTOR_KIND, metadata=meta)
-
-
-def _buffer_state(rb: TensorDictReplayBuffer) -> dict[str, torch.Tensor] | None:
-    n = len(rb)
-    if n == 0:
-        return None
-    data = rb.storage[:n]
-    capacity = rb.storage.max_size
-    if n == capacity:  # ring buffer full: put the oldest first so re-inserting keeps the write order
-        cursor = int(getattr(rb.writer, "_cursor", 0)) % capacity
-        data = torch.cat([data[cursor:], data[:cursor]]) if cursor else data
-    flat = data.flatten_keys("|")
-    # clone: a slice of the lazily allocated storage is a view of the whole capacity
-    return {k: v.clone() for k, v in flat.items()}
-
-
-def _restore_buffer(rb: TensorDictReplayBuffer, state: dict[str, torch.Tensor] | None) -> None:
-    if not state:
-        return
-    n = next(iter(state.values())).shape[0]
-    td = TensorDict(dict(state), batch_size=[n]).unflatten_keys("|")
-    rb.extend(td)
 
 
 @dataclass
@@ -255,33 +160,6 @@ def _build(cfg: TD3Config, frames: int) -> _Run:
     return _Run(cfg=cfg, run_dir=Path(cfg.out_dir), horizon=task.horizon, env=env, eval_env=eval_env, actor=actor,
                 loss=loss, target_updater=target_updater, actor_opt=actor_opt, critic_opt=critic_opt,
                 explore=TensorDictSequential(actor, noise), rb=rb, obs_dim=obs_dim, act_dim=act_dim, frames=frames)
-
-
-def _resume(run: _Run, state: dict) -> None:
-    """Put a checkpoint's networks, optimizer moments, replay contents, counters, evaluations and RNG into ``run``."""
-    run.loss.load_state_dict(state["loss"])
-    run.actor_opt.load_state_dict(state["actor_opt"])
-    run.critic_opt.load_state_dict(state["critic_opt"])
-    _restore_buffer(run.rb, state["buffer"])
-    run.updates, run.episodes = int(state["updates"]), int(state["episodes"])
-    run.wall_before = float(state["wall_time_s"])
-    run.best_return, run.best_frames = float(state["best_return"]), int(state["best_frames"])
-    run.best_actor = state["best_actor"] or None
-    run.evals = [dict(e) for e in state["evals"]]
-    torch.set_rng_state(state["torch_rng"])
-
-
-def _checkpoint(run: _Run) -> None:
-    """Write the complete training state to ``checkpoint.safetensors`` (atomically); a superseded legacy
-    ``checkpoint.pt`` is removed once the new file is in place, so a later resume cannot pick it."""
-    save_state(run.run_dir / CHECKPOINT_NAME, {
-        "config": run.cfg.to_dict(), "frames": run.frames, "updates": run.updates, "episodes": run.episodes,
-        "wall_time_s": run.wall(), "loss": run.loss.state_dict(), "actor_opt": run.actor_opt.state_dict(),
-        "critic_opt": run.critic_opt.state_dict(), "buffer": _buffer_state(run.rb), "best_return": run.best_return,
-        "best_frames": run.best_frames, "best_actor": run.best_actor or {}, "torch_rng": torch.get_rng_state(),
-        "evals": run.evals,
-    }, kind=TRAINING_KIND)
-    (run.run_dir / LEGACY_CHECKPOINT_NAME).unlink(missing_ok=True)
 
 
 def _run_eval(run: _Run, n: int) -> float:
@@ -377,7 +255,7 @@ def _loop(run: _Run) -> str:
             out_of_time = deadline is not None and now >= deadline
             finished = run.frames >= cfg.total_frames
             if run.frames >= next_ckpt and not (finished or out_of_time or stop_signal["hit"]):
-                _checkpoint(run)
+                save_checkpoint(run)
                 next_ckpt += cfg.checkpoint_every
             if pbar is not None:
                 pbar.update(batch.numel())
@@ -400,7 +278,7 @@ def _finish(run: _Run, stopped: str) -> TD3Result:
     """Final evaluation, checkpoint, best and final actor exports, ``result.json``; returns the result."""
     t_loop_end = time.monotonic()
     final_mean = _run_eval(run, run.cfg.eval_episodes) if run.frames > 0 else float("nan")
-    _checkpoint(run)
+    save_checkpoint(run)
     wall = run.wall()
     actor_path = run.run_dir / "best_actor.safetensors"
     export_actor(actor_path, run.best_actor or run.actor.state_dict(), run.cfg, run.obs_dim, run.act_dim,
@@ -453,12 +331,12 @@ def train(config: TD3Config, resume: bool = False) -> TD3Result:
     run_dir.mkdir(parents=True, exist_ok=True)
     state = None
     if resume:
-        path = next((run_dir / n for n in (CHECKPOINT_NAME, LEGACY_CHECKPOINT_NAME) if (run_dir / n).is_file()), None)
+        path = find_checkpoint(run_dir)
         state = None if path is None else load_checkpoint(path)
     cfg.save(run_dir / "config.json")
     run = _build(cfg, 0 if state is None else int(state["frames"]))
     if state is not None:
-        _resume(run, state)
+        restore(run, state)
     run.logger = _make_logger(cfg, run_dir)
     if cfg.ood_eval_every:
         size = {} if cfg.ood_eval_hidden is None else {"hidden": tuple(cfg.ood_eval_hidden)}
@@ -495,93 +373,3 @@ def _make_logger(cfg: TD3Config, run_dir: Path):
     if cfg.logger == "tensorboard":
         return TensorboardLogger(exp_name="td3", log_dir=str(run_dir / "logs"))
     return CSVLogger(exp_name="td3", log_dir=str(run_dir / "logs"))
-
-
-# ----------------------------------------------------------------------------------------------------------- CLI
-def _cmd_train(args) -> int:
-    overrides = {"total_frames": args.frames, "max_minutes": args.max_minutes, "seed": args.seed,
-                 "num_threads": args.threads, "logger": args.logger, "ood_eval_every": args.ood_eval_every,
-                 "ood_eval_hidden": args.ood_eval_hidden, "ood_eval_scenarios": args.ood_eval_scenarios,
-                 "ood_eval_episodes": args.ood_eval_episodes, "ood_eval_onset": args.ood_eval_onset,
-                 "hidden_sizes": tuple(args.hidden) if args.hidden else None,
-                 "randomise": _randomised_scenarios(args.randomise),
-                 "randomise_probability": args.randomise_probability}
-    out = args.out or f"runs/td3-{args.task}-s{args.seed if args.seed is not None else 0}"
-    saved = Path(out) / "config.json"
-    if args.resume and saved.is_file():
-        values = json.loads(saved.read_text())
-        values.update({k: v for k, v in overrides.items() if v is not None})
-        cfg = TD3Config.from_dict(values)
-    else:
-        cfg = TD3Config.for_task(args.task, **overrides)
-    cfg.out_dir = out
-    cfg.progress = not args.no_progress
-    result = train(cfg, resume=args.resume)
-    print(json.dumps({k: v for k, v in asdict(result).items() if k != "evals"}, indent=2))
-    return 0
-
-
-def _randomised_scenarios(names: list[str] | None) -> tuple[str, ...] | None:
-    """``--randomise`` alone: every semantic scenario; with names: those; absent: None (the config's value)."""
-    if names is None:
-        return None
-    return tuple(names) or SEMANTIC_SCENARIOS
-
-
-def register_cli(subparsers) -> None:
-    """Add ``train-policy`` (and ``bench-trainer``) to the ``torchrl-ood`` command line.
-
-    Example:
-        $ torchrl-ood train-policy --task cartpole --max-minutes 8 --out runs/td3-cartpole
-        $ torchrl-ood train-policy --task cartpole --out runs/td3-cartpole --resume
-        $ torchrl-ood train-policy --task cartpole --randomise --out runs/td3-cartpole-robust
-    """
-    p = subparsers.add_parser("train-policy", help="train a TD3 policy on a task of the suite")
-    p.add_argument("--task", required=True, help="task name (see torchrl_ood.envs.TASKS)")
-    p.add_argument("--frames", type=int, default=None, help="total env frames (default: per-task config)")
-    p.add_argument("--max-minutes", type=float, default=None, help="wall-clock budget of this process")
-    p.add_argument("--seed", type=int, default=None)
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default 1)")
-    p.add_argument("--logger", choices=["csv", "tensorboard", "none"], default=None)
-    p.add_argument("--hidden", type=int, nargs="+", default=None, help="hidden widths, e.g. --hidden 64 64")
-    p.add_argument("--out", default=None, help="run directory (default runs/td3-<task>-s<seed>)")
-    p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt if present")
-    p.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
-    p.add_argument("--ood-eval-every", type=int, default=None, help="frames between OOD evaluations (0/unset: off)")
-    p.add_argument("--ood-eval-hidden", type=int, nargs="+", default=None, metavar="WIDTH",
-                   help="hidden widths of the refitted PEDM (default: the task's)")
-    p.add_argument("--ood-eval-scenarios", nargs="+", default=None, metavar="SCENARIO",
-                   help="scenarios of each OOD evaluation (default: every severe one of the task)")
-    p.add_argument("--ood-eval-episodes", type=int, default=None, help="episodes per env version (default 2)")
-    p.add_argument("--ood-eval-onset", type=int, default=None,
-                   help="fixed onset step (default: drawn within the policy's nominal episode length)")
-    p.add_argument("--randomise", nargs="*", default=None, metavar="SCENARIO",
-                   help="domain randomisation: redraw these semantic scenarios (default with no names: all five) "
-                        "at every episode from the suite's ranges (torchrl_ood.envs.randomisation)")
-    p.add_argument("--randomise-probability", type=float, default=None,
-                   help="chance that a randomised scenario is perturbed in an episode (default 0.5)")
-    p.set_defaults(func=_cmd_train)
-    try:
-        from torchrl_ood.trainers import bench
-
-        bench.register_cli(subparsers)
-    except ImportError:
-        pass
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Run the trainer's commands without the full ``torchrl-ood`` CLI.
-
-    Example:
-        $ python -m torchrl_ood.trainers.td3 train-policy --task cartpole --max-minutes 8
-    """
-    import argparse
-
-    parser = argparse.ArgumentParser(prog="python -m torchrl_ood.trainers.td3")
-    register_cli(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    return int(args.func(args) or 0)
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

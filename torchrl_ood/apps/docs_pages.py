@@ -25,14 +25,13 @@ Example:
 from __future__ import annotations
 
 import argparse
-import hashlib
 import importlib
 import json
 import re
 from collections.abc import Callable
 from pathlib import Path
 
-from torchrl_ood.trainers.loader import POLICY_DIR
+from torchrl_ood.trainers.loader import policy_sha256, shipped_policies
 
 REQUIRED_FIELDS = ("command", "machine", "date", "config", "seeds", "policies", "renderer")
 DEFAULT_DOCS = Path(__file__).resolve().parents[2] / "docs"
@@ -42,12 +41,6 @@ _BLOCK = re.compile(r"(<!-- BEGIN GENERATED (?P<name>[\w.-]+) -->\n)(?P<body>.*?
 
 class StaleDocsError(RuntimeError):
     """A generated docs block differs from its data, or its data is incomplete or names an outdated policy."""
-
-
-def shipped_policy_sha256(stem: str) -> str | None:
-    """SHA-256 of ``trainers/policies/STEM.safetensors``, or None when no such policy is shipped."""
-    path = POLICY_DIR / f"{stem}.safetensors"
-    return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
 
 
 def load_data(data_dir: Path, name: str) -> dict:
@@ -64,8 +57,10 @@ def load_data(data_dir: Path, name: str) -> dict:
 
 def outdated_policies(data: dict) -> list[str]:
     """The recorded policies whose SHA-256 is not that of the policy file shipped under the same name."""
-    return [f"{stem} (recorded {sha[:12]}, shipped {str(shipped_policy_sha256(stem))[:12]})"
-            for stem, sha in data["policies"].items() if shipped_policy_sha256(stem) != sha]
+    shipped = set(shipped_policies())
+    current = {stem: policy_sha256(stem) if stem in shipped else None for stem in data["policies"]}
+    return [f"{stem} (recorded {sha[:12]}, shipped {str(current[stem])[:12]})"
+            for stem, sha in data["policies"].items() if current[stem] != sha]
 
 
 def _renderer(spec: str) -> Callable[[dict], str]:

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import hashlib
 import json
 import platform
 import shlex
@@ -43,7 +42,7 @@ from torchrl_ood.evaluation import collect_episodes, rollout_first_episodes, spl
 from torchrl_ood.fallback import FALLBACKS, DampingFallback, make_fallback, protect
 from torchrl_ood.hooks import summarize
 from torchrl_ood.provenance import provenance
-from torchrl_ood.trainers.loader import POLICY_DIR, load_policy, shipped_policies, shipped_tasks
+from torchrl_ood.trainers.loader import POLICY_DIR, load_policy, policy_sha256, shipped_policies, shipped_tasks
 from torchrl_ood.transforms import InjectionSchedule, OODTransform
 
 DATA = Path(__file__).resolve().parents[2] / "docs" / "data" / "fallback-results.json"
@@ -61,11 +60,6 @@ def robust_stem(task: str) -> str:
         'cartpole-robust'
     """
     return f"{task}-{ROBUST}"
-
-
-def policy_sha256(stem: str) -> str:
-    """SHA-256 of ``trainers/policies/<stem>.safetensors``."""
-    return hashlib.sha256((POLICY_DIR / f"{stem}.safetensors").read_bytes()).hexdigest()
 
 
 def _env(task: str, scenario: str | None, seed: int):

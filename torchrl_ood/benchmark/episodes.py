@@ -21,17 +21,14 @@ Example:
 """
 from __future__ import annotations
 
-import hashlib
-from pathlib import Path
-
 import torch
 from tensordict import TensorDictBase
 
 from torchrl_ood.benchmark.config import BenchmarkConfig
 from torchrl_ood.benchmark.store import RunStore
-from torchrl_ood.demo import resolve_policy
 from torchrl_ood.envs import get_task, make_env
 from torchrl_ood.evaluation import run_episodes_batched
+from torchrl_ood.trainers.loader import policy_sha256, resolve_policy
 from torchrl_ood.transforms.perturbations import InjectionSchedule
 
 NOMINAL_FIT, NOMINAL_TEST = "nominal-fit", "nominal"
@@ -87,11 +84,7 @@ def policy_fingerprint(task: str, policy: str) -> str:
     """
     if policy == "random":
         return "random"
-    if policy == "shipped":
-        from torchrl_ood.trainers.loader import POLICY_DIR
-
-        policy = POLICY_DIR / f"{task}.safetensors"
-    return hashlib.sha256(Path(policy).read_bytes()).hexdigest()
+    return policy_sha256(task) if policy == "shipped" else policy_sha256(path=policy)
 
 
 def collect_condition(config: BenchmarkConfig, store: RunStore, task: str, condition: str) -> str:

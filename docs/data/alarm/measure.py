@@ -123,7 +123,7 @@ def main(root, out, pairs):
                                 "random": "uniform random actions", "slow": "uniform random, low-pass 0.9"}},
         "seeds": "episode seed = crc32('alarm/TASK/POLICY/CONDITION/INDEX'); PEDM seed 0; split seed 0",
         "policies": policies,
-        "renderer": "torchrl_ood.benchmark.alarm_report:render",
+        "renderer": "torchrl_ood.apps.alarm_report:render",
         "suite": list(SUITE),
         "rows": [row for r in results for row in r["rows"]],
     }

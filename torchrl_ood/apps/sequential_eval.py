@@ -31,12 +31,13 @@ from pathlib import Path
 import torch
 
 from torchrl_ood.data import episode_ids
-from torchrl_ood.demo import resolve_policy
 from torchrl_ood.detectors.pedm import PEDM
 from torchrl_ood.detectors.sequential import SequentialDetector
 from torchrl_ood.envs import get_task, list_scenarios, make_env
 from torchrl_ood.evaluation import collect_episodes, detection_metrics, monitored_episodes
+from torchrl_ood.trainers.loader import resolve_policy
 from torchrl_ood.transforms.perturbations import InjectionSchedule
+
 
 def build_detectors(pedm: PEDM, calibration, target: float, drifts, alpha: float, window: int) -> dict:
     """The compared detectors, each calibrated on the nominal ``calibration`` episodes (see the module docstring)."""

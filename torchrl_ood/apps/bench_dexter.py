@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import copy
 import datetime
-import hashlib
 import json
 import math
 import sys
@@ -51,7 +50,7 @@ from torchrl_ood.envs import get_ar_scenario, get_task, make_env
 from torchrl_ood.evaluation import collect_episodes
 from torchrl_ood.monitor import fit_monitor
 from torchrl_ood.provenance import provenance
-from torchrl_ood.trainers.loader import POLICY_DIR, load_policy
+from torchrl_ood.trainers.loader import load_policy, policy_sha256
 from torchrl_ood.transforms import InjectionSchedule
 
 SEVERE = ("body_mass", "action_factor", "action_offset", "action_noise", "force")
@@ -250,10 +249,6 @@ def tsfresh_check(run: _Run, task: str, group: str, k: int) -> list[dict]:
     return rows
 
 
-def policy_hashes(tasks: list[str]) -> dict:
-    return {t: hashlib.sha256((POLICY_DIR / f"{t}.safetensors").read_bytes()).hexdigest() for t in tasks}
-
-
 # ------------------------------------------------------------------------------------------------- the page
 def _fmt(value, digits=2) -> str:
     return "–" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
@@ -326,8 +321,8 @@ def _cmd(args) -> int:
         checks = [r for p in paths if ".tsfresh-" in p.name for r in json.loads(p.read_text())]
         tasks = sorted({r["task"] for r in rows})
         data = {"command": args.command, "machine": args.machine, "date": datetime.date.today().isoformat(),
-                "config": config, "seeds": [args.seed], "policies": policy_hashes(tasks),
-                "renderer": "torchrl_ood.benchmark.dexter_bench:render", "rows": rows,
+                "config": config, "seeds": [args.seed], "policies": {t: policy_sha256(t) for t in tasks},
+                "renderer": "torchrl_ood.apps.bench_dexter:render", "rows": rows,
                 "tsfresh_check": checks, "provenance": provenance()}
         Path(args.export).write_text(json.dumps(data, indent=1) + "\n")
     return 0

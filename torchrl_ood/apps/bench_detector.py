@@ -14,7 +14,7 @@ Timings are medians over repetitions; the compared configurations alternate with
 (``--out docs/data/performance.json``) generates the figures of the Detector speed page (:func:`render`).
 
 Example:
-    >>> from torchrl_ood.benchmark.detector_speed import FloorTransform
+    >>> from torchrl_ood.apps.bench_detector import FloorTransform
     >>> from torchrl_ood.envs import make_env
     >>> make_env("halfcheetah", seed=0).append_transform(FloorTransform()).rollout(2)["next", "floor"].shape
     torch.Size([2, 1])
@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import datetime
 import functools
-import hashlib
 import json
 import os
 import platform
@@ -48,7 +47,7 @@ from torchrl_ood.detectors.pedm_step import BACKENDS
 from torchrl_ood.envs import make_env
 from torchrl_ood.provenance import provenance
 from torchrl_ood.trainers import load_policy, shipped_tasks
-from torchrl_ood.trainers.loader import POLICY_DIR
+from torchrl_ood.trainers.loader import policy_sha256
 from torchrl_ood.transforms.ood import OODTransform
 
 OBS, ACT, HIDDEN, MEMBERS = 17, 6, (200, 200, 200, 200), 5
@@ -122,7 +121,7 @@ class FloorTransform(Transform):
     """TorchRL's per-step floor: a transform whose ``_step`` writes one key (the floor row of the online table).
 
     Example:
-        >>> from torchrl_ood.benchmark.detector_speed import FloorTransform
+        >>> from torchrl_ood.apps.bench_detector import FloorTransform
         >>> from torchrl_ood.envs import make_env
         >>> make_env("halfcheetah", seed=0).append_transform(FloorTransform()).rollout(2)["next", "floor"].shape
         torch.Size([2, 1])
@@ -309,8 +308,8 @@ def run(threads: int = 2, online_threads: int = 1, reps: int = 5, detectors=(), 
                        "scoring batch": 4096, "models": "PEDM 5 members, 4x200 or 1x16 hidden, K=200 particles, "
                        "fitted 1 epoch on random HalfCheetah-sized data (timing only)", "detectors": list(detectors)},
             "seeds": {"environments": 0, "detector fit": 0, "noise bank": 1}, "provenance": provenance(),
-            "policies": _policy_hashes() if actor_name == "shipped TD3 actor" else {},
-            "renderer": "torchrl_ood.benchmark.detector_speed:render",
+            "policies": {"halfcheetah": policy_sha256("halfcheetah")} if actor_name == "shipped TD3 actor" else {},
+            "renderer": "torchrl_ood.apps.bench_detector:render",
             "scoring": scoring, "training": training, "online": online,
             "aims": _aims(scoring, training, online)}
     print(render(data))
@@ -318,11 +317,6 @@ def run(threads: int = 2, online_threads: int = 1, reps: int = 5, detectors=(), 
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         Path(out).write_text(json.dumps(data, indent=1) + "\n")
     return data
-
-
-def _policy_hashes() -> dict[str, str]:
-    path = POLICY_DIR / "halfcheetah.safetensors"
-    return {"halfcheetah": hashlib.sha256(path.read_bytes()).hexdigest()}
 
 
 def render(data: dict) -> str:
@@ -346,3 +340,21 @@ def render(data: dict) -> str:
     lines += [f"| {a['figure']} | {a['value']:.4g} | {a['op']} {a['target']:g} | "
               f"{'met' if a['met'] else '**NOT met**'} |" for a in data["aims"]]
     return "\n".join(lines) + "\n"
+
+
+def _cli(args) -> int:
+    run(args.threads, args.online_threads, args.reps, args.detector, args.out, args.note)
+    return 0
+
+
+def register_cli(subparsers) -> None:
+    """Add ``bench-detector`` to the ``torchrl-ood`` command line."""
+    p = subparsers.add_parser("bench-detector", help="scoring, online-overhead and training speed benchmarks")
+    p.add_argument("--threads", type=int, default=2, help="torch threads for scoring and training")
+    p.add_argument("--online-threads", type=int, default=1, help="torch threads for the rollout comparison")
+    p.add_argument("--reps", type=int, default=5, help="repetitions of each rollout (medians are reported)")
+    p.add_argument("--detector", action="append", default=[], metavar="NAME",
+                   help="also time OODTransform of this registered detector class (repeatable), fitted briefly")
+    p.add_argument("--out", default=None, help="write the run's record as JSON here (docs: docs/data/performance.json)")
+    p.add_argument("--note", default="", help="added to the record's machine description (e.g. what else ran)")
+    p.set_defaults(func=_cli)

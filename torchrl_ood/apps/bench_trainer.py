@@ -11,20 +11,31 @@ thread; the report gives medians of frames/s (whole loop), update time per gradi
 and the ratio ours / plain.
 
 Example:
-    $ python -m torchrl_ood.trainers.bench --task halfcheetah --frames 1500 --repeats 2
-    $ torchrl-ood bench-trainer --task halfcheetah
+    $ torchrl-ood bench-trainer --task halfcheetah --frames 1500 --repeats 2
 """
 from __future__ import annotations
 
-import argparse
 import copy
 import json
 import statistics
 import tempfile
 import time
 
+import gymnasium as gym
+import numpy as np
 import torch
+from tensordict.nn import TensorDictSequential
 from torch import nn
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import ExplorationType
+from torchrl.modules import AdditiveGaussianModule
+from torchrl.objectives import SoftUpdate, TD3Loss, ValueEstimators
+
+from torchrl_ood.envs import get_task, make_env
+from torchrl_ood.trainers.config import TD3Config
+from torchrl_ood.trainers.networks import build_actor, build_critic
+from torchrl_ood.trainers.td3 import train
 
 
 def _mlp(inp: int, out: int, hidden: tuple[int, ...]) -> nn.Sequential:
@@ -36,6 +47,60 @@ def _mlp(inp: int, out: int, hidden: tuple[int, ...]) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+class _PlainTD3:
+    """The plain loop's actor, twin critics, their targets and optimizers, and its TD3 gradient step."""
+
+    def __init__(self, od: int, ad: int, hidden, low: torch.Tensor, high: torch.Tensor):
+        self.low, self.high = low, high
+        self.scale, self.mid = (high - low) / 2, (high + low) / 2
+        self.bound = float(self.scale.max())
+        self.actor = _mlp(od, ad, hidden)
+        self.critics = nn.ModuleList([_mlp(od + ad, 1, hidden), _mlp(od + ad, 1, hidden)])
+        self.actor_t, self.critics_t = copy.deepcopy(self.actor), copy.deepcopy(self.critics)
+        for p in list(self.actor_t.parameters()) + list(self.critics_t.parameters()):
+            p.requires_grad_(False)
+        self.a_opt = torch.optim.Adam(self.actor.parameters(), lr=3e-4)
+        self.c_opt = torch.optim.Adam(self.critics.parameters(), lr=3e-4)
+        self.updates = 0
+
+    def pi(self, net: nn.Module, o: torch.Tensor) -> torch.Tensor:
+        return self.mid + self.scale * torch.tanh(net(o))
+
+    def update(self, so, sa, sr, so2, sd) -> None:
+        """One critic step; every 2nd, an actor step and Polyak target updates (tau 0.005)."""
+        bound = self.bound
+        with torch.no_grad():
+            noise = (torch.randn_like(sa) * 0.2 * bound).clamp(-0.5 * bound, 0.5 * bound)
+            a2 = (self.pi(self.actor_t, so2) + noise).clamp(self.low, self.high)
+            x2 = torch.cat([so2, a2], -1)
+            q_t = torch.min(self.critics_t[0](x2), self.critics_t[1](x2))
+            y = sr + 0.99 * (1 - sd) * q_t
+        x = torch.cat([so, sa], -1)
+        c_loss = ((self.critics[0](x) - y) ** 2).mean() + ((self.critics[1](x) - y) ** 2).mean()
+        self.c_opt.zero_grad(set_to_none=True)
+        c_loss.backward()
+        self.c_opt.step()
+        self.updates += 1
+        if self.updates % 2 == 0:
+            a_loss = -self.critics[0](torch.cat([so, self.pi(self.actor, so)], -1)).mean()
+            self.a_opt.zero_grad(set_to_none=True)
+            a_loss.backward()
+            self.a_opt.step()
+            with torch.no_grad():
+                for net, tgt in ((self.actor, self.actor_t), (self.critics, self.critics_t)):
+                    for p, pt in zip(net.parameters(), tgt.parameters()):
+                        pt.lerp_(p, 0.005)
+
+
+def _timings(n: int, updates: int, wall: float, t_collect: float, t_update: float, c_collect: float,
+             c_update: float) -> dict:
+    """The figures every loop of this benchmark reports, from its frame / update counts and clocks."""
+    return {"frames": n, "updates": updates, "wall_s": wall, "fps": n / wall,
+            "update_ms": 1000 * t_update / max(updates, 1), "collect_fps": n / t_collect,
+            "update_cpu_ms": 1000 * c_update / max(updates, 1), "collect_cpu_fps": n / c_collect,
+            "cpu_fps": n / (c_update + c_collect)}
+
+
 def plain_td3(task_name: str, frames: int, warmup: int, batch_size: int = 256, hidden=(256, 256),
               seed: int = 0, return_actor: bool = False) -> dict:
     """A plain TD3 loop (gymnasium + torch only), 1 gradient step per frame. Returns timing figures.
@@ -45,11 +110,6 @@ def plain_td3(task_name: str, frames: int, warmup: int, batch_size: int = 256, h
         >>> r["frames"]
         300
     """
-    import gymnasium as gym
-    import numpy as np
-
-    from torchrl_ood.envs import get_task
-
     task = get_task(task_name)
     if task.backend != "gym":
         raise ValueError("the plain reference loop supports gymnasium tasks only")
@@ -59,23 +119,11 @@ def plain_td3(task_name: str, frames: int, warmup: int, batch_size: int = 256, h
     od, ad = env.observation_space.shape[0], env.action_space.shape[0]
     low = torch.as_tensor(env.action_space.low, dtype=torch.float32)
     high = torch.as_tensor(env.action_space.high, dtype=torch.float32)
-    scale, mid = (high - low) / 2, (high + low) / 2
-    bound = float(scale.max())
-    actor = _mlp(od, ad, hidden)
-    critics = nn.ModuleList([_mlp(od + ad, 1, hidden), _mlp(od + ad, 1, hidden)])
-    actor_t, critics_t = copy.deepcopy(actor), copy.deepcopy(critics)
-    for p in list(actor_t.parameters()) + list(critics_t.parameters()):
-        p.requires_grad_(False)
-    a_opt = torch.optim.Adam(actor.parameters(), lr=3e-4)
-    c_opt = torch.optim.Adam(critics.parameters(), lr=3e-4)
+    td3 = _PlainTD3(od, ad, hidden, low, high)
     cap = frames
     buf_o, buf_a = torch.zeros(cap, od), torch.zeros(cap, ad)
     buf_r, buf_o2, buf_d = torch.zeros(cap, 1), torch.zeros(cap, od), torch.zeros(cap, 1)
-
-    def pi(net, o):
-        return mid + scale * torch.tanh(net(o))
-
-    n, updates = 0, 0
+    n = 0
     t_collect = t_update = c_collect = c_update = 0.0
     t0 = time.monotonic()
     while n < frames:
@@ -85,7 +133,7 @@ def plain_td3(task_name: str, frames: int, warmup: int, batch_size: int = 256, h
             a = torch.as_tensor(env.action_space.sample(), dtype=torch.float32)
         else:
             with torch.no_grad():
-                a = (pi(actor, o) + torch.randn(ad) * 0.1 * scale).clamp(low, high)
+                a = (td3.pi(td3.actor, o) + torch.randn(ad) * 0.1 * td3.scale).clamp(low, high)
         obs2, r, term, trunc, _ = env.step(a.numpy().astype(np.float64))
         buf_o[n], buf_a[n], buf_r[n] = o, a, float(r)
         buf_o2[n], buf_d[n] = torch.as_tensor(obs2, dtype=torch.float32), float(term)
@@ -96,37 +144,12 @@ def plain_td3(task_name: str, frames: int, warmup: int, batch_size: int = 256, h
         if n >= warmup and n >= batch_size:
             tu, tuc = time.monotonic(), time.thread_time()
             idx = torch.randint(0, n, (batch_size,))
-            so, sa, sr, so2, sd = buf_o[idx], buf_a[idx], buf_r[idx], buf_o2[idx], buf_d[idx]
-            with torch.no_grad():
-                noise = (torch.randn_like(sa) * 0.2 * bound).clamp(-0.5 * bound, 0.5 * bound)
-                a2 = (pi(actor_t, so2) + noise).clamp(low, high)
-                x2 = torch.cat([so2, a2], -1)
-                q_t = torch.min(critics_t[0](x2), critics_t[1](x2))
-                y = sr + 0.99 * (1 - sd) * q_t
-            x = torch.cat([so, sa], -1)
-            c_loss = ((critics[0](x) - y) ** 2).mean() + ((critics[1](x) - y) ** 2).mean()
-            c_opt.zero_grad(set_to_none=True)
-            c_loss.backward()
-            c_opt.step()
-            updates += 1
-            if updates % 2 == 0:
-                a_loss = -critics[0](torch.cat([so, pi(actor, so)], -1)).mean()
-                a_opt.zero_grad(set_to_none=True)
-                a_loss.backward()
-                a_opt.step()
-                with torch.no_grad():
-                    for net, tgt in ((actor, actor_t), (critics, critics_t)):
-                        for p, pt in zip(net.parameters(), tgt.parameters()):
-                            pt.lerp_(p, 0.005)
+            td3.update(buf_o[idx], buf_a[idx], buf_r[idx], buf_o2[idx], buf_d[idx])
             t_update += time.monotonic() - tu
             c_update += time.thread_time() - tuc
-    wall = time.monotonic() - t0
-    out = {"frames": n, "updates": updates, "wall_s": wall, "fps": n / wall,
-           "update_ms": 1000 * t_update / max(updates, 1), "collect_fps": n / t_collect,
-           "update_cpu_ms": 1000 * c_update / max(updates, 1), "collect_cpu_fps": n / c_collect,
-           "cpu_fps": n / (c_update + c_collect)}
+    out = _timings(n, td3.updates, time.monotonic() - t0, t_collect, t_update, c_collect, c_update)
     if return_actor:
-        out["actor"] = lambda o: pi(actor, o)
+        out["actor"] = lambda o: td3.pi(td3.actor, o)
     return out
 
 
@@ -143,16 +166,6 @@ def sota_style_td3(task_name: str, frames: int, warmup: int, batch_size: int = 2
         >>> r["frames"]
         300
     """
-    from tensordict.nn import TensorDictSequential
-    from torchrl.collectors import Collector
-    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-    from torchrl.envs import ExplorationType
-    from torchrl.modules import AdditiveGaussianModule
-    from torchrl.objectives import SoftUpdate, TD3Loss, ValueEstimators
-
-    from torchrl_ood.envs import make_env
-    from torchrl_ood.trainers.networks import build_actor, build_critic
-
     torch.manual_seed(seed)
     env = make_env(task_name, seed=seed)
     spec = env.action_spec
@@ -200,10 +213,7 @@ def sota_style_td3(task_name: str, frames: int, warmup: int, batch_size: int = 2
         tc, tcc = time.monotonic(), time.thread_time()
     wall = time.monotonic() - t0
     collector.shutdown()
-    return {"frames": n, "updates": updates, "wall_s": wall, "fps": n / wall,
-            "update_ms": 1000 * t_update / max(updates, 1), "collect_fps": n / t_collect,
-            "update_cpu_ms": 1000 * c_update / max(updates, 1), "collect_cpu_fps": n / c_collect,
-            "cpu_fps": n / (c_update + c_collect)}
+    return _timings(n, updates, wall, t_collect, t_update, c_collect, c_update)
 
 
 def ours_td3(task_name: str, frames: int, warmup: int, batch_size: int = 256, hidden=(256, 256),
@@ -217,9 +227,6 @@ def ours_td3(task_name: str, frames: int, warmup: int, batch_size: int = 256, hi
         >>> r["frames"]
         300
     """
-    from torchrl_ood.trainers.config import TD3Config
-    from torchrl_ood.trainers.td3 import train
-
     with tempfile.TemporaryDirectory() as d:
         cfg = TD3Config.for_task(task_name, total_frames=frames, init_random_frames=warmup, batch_size=batch_size,
                                  hidden_sizes=tuple(hidden), seed=seed, eval_every=10 * frames, eval_episodes=1,
@@ -292,23 +299,3 @@ def register_cli(subparsers) -> None:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", action="store_true", help="also print all runs as JSON")
     p.set_defaults(func=_cmd)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m torchrl_ood.trainers.bench [--task ...]``.
-
-    Example:
-        $ python -m torchrl_ood.trainers.bench --task halfcheetah
-    """
-    parser = argparse.ArgumentParser(prog="python -m torchrl_ood.trainers.bench")
-    sub = parser.add_subparsers(dest="command")
-    register_cli(sub)
-    argv = list(argv) if argv is not None else None
-    import sys
-
-    args = parser.parse_args(["bench-trainer"] + (argv if argv is not None else sys.argv[1:]))
-    return int(args.func(args) or 0)
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -5,8 +5,8 @@ env (seed 20_000); the better one becomes ``trainers/policies/<task>.safetensors
 model card ``trainers/policies/<task>.json``. ``docs/policies.md`` collects all cards.
 
 Example:
-    $ python -m torchrl_ood.trainers.ship --task cartpole --run runs/td3-cartpole-s0
-    $ python -m torchrl_ood.trainers.ship --docs-only
+    $ python -m torchrl_ood.apps.ship_policy --task cartpole --run runs/td3-cartpole-s0
+    $ python -m torchrl_ood.apps.ship_policy --docs-only
 """
 from __future__ import annotations
 
@@ -20,10 +20,10 @@ import torch
 from torchrl_ood.checkpoint import load_tensors, save_tensors
 from torchrl_ood.envs import get_task, make_env
 from torchrl_ood.envs.randomisation import make_randomised_env
+from torchrl_ood.trainers.evaluation import evaluate
 from torchrl_ood.trainers.loader import ACTOR_KIND, POLICY_DIR, load_policy
-from torchrl_ood.trainers.td3 import evaluate
 
-DOCS = Path(__file__).resolve().parent.parent / "docs" / "policies.md"
+DOCS = Path(__file__).resolve().parents[2] / "docs" / "policies.md"
 EVAL_SEED = 20_000
 EVAL_EPISODES = 10
 
@@ -160,9 +160,9 @@ def write_docs(policy_dir: Path = POLICY_DIR, out: Path = DOCS) -> None:
              "is why frames differ per task; the shipped actor is the better (over 10 fresh episodes) of the "
              "run's best-periodic-evaluation and final actors.", "",
              "Train your own: `torchrl-ood train-policy --task halfcheetah --max-minutes 60 --out runs/hc` "
-             "(or `python -m torchrl_ood.trainers.td3 train-policy ...`, or `torchrl_ood.trainers.train(TD3Config"
+             "(or `python -m torchrl_ood.cli train-policy ...`, or `torchrl_ood.trainers.train(TD3Config"
              ".for_task(...))`); `--resume` continues a stopped or killed run from `runs/hc/checkpoint.safetensors`; "
-             "`python -m torchrl_ood.trainers.ship --task halfcheetah --run runs/hc` evaluates it and writes the "
+             "`python -m torchrl_ood.apps.ship_policy --task halfcheetah --run runs/hc` evaluates it and writes the "
              "policy file and card. Benchmark: `torchrl-ood bench-trainer --task halfcheetah`.", "",
              "| task | env | horizon | frames | wall time | eval return (10 ep.) | solved (threshold) | published TD3 "
              "| gap |",
@@ -210,12 +210,12 @@ def write_docs(policy_dir: Path = POLICY_DIR, out: Path = DOCS) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """CLI: ``python -m torchrl_ood.trainers.ship --task T --run DIR`` (or ``--docs-only``).
+    """CLI: ``python -m torchrl_ood.apps.ship_policy --task T --run DIR`` (or ``--docs-only``).
 
     Example:
-        $ python -m torchrl_ood.trainers.ship --task reacher --run runs/td3-reacher-s0
+        $ python -m torchrl_ood.apps.ship_policy --task reacher --run runs/td3-reacher-s0
     """
-    parser = argparse.ArgumentParser(prog="python -m torchrl_ood.trainers.ship", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m torchrl_ood.apps.ship_policy", description=__doc__.splitlines()[0])
     parser.add_argument("--task")
     parser.add_argument("--run")
     parser.add_argument("--docs-only", action="store_true")

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import hashlib
 import json
 import os
 import platform
@@ -39,8 +38,7 @@ from torchrl_ood.envs import SCENARIOS, TASKS, list_scenarios, make_env
 from torchrl_ood.evaluation import collect_episodes, detection_metrics, monitored_episodes
 from torchrl_ood.monitor import MIN_STANDARDISATION_EPISODES, fit_monitor
 from torchrl_ood.provenance import provenance
-from torchrl_ood.trainers import load_policy, shipped_tasks
-from torchrl_ood.trainers.loader import POLICY_DIR
+from torchrl_ood.trainers.loader import policy_sha256, resolve_policy, shipped_tasks
 
 DEFAULT_SCENARIOS = ("action_offset", "action_factor", "action_noise", "force", "body_mass")
 
@@ -49,8 +47,9 @@ def _policy_sha256(task: str, policy: str) -> dict[str, str]:
     """The policy that ran, as ``{name: SHA-256 of its file}`` (``{}`` for random actions)."""
     if policy == "random" or (policy == "shipped" and task not in shipped_tasks()):
         return {}
-    path = POLICY_DIR / f"{task}.safetensors" if policy == "shipped" else Path(policy)
-    return {path.stem: hashlib.sha256(path.read_bytes()).hexdigest()}
+    if policy == "shipped":
+        return {task: policy_sha256(task)}
+    return {Path(policy).stem: policy_sha256(path=policy)}
 
 
 def machine_description() -> str:
@@ -88,18 +87,6 @@ def render_record(data: dict) -> str:
     return (f"What `{data['command']}` printed on {data['date']} ({data['machine']}; torch "
             f"{data['versions']['torch']}; {policies or 'random actions'}):\n\n```text\n"
             + "\n".join(data["output"]) + "\n```" + "\n".join(glossary))
-
-
-def resolve_policy(task: str, policy: str):
-    """``"shipped"`` (the task's shipped TD3 actor), ``"random"`` (uniform actions) or a path to a policy file."""
-    if policy == "random":
-        return None, "random actions"
-    if policy == "shipped":
-        if task not in shipped_tasks():
-            print(f"note: no shipped policy for {task!r} yet (shipped: {shipped_tasks()}); using random actions")
-            return None, "random actions"
-        return load_policy(task), f"shipped TD3 policy for {task}"
-    return load_policy(path=policy, env=make_env(task)), f"policy file {policy}"
 
 
 def run_demo(task: str = "halfcheetah", episodes: int = 20, test_episodes: int = 5, scenarios=DEFAULT_SCENARIOS,
@@ -162,7 +149,7 @@ def run_demo(task: str = "halfcheetah", episodes: int = 20, test_episodes: int =
                 "policies": _policy_sha256(task, policy),
                 "versions": {m.__name__: m.__version__ for m in (torch, torchrl, tensordict, gymnasium)},
                 "provenance": provenance(),
-                "renderer": "torchrl_ood.demo:render_record", "output": printed, "rows": rows}
+                "renderer": "torchrl_ood.apps.demo:render_record", "output": printed, "rows": rows}
         Path(record).parent.mkdir(parents=True, exist_ok=True)
         Path(record).write_text(json.dumps(data, indent=1) + "\n")
     return rows

@@ -10,8 +10,8 @@ after each detector (other processes on a shared machine slow every figure down)
 pools of scikit-learn are limited to ``threads``.
 
 Example:
-    $ python -m torchrl_ood.detectors.bench_baselines --threads 1
-    $ python -m torchrl_ood.detectors.bench_baselines --names KNN KNN+ --episodes 10 --steps 200
+    $ python -m torchrl_ood.apps.bench_baselines --threads 1
+    $ python -m torchrl_ood.apps.bench_baselines --names KNN KNN+ --episodes 10 --steps 200
 """
 from __future__ import annotations
 
@@ -24,12 +24,11 @@ import torch
 from threadpoolctl import threadpool_limits
 
 from torchrl_ood.detectors.baselines import BASELINES
+from torchrl_ood.envs import make_env
 
 
 def halfcheetah_episodes(episodes: int, steps: int, seed: int):
     """[episodes, steps] random-action HalfCheetah-v5 transitions."""
-    from torchrl_ood.envs import make_env
-
     env = make_env("halfcheetah", seed=seed)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)

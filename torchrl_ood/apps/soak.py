@@ -18,7 +18,7 @@ On a shared machine other processes move both numbers: compare runs made under t
 per-window table, not just the verdict.
 
 Example:
-    >>> from torchrl_ood.soak import SoakConfig, run_soak
+    >>> from torchrl_ood.apps.soak import SoakConfig, run_soak
     >>> report = run_soak(SoakConfig(task="cartpole", steps=400, envs=2, window=100, fit_episodes=2,
     ...                              fit_epochs=1, progress=False))
     >>> report["steps"], len(report["windows"])
@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import resource
 import statistics
 import time
 from dataclasses import dataclass
@@ -44,6 +45,7 @@ from torchrl_ood.detectors.pedm import PEDM
 from torchrl_ood.envs import get_task, make_env
 from torchrl_ood.evaluation import collect_episodes, split_episodes
 from torchrl_ood.fallback import FallbackPolicy, make_fallback
+from torchrl_ood.trainers import load_policy, shipped_tasks
 from torchrl_ood.transforms.ood import OODTransform
 
 
@@ -109,8 +111,6 @@ def rss_mb() -> float:
                     return int(line.split()[1]) / 1024
     except OSError:
         pass
-    import resource
-
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
@@ -135,8 +135,6 @@ def build(cfg: SoakConfig):
     factories = [partial(_sub_env, cfg.task, cfg.scenario, cfg.severity, cfg.seed + 1 + i) for i in range(cfg.envs)]
     env = TransformedEnv(SerialEnv(cfg.envs, factories), OODTransform(detector))
     env.append_transform(InitTracker())
-    from torchrl_ood.trainers import load_policy, shipped_tasks
-
     if cfg.policy == "shipped" and cfg.task in shipped_tasks():
         primary = load_policy(cfg.task)
     elif cfg.policy in ("shipped", "random"):

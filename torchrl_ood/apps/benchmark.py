@@ -18,6 +18,7 @@ from torchrl_ood.benchmark.config import DEFAULT_DETECTORS, BenchmarkConfig
 from torchrl_ood.benchmark.export import export_run
 from torchrl_ood.benchmark.protocol import run_benchmark, write_reports
 from torchrl_ood.envs.scenarios import SEMANTIC_SCENARIOS, SENSOR_SCENARIOS, SEVERITIES
+from torchrl_ood.trainers import shipped_tasks
 
 
 def runnable_tasks(tasks: list[str] | None, policy: str) -> list[str]:
@@ -27,8 +28,6 @@ def runnable_tasks(tasks: list[str] | None, policy: str) -> list[str]:
         >>> runnable_tasks(["cartpole"], "random")
         ['cartpole']
     """
-    from torchrl_ood.trainers import shipped_tasks
-
     shipped = shipped_tasks()
     tasks = list(tasks or shipped)
     if policy != "shipped":
