@@ -194,7 +194,7 @@ def test_custom_keys(pendulum_data):
 
 
 def test_bench_baselines_smoke():
-    from torchrl_ood.detectors.bench_baselines import bench_baselines
+    from torchrl_ood.apps.bench_baselines import bench_baselines
 
     rows = bench_baselines(["GAUSSIAN", "KNN"], episodes=2, validation_episodes=1, test_episodes=1, steps=20,
                            online_steps=5, verbose=False)

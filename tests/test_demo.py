@@ -2,7 +2,7 @@
 import json
 
 from torchrl_ood.apps.docs_pages import REQUIRED_FIELDS, outdated_policies, render_page
-from torchrl_ood.demo import render_record, run_demo
+from torchrl_ood.apps.demo import render_record, run_demo
 
 # Seconds: random actions on dm-control cartpole (no early termination, so full 200-step episodes), a tiny fit.
 TINY = dict(task="dm-cartpole", episodes=3, test_episodes=1, scenarios=["action_noise"], policy="random",

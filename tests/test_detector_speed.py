@@ -1,10 +1,10 @@
-"""bench-detector's figures and aims (torchrl_ood.benchmark.detector_speed), on tiny runs."""
+"""bench-detector's figures and aims (torchrl_ood.apps.bench_detector), on tiny runs."""
 import json
 from pathlib import Path
 
 import pytest
 
-from torchrl_ood.benchmark import detector_speed as speed
+from torchrl_ood.apps import bench_detector as speed
 
 SCORING = {"scoring transitions/s": 59_900.0, "share of matmul rate": 0.5, "fp32 matmul GFLOP/s": 200.0,
            "naive scorer transitions/s": 5_000.0, "speed-up vs naive": 12.0}

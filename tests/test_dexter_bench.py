@@ -2,7 +2,7 @@
 import pytest
 import torch
 
-from torchrl_ood.benchmark import dexter_bench
+from torchrl_ood.apps import bench_dexter
 from torchrl_ood.envs import get_ar_scenario
 from torchrl_ood.envs.scenarios import _CHEETAH_STD
 from torchrl_ood.transforms import ARObservationNoise, ARStateNoise
@@ -45,8 +45,8 @@ def test_unknown_ar_scenarios_are_clear_errors():
 def test_episode_threshold_is_the_conformal_rank():
     """At most 5 % of new nominal episodes exceed it: with 40 maxima, the 39th smallest. Catches a plain quantile
     (which for n = 20 lies below the maximum and lets 5 % of the *calibration* episodes through)."""
-    assert dexter_bench.episode_threshold(torch.arange(40.0)) == 38.0
-    assert dexter_bench.episode_threshold(torch.arange(20.0)) == 19.0
+    assert bench_dexter.episode_threshold(torch.arange(40.0)) == 38.0
+    assert bench_dexter.episode_threshold(torch.arange(20.0)) == 19.0
 
 
 def test_render_lists_every_detector_and_condition():
@@ -55,7 +55,7 @@ def test_render_lists_every_detector_and_condition():
              "perturbed": 2} for c in ("arno-lag1-light", "arno-lag2-light") for d in ("PEDM", "DEXTER")]
     data = {"command": "cmd", "machine": "m", "date": "d", "seeds": [0], "rows": rows,
             "config": {"episodes": {"default": [1, 1, 1, 1]}, "features": "catch22", "pedm": {}}}
-    text = dexter_bench.render(data)
+    text = bench_dexter.render(data)
     assert "| arno-lag2-light | 0.40 (0.60) / 0.50 / 3 | 0.40 (0.60) / 0.50 / 3 |" in text
     assert "| condition | PEDM | DEXTER |" in text
 
@@ -63,10 +63,10 @@ def test_render_lists_every_detector_and_condition():
 @pytest.mark.slow
 def test_one_small_group_runs_and_resumes(tmp_path):
     config = {"episodes": {"default": [2, 5, 19, 2]}, "seed": 0, "features": "catch22", "pedm": {"max_epochs": 1}}
-    run = dexter_bench._Run(tmp_path, config)
-    rows = dexter_bench.run_group(run, "reacher", "arns-light")
-    assert {r["detector"] for r in rows} == set(dexter_bench.DETECTORS) and len(rows) == 2 * len(dexter_bench.DETECTORS)
-    assert dexter_bench.run_group(run, "reacher", "arns-light") == rows  # cached
+    run = bench_dexter._Run(tmp_path, config)
+    rows = bench_dexter.run_group(run, "reacher", "arns-light")
+    assert {r["detector"] for r in rows} == set(bench_dexter.DETECTORS) and len(rows) == 2 * len(bench_dexter.DETECTORS)
+    assert bench_dexter.run_group(run, "reacher", "arns-light") == rows  # cached
 
 
 def test_episode_cache_uses_the_package_file_format_and_never_unpickles(tmp_path, monkeypatch):
@@ -80,7 +80,7 @@ def test_episode_cache_uses_the_package_file_format_and_never_unpickles(tmp_path
     monkeypatch.setattr(dexter_bench, "_env", lambda *args: None)
     monkeypatch.setattr(dexter_bench, "load_policy", lambda *args, **kwargs: None)
     monkeypatch.setattr(dexter_bench, "collect_episodes", lambda *args: episodes.clone())
-    run = dexter_bench._Run(tmp_path, {})
+    run = bench_dexter._Run(tmp_path, {})
     first = run.episodes("reacher", "clean", "fit", None, 2, 0)
 
     def refuse(*args, **kwargs):

@@ -239,7 +239,7 @@ def package_modules() -> list[str]:
 # Docstring examples that fail today (their owners are told); xfail, not strict, so a fix shows up as XPASS.
 KNOWN_DOCTEST_FAILURES: dict[str, str] = {}
 # Modules whose examples take more than a few seconds here (they train): run with -m slow.
-SLOW_DOCTEST_MODULES = {"torchrl_ood.trainers.td3", "torchrl_ood.trainers.bench"}
+SLOW_DOCTEST_MODULES = {"torchrl_ood.trainers.td3", "torchrl_ood.apps.bench_trainer"}
 
 
 def _doctest_params():

@@ -14,6 +14,7 @@ from torch import nn
 from torchrl.envs import GymEnv, SerialEnv, TransformedEnv
 
 from torchrl_ood import PEDM, KNNDetector, OODDetector, OODEvalHook, protect
+from torchrl_ood.cli import main
 from torchrl_ood.envs import make_env
 from torchrl_ood.trainers import load_policy, shipped_tasks
 
@@ -170,13 +171,11 @@ def test_td3_trainer_passes_the_ood_eval_options_and_a_young_policy_gets_defined
 
     Mutation caught: the trainer building the hook without these options (the task's 3x500 PEDM, nine scenarios:
     the run takes minutes, the logged scenarios differ) or onsets drawn in [2, 200) (NaN ``auroc``)."""
-    from torchrl_ood.trainers import td3
-
     out = tmp_path / "run"
     argv = ["train-policy", "--task", "cartpole", "--frames", "100", "--hidden", "8", "--logger", "csv",
             "--no-progress", "--out", str(out), "--ood-eval-every", "100", "--ood-eval-hidden", "8",
             "--ood-eval-scenarios", "force", "--ood-eval-episodes", "1"]
-    assert td3.main(argv) == 0
+    assert main(argv) == 0
     config = json.loads((out / "config.json").read_text())
     assert (config["ood_eval_hidden"], config["ood_eval_scenarios"], config["ood_eval_episodes"]) == ([8], ["force"], 1)
     scalars = next((out / "logs").rglob("scalars"))

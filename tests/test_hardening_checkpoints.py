@@ -25,7 +25,8 @@ from torchrl_ood.envs import make_env
 from torchrl_ood.trainers import load_policy
 from torchrl_ood.trainers.config import TD3Config
 from torchrl_ood.trainers.networks import build_actor
-from torchrl_ood.trainers.td3 import export_actor, load_checkpoint
+from torchrl_ood.trainers.evaluation import export_actor
+from torchrl_ood.trainers.resume import load_checkpoint
 
 def _legacy_torch_save(obj, path: Path) -> None:
     """The TD3 checkpoint writer before issue 21 (torch.save + marker + SHA-256 of the zip), to test reading it."""

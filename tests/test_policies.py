@@ -7,7 +7,7 @@ import torch
 from torchrl_ood.envs import get_task, make_env
 from torchrl_ood.trainers import load_policy, policy_card, shipped_tasks
 from torchrl_ood.trainers.loader import POLICY_DIR, shipped_policies
-from torchrl_ood.trainers.td3 import evaluate
+from torchrl_ood.trainers.evaluation import evaluate
 
 SHIPPED = shipped_tasks()
 FAST = {"cartpole", "dm-cartpole", "reacher", "pusher"}  # short horizons: a few episodes take ~1 s

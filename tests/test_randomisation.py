@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
+from torchrl_ood.apps.train_policy import _cmd_train, _randomised_scenarios, register_cli
 from torchrl_ood.envs import make_env
 from torchrl_ood.envs.randomisation import HELD_OUT, MAGNITUDES, make_randomised_env, randomisation
 from torchrl_ood.trainers.config import TD3Config
-from torchrl_ood.trainers.td3 import _cmd_train, _randomised_scenarios, register_cli
 from torchrl_ood.transforms import MagnitudeRange, mujoco_physics
 
 torch.set_num_threads(1)

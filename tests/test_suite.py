@@ -6,8 +6,9 @@ import pytest
 import torch
 from torchrl.envs import Transform, TransformedEnv, check_env_specs
 
+from torchrl_ood.apps.scenarios import register_cli
 from torchrl_ood.envs import TASKS, get_scenario, list_scenarios, make_env
-from torchrl_ood.envs.scenarios import SEMANTIC_SCENARIOS, SENSOR_SCENARIOS, register_cli
+from torchrl_ood.envs.scenarios import SEMANTIC_SCENARIOS, SENSOR_SCENARIOS
 from torchrl_ood.transforms import ExternalForce, InjectionSchedule
 from test_perturbations import ReplayPolicy
 

@@ -13,7 +13,9 @@ from torchrl_ood.envs import make_env
 from torchrl_ood.trainers import TD3Config, load_policy
 from torchrl_ood.trainers import td3 as td3_mod
 from torchrl_ood.trainers.networks import build_actor
-from torchrl_ood.trainers.td3 import export_actor, load_checkpoint, train
+from torchrl_ood.trainers.evaluation import export_actor
+from torchrl_ood.trainers.resume import load_checkpoint
+from torchrl_ood.trainers.td3 import train
 
 
 def _tiny(tmp_path, **kw):

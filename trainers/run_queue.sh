@@ -17,10 +17,10 @@ for item in "$@"; do
   if [ "$mins" = "rest" ] || [ "$mins" -gt "$left" ]; then mins=$left; fi
   if [ "$mins" -lt 2 ]; then echo "$(date -u) skip $task: no time left"; continue; fi
   echo "$(date -u) start $task for $mins min"
-  OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 python -m torchrl_ood.trainers.td3 train-policy --task "$task" \
+  OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 python -m torchrl_ood.cli train-policy --task "$task" \
       --max-minutes "$mins" --out "$out" --resume "${extra[@]}" >> "runs/logs/$task.log" 2>&1
   echo "$(date -u) $task exited rc=$?"
-  OMP_NUM_THREADS=1 python -m torchrl_ood.trainers.ship --task "$task" --run "$out" \
+  OMP_NUM_THREADS=1 python -m torchrl_ood.apps.ship_policy --task "$task" --run "$out" \
       >> "runs/logs/$task.ship.log" 2>&1
   echo "$(date -u) shipped $task rc=$?"
 done
