@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from torchrl_ood.cli import COMMANDS
+
 APPS = "torchrl_ood.apps"
 ROOTS = ("torchrl_ood", "torchrl_ood.envs", "torchrl_ood.trainers")
 
@@ -72,7 +74,5 @@ def test_no_library_module_imports_an_application(module):
 
 
 def test_every_command_lives_in_apps():
-    from torchrl_ood.cli import COMMANDS
-
     outside = {command: module for command, (module, _) in COMMANDS.items() if not _imports_apps(module)}
     assert not outside, f"commands whose module is not in torchrl_ood/apps/: {outside}"

@@ -8,6 +8,7 @@ from torchrl.envs import GymEnv, TransformedEnv
 
 from conftest import pendulum_rollouts
 from torchrl_ood import BASELINES, CheckpointError, OODDetector, OODTransform
+from torchrl_ood.apps.bench_baselines import bench_baselines
 from torchrl_ood.checkpoint import load_tensors, save_tensors
 from torchrl_ood.data import read_transitions
 from torchrl_ood.detectors.classical import GMMDetector, IsolationForestDetector, KNNDetector, average_path_length
@@ -194,8 +195,6 @@ def test_custom_keys(pendulum_data):
 
 
 def test_bench_baselines_smoke():
-    from torchrl_ood.apps.bench_baselines import bench_baselines
-
     rows = bench_baselines(["GAUSSIAN", "KNN"], episodes=2, validation_episodes=1, test_episodes=1, steps=20,
                            online_steps=5, verbose=False)
     assert [r["detector"] for r in rows] == ["GAUSSIAN", "KNN"]

@@ -6,8 +6,9 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_ood import OODDetector, OODTransform
-from torchrl_ood.cli import main
+from torchrl_ood.apps import soak
 from torchrl_ood.apps.soak import SoakConfig, run_soak
+from torchrl_ood.cli import main
 
 
 def test_soak_smoke_reports_windows_and_a_verdict():
@@ -65,8 +66,6 @@ def test_regression_fail_safe_errors_do_not_grow_without_bound(pendulum_data):
 
 def test_soak_interrupted_reports_the_complete_windows(monkeypatch):
     """Ctrl-C after two windows: a report over those two windows, marked interrupted (how a long soak is cut short)."""
-    import torchrl_ood.apps.soak as soak
-
     calls = {"n": 0}
     real = soak.rss_mb
 

@@ -1,6 +1,7 @@
 """The task suite's scenarios: tables, make_env, every physical scenario acts, sensor scenarios, CLI."""
 import argparse
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -8,7 +9,7 @@ from torchrl.envs import Transform, TransformedEnv, check_env_specs
 
 from torchrl_ood.apps.scenarios import register_cli
 from torchrl_ood.envs import TASKS, get_scenario, list_scenarios, make_env
-from torchrl_ood.envs.scenarios import SEMANTIC_SCENARIOS, SENSOR_SCENARIOS
+from torchrl_ood.envs.scenarios import SEMANTIC_SCENARIOS, SENSOR_SCENARIOS, scenarios_markdown
 from torchrl_ood.transforms import ExternalForce, InjectionSchedule
 from test_perturbations import ReplayPolicy
 
@@ -169,10 +170,6 @@ def test_cli_lists_every_scenario(capsys):
 
 
 def test_docs_page_lists_the_catalogue():
-    from pathlib import Path
-
-    from torchrl_ood.envs.scenarios import scenarios_markdown
-
     page = Path(__file__).resolve().parents[1] / "docs" / "perturbations.md"
     assert scenarios_markdown() in page.read_text()
 
