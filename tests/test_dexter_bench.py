@@ -77,15 +77,15 @@ def test_episode_cache_uses_the_package_file_format_and_never_unpickles(tmp_path
     episodes = TensorDict({"observation": torch.randn(2, 5, 3), "action": torch.randn(2, 5, 1),
                            "next": {"observation": torch.randn(2, 5, 3),
                                     "done": torch.zeros(2, 5, 1, dtype=torch.bool)}}, [2, 5])
-    monkeypatch.setattr(dexter_bench, "_env", lambda *args: None)
-    monkeypatch.setattr(dexter_bench, "load_policy", lambda *args, **kwargs: None)
-    monkeypatch.setattr(dexter_bench, "collect_episodes", lambda *args: episodes.clone())
+    monkeypatch.setattr(bench_dexter, "_env", lambda *args: None)
+    monkeypatch.setattr(bench_dexter, "load_policy", lambda *args, **kwargs: None)
+    monkeypatch.setattr(bench_dexter, "collect_episodes", lambda *args: episodes.clone())
     run = bench_dexter._Run(tmp_path, {})
     first = run.episodes("reacher", "clean", "fit", None, 2, 0)
 
     def refuse(*args, **kwargs):
         raise AssertionError("the cache must not be collected again or read with torch.load")
-    monkeypatch.setattr(dexter_bench, "collect_episodes", refuse)
+    monkeypatch.setattr(bench_dexter, "collect_episodes", refuse)
     monkeypatch.setattr(torch, "load", refuse)
     cached = run.episodes("reacher", "clean", "fit", None, 2, 0)
     assert (tmp_path / "episodes" / "reacher" / "clean" / "fit.safetensors").is_file()
