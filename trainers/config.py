@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from torchrl_ood.envs import make_env
+from torchrl_ood.envs import get_task, make_env
 from torchrl_ood.envs.randomisation import make_randomised_env
 from torchrl_ood.envs.scenarios import SEMANTIC_SCENARIOS
 
@@ -116,8 +116,6 @@ class TD3Config:
             >>> TD3Config.for_task("halfcheetah").init_random_frames
             10000
         """
-        from torchrl_ood.envs import get_task
-
         get_task(task)  # clear error for unknown tasks
         values: dict[str, Any] = {}
         path = CONFIG_DIR / f"{task}.json"
