@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from torchrl.envs import Transform
 
 from torchrl_ood.envs.tasks import get_task
-from torchrl_ood.transforms.ar_noise import ARObservationNoise, ARStateNoise
+from torchrl_ood.transforms.perturbations.ar_noise import ARObservationNoise, ARStateNoise
 from torchrl_ood.transforms.perturbations import (
     ActionFactor,
     ActionNoise,

@@ -5,7 +5,7 @@ import torch
 from torchrl_ood.envs import make_env
 from torchrl_ood.trainers import load_policy
 from torchrl_ood.transforms import ActionNoise, InjectionSchedule, SensorNoise
-from torchrl_ood.transforms.ar_noise import ARObservationNoise
+from torchrl_ood.transforms.perturbations.ar_noise import ARObservationNoise
 
 UNSEEDED = {
     "InjectionSchedule": lambda: InjectionSchedule(horizon=100),

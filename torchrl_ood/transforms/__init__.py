@@ -1,14 +1,18 @@
 """TorchRL transforms: OOD monitoring and perturbations."""
-from torchrl_ood.transforms.ar_noise import ARObservationNoise, ARProcess, ARStateNoise
+from torchrl_ood.transforms import ood, perturbations, randomise
 from torchrl_ood.transforms.ood import OODTransform
 from torchrl_ood.transforms.perturbations import (
     ActionFactor,
     ActionNoise,
     ActionOffset,
+    ARObservationNoise,
+    ARProcess,
+    ARStateNoise,
     BodyMassFactor,
     ExternalForce,
     InjectionSchedule,
     PhysicsParameter,
+    PhysicsPerturbation,
     ScheduledPerturbation,
     SensorCalibration,
     SensorDrift,
@@ -19,26 +23,5 @@ from torchrl_ood.transforms.perturbations import (
 )
 from torchrl_ood.transforms.randomise import DomainRandomisation, MagnitudeRange, RandomParameter
 
-__all__ = [
-    "OODTransform",
-    "InjectionSchedule",
-    "ScheduledPerturbation",
-    "ActionOffset",
-    "ActionFactor",
-    "ActionNoise",
-    "action_perturbations",
-    "BodyMassFactor",
-    "ExternalForce",
-    "PhysicsParameter",
-    "SensorNoise",
-    "SensorShutdown",
-    "SensorCalibration",
-    "SensorDrift",
-    "mujoco_physics",
-    "DomainRandomisation",
-    "MagnitudeRange",
-    "RandomParameter",
-    "ARObservationNoise",
-    "ARStateNoise",
-    "ARProcess",
-]
+# one list of names: each module's own __all__
+__all__ = [*ood.__all__, *perturbations.__all__, *randomise.__all__]

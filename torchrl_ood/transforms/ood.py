@@ -60,6 +60,8 @@ from torchrl.envs import Compose, Transform
 from torchrl_ood.data import as_key
 from torchrl_ood.detectors.base import NotFittedError, OODDetector, StepScorer
 
+__all__ = ["OODTransform"]
+
 _KEPT_ERRORS = 100  # detector errors kept in OODTransform.errors (the most recent ones)
 _F32 = torch.float32
 

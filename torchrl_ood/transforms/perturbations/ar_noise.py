@@ -21,7 +21,7 @@ them unchanged (its ``(0.95,)`` is phi = -0.95, an alternating noise). The suite
 - :class:`ARStateNoise` (ARNS): adds the noise to the MuJoCo state (``qpos``, optionally ``qvel``) before each
   transition, so it drives the dynamics; the observation is clean.
 
-Both are :class:`~torchrl_ood.transforms.perturbations.ScheduledPerturbation` s: ``("next", "ood_label")`` is True
+Both are :class:`~torchrl_ood.transforms.perturbations.base.ScheduledPerturbation` s: ``("next", "ood_label")`` is True
 from the onset of their :class:`InjectionSchedule` on, partial resets of batched envs restart only those sub-envs'
 noise, and the schedule's magnitude scales the noise. statsmodels is an optional extra (``torchrl-ood[dexter]``).
 
@@ -43,8 +43,9 @@ import numpy as np
 import torch
 from torchrl.data import Composite
 
-from torchrl_ood.transforms.perturbations import InjectionSchedule, _PhysicsPerturbation, ScheduledPerturbation, \
-    resolve_seed
+from torchrl_ood.transforms.perturbations.base import ScheduledPerturbation
+from torchrl_ood.transforms.perturbations.physics import PhysicsPerturbation
+from torchrl_ood.transforms.perturbations.schedule import InjectionSchedule, resolve_seed
 
 __all__ = ["ARObservationNoise", "ARProcess", "ARStateNoise"]
 
@@ -187,7 +188,7 @@ class ARObservationNoise(_ARNoise, ScheduledPerturbation):
         return f"{super()._describe()}, replace={self.replace}"
 
 
-class ARStateNoise(_ARNoise, _PhysicsPerturbation):
+class ARStateNoise(_ARNoise, PhysicsPerturbation):
     """ARNS: AR noise added to the MuJoCo state before every transition from the onset (white before it).
 
     The noise is added to ``qpos`` (``scale`` with one value or ``nq`` values) or to ``qpos`` and ``qvel``
@@ -208,7 +209,7 @@ class ARStateNoise(_ARNoise, _PhysicsPerturbation):
 
     def __init__(self, coefficients: Sequence[float], scale: float | Sequence[float] = 1.0, *, seed: int | None = None,
                  schedule: InjectionSchedule | None = None):
-        _PhysicsPerturbation.__init__(self, schedule=schedule)
+        PhysicsPerturbation.__init__(self, schedule=schedule)
         self._init_noise(coefficients, scale, seed)
 
     def _validate(self):
