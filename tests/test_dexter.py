@@ -15,7 +15,7 @@ import torchrl_ood.detectors.dexter as dexter_module
 from torchrl_ood import OODDetector, OODTransform
 from torchrl_ood.data import read_transitions
 from torchrl_ood.detectors.dexter import DEXTER, DEXTERCusum, window_features
-from torchrl_ood.detectors.episode_summary import EpisodeMeanRBF
+from torchrl_ood.detectors.episode_mean_rbf import EpisodeMeanRBF
 from torchrl_ood.envs import make_env
 from torchrl_ood.metrics import auroc
 

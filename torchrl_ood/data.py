@@ -102,6 +102,22 @@ def episode_ids(td: TensorDictBase) -> torch.Tensor:
     return torch.unique(row + segment, return_inverse=True)[1].reshape(shape)
 
 
+def episode_steps(episode: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each row's episode as 0..E-1 and its step within that episode (the episode's rows are in time order).
+
+    Example:
+        >>> [t.tolist() for t in episode_steps(torch.tensor([7, 7, 3, 7, 3]))]
+        [[1, 1, 0, 1, 0], [0, 1, 0, 2, 1]]
+    """
+    _, episode = torch.unique(episode, return_inverse=True)
+    order = torch.argsort(episode, stable=True)
+    lengths = torch.bincount(episode)
+    starts = lengths.cumsum(0) - lengths
+    step = torch.empty_like(episode)
+    step[order] = torch.arange(len(order)) - starts[episode[order]]
+    return episode, step
+
+
 def _get(td: TensorDictBase, key: NestedKey, role: str) -> torch.Tensor:
     value = td.get(key, None)
     if value is None:

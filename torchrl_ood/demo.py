@@ -34,7 +34,7 @@ import tensordict
 import torch
 import torchrl
 
-from torchrl_ood.detectors.episodic import required_episodes
+from torchrl_ood.detectors.episode_calibration import required_episodes
 from torchrl_ood.envs import SCENARIOS, TASKS, list_scenarios, make_env
 from torchrl_ood.evaluation import collect_episodes, detection_metrics, monitored_episodes
 from torchrl_ood.monitor import MIN_STANDARDISATION_EPISODES, fit_monitor

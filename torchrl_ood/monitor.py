@@ -50,7 +50,7 @@ from tensordict import TensorDictBase
 from torchrl_ood.data import episode_ids, read_transitions
 from torchrl_ood.detectors import PEDM, ResidualDetector
 from torchrl_ood.detectors.base import _check_options, _init_param_names
-from torchrl_ood.detectors.episodic import EPISODE_RULE, probability, required_episodes
+from torchrl_ood.detectors.episode_calibration import EPISODE_RULE, probability, required_episodes
 from torchrl_ood.detectors.residual import FEATURES
 from torchrl_ood.envs import get_task
 

@@ -44,7 +44,7 @@ from torchrl_ood.checkpoint import load_state, save_state
 from torchrl_ood.detectors.base import OODDetector
 from torchrl_ood.detectors.classical import KNNDetector
 from torchrl_ood.detectors.dexter import DEXTER, DEXTERCusum
-from torchrl_ood.detectors.episode_summary import EpisodeMeanRBF
+from torchrl_ood.detectors.episode_mean_rbf import EpisodeMeanRBF
 from torchrl_ood.detectors.pedm import PEDM
 from torchrl_ood.detectors.sequential import SequentialDetector
 from torchrl_ood.envs import get_ar_scenario, get_task, make_env

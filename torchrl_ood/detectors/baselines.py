@@ -15,7 +15,7 @@ from __future__ import annotations
 from functools import partial
 
 from torchrl_ood.detectors.classical import GaussianDetector, GMMDetector, IsolationForestDetector, KNNDetector
-from torchrl_ood.detectors.sequence import LSTMDetector, RIQNDetector
+from torchrl_ood.detectors.recurrent import LSTMDetector, RIQNDetector
 
 BASELINES = {
     "GAUSSIAN": partial(GaussianDetector),

@@ -54,11 +54,11 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_ood.checkpoint import atomic_writer
-from torchrl_ood.data import Transitions, read_transitions, split_by_episode
+from torchrl_ood.data import Transitions, episode_steps, read_transitions, split_by_episode
 from torchrl_ood.detectors.base import OODDetector
 from torchrl_ood.detectors.classical import (FOREST_KEYS, average_path_length, forest_depth, forest_tensors,
                                              load_forest_tensors)
-from torchrl_ood.detectors.sequential import SequentialDetector, episode_steps
+from torchrl_ood.detectors.sequential import SequentialDetector
 
 FEATURE_SETS = ("tsfresh", "catch22")
 

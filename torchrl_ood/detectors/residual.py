@@ -24,7 +24,7 @@ heavy-tailed, so theory does not say how far each statistic strays in a nominal 
 median, over the nominal episodes, of its episode maximum, so that every statistic reaches about 1 in a typical
 nominal episode and none dominates the alarm by its tail alone. The score is the largest of them: it is high
 when any signed residual statistic, at any time scale, leaves its nominal range. The threshold comes from
-:class:`~torchrl_ood.detectors.episodic.EpisodeCalibration` (per-episode false-alarm rate: the conformal order
+:class:`~torchrl_ood.detectors.episode_calibration.EpisodeCalibration` (per-episode false-alarm rate: the conformal order
 statistic of nominal episode maxima). Standardise and calibrate on *different* nominal episodes, neither used
 to train the ensemble: :func:`torchrl_ood.fit_monitor` does it.
 
@@ -71,12 +71,12 @@ from typing import Any, Sequence
 import torch
 from tensordict import TensorDictBase
 
-from torchrl_ood.data import Transitions, read_transitions
+from torchrl_ood.data import Transitions, episode_steps, read_transitions
 from torchrl_ood.detectors.base import NotFittedError, OODDetector, _sub_env_index
 from torchrl_ood.detectors.ensemble import gaussian_output
-from torchrl_ood.detectors.episodic import EpisodeCalibration
+from torchrl_ood.detectors.episode_calibration import EpisodeCalibration
 from torchrl_ood.detectors.pedm import PEDM
-from torchrl_ood.detectors.sequential import base_from_spec, base_spec, episode_steps
+from torchrl_ood.detectors.wrapped import BaseWrapper, base_spec, resolve_base
 
 FEATURES = ("magnitude", "motion", "action", "offset")
 ALPHAS = (1.0, 0.3, 0.1, 0.03, 0.01)
@@ -87,7 +87,7 @@ _TINY = 1e-6
 MAX_INPUT_Z = 1e6
 
 
-class ResidualDetector(EpisodeCalibration, OODDetector):
+class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
     """Multi-scale EWMAs of standardised signed residual features of a fitted PEDM (see the module docstring).
 
     Args:
@@ -112,12 +112,7 @@ class ResidualDetector(EpisodeCalibration, OODDetector):
 
     def __init__(self, base: PEDM | dict, alphas: Sequence[float] = ALPHAS, features: Sequence[str] = FEATURES,
                  clip: float | None = 2.0):
-        pending_dims = None
-        if isinstance(base, dict):
-            base, pending_dims = base_from_spec(base)
-        if not isinstance(base, PEDM):
-            raise TypeError(f"base must be a fitted PEDM (its ensemble predicts the residual), got "
-                            f"{type(base).__name__}")
+        base, pending_dims = resolve_base(base, PEDM, "a fitted PEDM (its ensemble predicts the residual)")
         super().__init__(base.observation_key, base.action_key, base.next_observation_key, base.score_key)
         alphas = [float(a) for a in alphas]
         if not alphas or not all(0.0 < a <= 1.0 for a in alphas):
@@ -388,7 +383,7 @@ class ResidualDetector(EpisodeCalibration, OODDetector):
 
     # ----------------------------------------------------------------------------------------- persistence
     def _state_tensors(self) -> dict[str, torch.Tensor]:
-        tensors = {f"base.{name}": t for name, t in self.base._state_tensors().items()}
+        tensors = self._base_state_tensors()
         tensors["standardisation"] = torch.stack([self.feature_mean_, self.feature_std_])
         tensors["statistic_scale"] = self.statistic_scale_
         if self.offset_rms_ is not None:
@@ -396,14 +391,12 @@ class ResidualDetector(EpisodeCalibration, OODDetector):
         return tensors
 
     def _load_state_tensors(self, tensors: dict[str, torch.Tensor]) -> None:
-        if self._pending_base_dims is not None:
-            self.base.observation_dim_, self.base.action_dim_ = self._pending_base_dims
+        self._restore_base_dims()
         self._check_header(tensors)
-        self.base._load_state_tensors({k[len("base."):]: v for k, v in tensors.items() if k.startswith("base.")})
+        self._load_base_state_tensors(tensors)
         self.feature_mean_, self.feature_std_ = tensors["standardisation"].double().unbind(0)
         self.statistic_scale_ = tensors["statistic_scale"].float()
         self.offset_rms_ = tensors.get("offset_rms")
-        self._pending_base_dims = None
 
     def _check_header(self, tensors: dict[str, torch.Tensor]) -> None:
         """``ValueError`` naming the first tensor whose shape disagrees with the parameters (``features``,

@@ -65,15 +65,16 @@ from typing import Any
 
 import torch
 
-from torchrl_ood.data import Transitions
-from torchrl_ood.detectors.base import NotFittedError, OODDetector, StepScorer, check_threshold
-from torchrl_ood.detectors.episodic import EpisodeCalibration
+from torchrl_ood.data import Transitions, episode_steps
+from torchrl_ood.detectors.base import NotFittedError, OODDetector, StepScorer
+from torchrl_ood.detectors.episode_calibration import EpisodeCalibration
+from torchrl_ood.detectors.wrapped import BaseWrapper, base_spec, resolve_base
 
 STATISTICS = ("cusum", "ewma", "window")
 STANDARDISATIONS = ("global", "step")
 
 
-class SequentialDetector(EpisodeCalibration, OODDetector):
+class SequentialDetector(BaseWrapper, EpisodeCalibration, OODDetector):
     """CUSUM / EWMA / sliding-window mean over a fitted per-step detector's standardised log-scores.
 
     Args:
@@ -101,11 +102,7 @@ class SequentialDetector(EpisodeCalibration, OODDetector):
 
     def __init__(self, base: OODDetector | dict, statistic: str = "cusum", drift: float = 0.5, alpha: float = 0.1,
                  window: int = 10, log_scores: bool = True, eps: float = 1e-8, standardise: str = "global"):
-        pending_dims = None
-        if isinstance(base, dict):
-            base, pending_dims = base_from_spec(base)
-        if not isinstance(base, OODDetector):
-            raise TypeError(f"base must be a per-step OODDetector (PEDM or a baseline), got {type(base).__name__}")
+        base, pending_dims = resolve_base(base, OODDetector, "a per-step OODDetector (PEDM or a baseline)")
         super().__init__(base.observation_key, base.action_key, base.next_observation_key, base.score_key)
         if statistic not in STATISTICS:
             raise ValueError(f"unknown statistic {statistic!r}; valid: {', '.join(STATISTICS)}")
@@ -235,43 +232,11 @@ class SequentialDetector(EpisodeCalibration, OODDetector):
 
     # ----------------------------------------------------------------------------------------- persistence
     def _state_tensors(self) -> dict[str, torch.Tensor]:
-        tensors = {f"base.{name}": t for name, t in self.base._state_tensors().items()}
+        tensors = self._base_state_tensors()
         tensors["standardisation"] = torch.stack([self.location_, self.scale_])
         return tensors
 
     def _load_state_tensors(self, tensors: dict[str, torch.Tensor]) -> None:
-        if self._pending_base_dims is not None:
-            self.base.observation_dim_, self.base.action_dim_ = self._pending_base_dims
-        self.base._load_state_tensors({k[len("base."):]: v for k, v in tensors.items() if k.startswith("base.")})
+        self._restore_base_dims()
+        self._load_base_state_tensors(tensors)
         self.location_, self.scale_ = tensors["standardisation"].double().unbind(0)
-        self._pending_base_dims = None
-
-
-def episode_steps(episode: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Each row's episode as 0..E-1 and its step within that episode (the episode's rows are in time order)."""
-    _, episode = torch.unique(episode, return_inverse=True)
-    order = torch.argsort(episode, stable=True)
-    lengths = torch.bincount(episode)
-    starts = lengths.cumsum(0) - lengths
-    step = torch.empty_like(episode)
-    step[order] = torch.arange(len(order)) - starts[episode[order]]
-    return episode, step
-
-
-def base_spec(base: OODDetector) -> dict:
-    """A wrapped base detector as JSON-friendly metadata (class, parameters, dims, threshold), for checkpoints."""
-    return {"class": type(base).__name__, "params": base.get_params(), "observation_dim": base.observation_dim_,
-            "action_dim": base.action_dim_, "threshold": base.threshold_, "calibration": base.calibration_}
-
-
-def base_from_spec(spec: dict) -> tuple[OODDetector, tuple[int, int] | None]:
-    """The (unweighted) base detector described by ``spec`` and its fitted dims, restored by ``_load_state_tensors``."""
-    try:
-        klass = OODDetector._registry[spec["class"]]
-        base = klass(**spec["params"])
-    except KeyError as e:
-        raise ValueError(f"base spec lacks {e} or names an unknown detector class; known: "
-                         f"{sorted(OODDetector._registry)}") from None
-    base.threshold_, base.calibration_ = check_threshold(spec.get("threshold")), spec.get("calibration")
-    dims = spec.get("observation_dim"), spec.get("action_dim")
-    return base, (None if None in dims else (int(dims[0]), int(dims[1])))

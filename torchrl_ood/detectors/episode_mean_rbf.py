@@ -18,7 +18,7 @@ D) per step.
 Example:
     >>> import torch
     >>> from tensordict import TensorDict
-    >>> from torchrl_ood.detectors.episode_summary import EpisodeMeanRBF
+    >>> from torchrl_ood.detectors.episode_mean_rbf import EpisodeMeanRBF
     >>> obs = torch.randn(8, 40, 3)
     >>> td = TensorDict({"observation": obs, "action": torch.zeros(8, 40, 1), "next": {"observation": obs}}, [8, 40])
     >>> det = EpisodeMeanRBF.fit(td)
@@ -30,9 +30,8 @@ from __future__ import annotations
 
 import torch
 
-from torchrl_ood.data import Transitions
+from torchrl_ood.data import Transitions, episode_steps
 from torchrl_ood.detectors.base import OODDetector
-from torchrl_ood.detectors.sequential import episode_steps
 
 _FITTED = ("center_", "scale_", "location_", "spread_", "bank_", "bandwidth_", "term_means_")
 
@@ -50,7 +49,7 @@ class EpisodeMeanRBF(OODDetector):
 
     Example:
         >>> import torch
-        >>> from torchrl_ood.detectors.episode_summary import EpisodeMeanRBF
+        >>> from torchrl_ood.detectors.episode_mean_rbf import EpisodeMeanRBF
         >>> EpisodeMeanRBF(bank_size=64).bank_size
         64
     """

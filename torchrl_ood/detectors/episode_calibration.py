@@ -8,7 +8,7 @@ horizon), the probability that its score ever exceeds the threshold is then at m
 "conformal" form of the (1 - target)-quantile). This needs n >= 1/target - 1 episodes (19 for 5 %).
 
 Example:
-    >>> from torchrl_ood.detectors.episodic import conformal_rank, required_episodes
+    >>> from torchrl_ood.detectors.episode_calibration import conformal_rank, required_episodes
     >>> required_episodes(0.05), conformal_rank(20, 0.05), conformal_rank(40, 0.05)
     (19, 20, 39)
 """
@@ -31,7 +31,7 @@ def probability(name: str, value) -> float:
 
     Example:
         >>> import numpy as np
-        >>> from torchrl_ood.detectors.episodic import probability
+        >>> from torchrl_ood.detectors.episode_calibration import probability
         >>> probability("false_alarm_rate", np.float32(0.25))
         0.25
     """
@@ -62,7 +62,7 @@ class EpisodeCalibration:
 
     Example:
         >>> from torchrl_ood import SequentialDetector
-        >>> from torchrl_ood.detectors.episodic import EpisodeCalibration
+        >>> from torchrl_ood.detectors.episode_calibration import EpisodeCalibration
         >>> issubclass(SequentialDetector, EpisodeCalibration)
         True
     """
