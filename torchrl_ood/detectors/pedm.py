@@ -25,7 +25,8 @@ import torch
 from torchrl_ood.data import Transitions, split_by_episode
 from torchrl_ood.detectors.base import OODDetector, StepScorer
 from torchrl_ood.detectors.ensemble import GaussianEnsemble
-from torchrl_ood.detectors.pedm_step import BACKENDS, numpy_step_scorer, torch_step_scorer
+from torchrl_ood.detectors.pedm_step import BACKENDS, StepTensors, check_numpy_backend, numpy_step_scorer, \
+    torch_step_scorer
 from torchrl_ood.detectors.training import fit_device, standardisation, train_epochs
 from torchrl_ood.scores import AGGREGATIONS, SCORES, aggregate, mixture_nll, particle_bank, particle_errors, \
     predictive_variance, pvalue_score
@@ -143,7 +144,7 @@ class PEDM(OODDetector):
     def _targets(self, data: Transitions) -> torch.Tensor:
         return (data.next_observation - data.observation - self.delta_mean) / self.delta_std
 
-    def _inference_tensors(self) -> tuple[tuple[torch.Tensor, torch.Tensor], torch.Tensor]:
+    def inference_tensors(self) -> tuple[tuple[torch.Tensor, torch.Tensor], torch.Tensor]:
         """First-layer (weight, bias) with the input z-scoring folded in, and the particle bank of the noise.
 
         Scoring runs once per env step, where every small op counts: folding saves the normalisation, the bank
@@ -167,7 +168,7 @@ class PEDM(OODDetector):
 
     def predict_delta(self, data: Transitions) -> tuple[torch.Tensor, torch.Tensor]:
         """Members' predicted mean and variance of the normalised state change: [B, N, Ds] each."""
-        return self._predict(data, self._inference_tensors()[0])
+        return self._predict(data, self.inference_tensors()[0])
 
     # ----------------------------------------------------------------------------------------- fitting
     def _fit(self, train: Transitions, validation: Transitions | None) -> None:
@@ -217,7 +218,7 @@ class PEDM(OODDetector):
     # ----------------------------------------------------------------------------------------- scoring
     def particle_errors(self, data: Transitions) -> torch.Tensor:
         """Per-particle squared errors [B, N, K] (eq. 5), e.g. to plot the paper's Fig. 1."""
-        first_layer, bank = self._inference_tensors()
+        first_layer, bank = self.inference_tensors()
         mean, var = self._predict(data, first_layer)
         return particle_errors(mean, var, self._targets(data), bank)
 
@@ -231,7 +232,7 @@ class PEDM(OODDetector):
         return mixture_nll if self.scoring == "pdf" else pvalue_score
 
     def _score_chunk(self, data: Transitions) -> torch.Tensor:
-        first_layer, bank = self._inference_tensors()
+        first_layer, bank = self.inference_tensors()
         mean, var = self._predict(data, first_layer)
         return self._score_function(bank)(mean, var, self._targets(data))
 
@@ -249,8 +250,14 @@ class PEDM(OODDetector):
         self._require_fitted()
         if backend not in BACKENDS:
             raise ValueError(f"unknown step-scorer backend {backend!r}; valid: {', '.join(BACKENDS)}")
-        builder = torch_step_scorer if backend == "torch" else numpy_step_scorer
-        return builder(self, torch.Size(batch_shape))
+        if backend == "numpy":
+            check_numpy_backend(self.scoring, self.aggregation, self.device)
+        first_layer, bank = self.inference_tensors()
+        tensors = StepTensors.of(self.net, first_layer, bank, self.delta_mean, self.delta_std, self.probabilistic)
+        batch = torch.Size(batch_shape)
+        if backend == "torch":
+            return torch_step_scorer(tensors, self._score_function(tensors.bank), batch)
+        return numpy_step_scorer(tensors, batch, self.scoring, self.aggregation)
 
     # ----------------------------------------------------------------------------------------- persistence
     def _load_state_tensors(self, tensors):

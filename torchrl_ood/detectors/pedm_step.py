@@ -27,22 +27,33 @@ Example:
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, NamedTuple
+from typing import Callable, NamedTuple
 
 import numpy as np
 import torch
 from torch.nn import functional as F
 
-from torchrl_ood.detectors.ensemble import gaussian_output
+from torchrl_ood.detectors.ensemble import GaussianEnsemble, gaussian_output
 
-if TYPE_CHECKING:  # (PEDM imports this module)
-    from torchrl_ood.detectors.pedm import PEDM
+__all__ = ["BACKENDS", "StepTensors", "check_numpy_backend", "numpy_step_scorer", "torch_step_scorer"]
 
 BACKENDS = ("torch", "numpy")
 NUMPY_AGGREGATIONS = {"min": np.min, "mean": np.mean, "max": np.max}
 
 
-class _Prepared(NamedTuple):
+class StepTensors(NamedTuple):
+    """What a step scorer computes with, prepared once per scorer by :meth:`StepTensors.of`.
+
+    Example:
+        >>> import torch
+        >>> from torchrl_ood.detectors.ensemble import GaussianEnsemble
+        >>> net = GaussianEnsemble(in_dim=4, out_dim=3, hidden=(8,), members=2)
+        >>> first = (net.hidden[0].weight, net.hidden[0].bias)
+        >>> t = StepTensors.of(net, first, torch.zeros(2, 6, 5), torch.zeros(3), torch.ones(3), probabilistic=True)
+        >>> t.flat_weight.shape, t.members, t.out_dim
+        (torch.Size([4, 16]), 2, 3)
+    """
+
     flat_weight: torch.Tensor  # [in, B*H]: every member's first layer, input normalisation folded in
     flat_bias: torch.Tensor  # [B*H]
     rest: list[tuple[torch.Tensor, torch.Tensor]]  # (weight [B, in, out], bias [B, 1, out]) of the further layers
@@ -51,24 +62,35 @@ class _Prepared(NamedTuple):
     delta_std: torch.Tensor
     bank: torch.Tensor  # the sampling score's noise bank [B, 2D, K]
 
+    @classmethod
+    def of(cls, net: GaussianEnsemble, first_layer: tuple[torch.Tensor, torch.Tensor], bank: torch.Tensor,
+           delta_mean: torch.Tensor, delta_std: torch.Tensor, probabilistic: bool) -> StepTensors:
+        """From the ensemble, its first layer with the input z-scoring folded in (weight [B, in, H], bias
+        [B, 1, H]), the noise bank and the state change's standardisation (``PEDM.inference_tensors`` gives the
+        first two)."""
+        weight, bias = first_layer
+        with torch.no_grad():
+            members, width = weight.shape[0], weight.shape[-1]
+            return cls(weight.permute(1, 0, 2).reshape(weight.shape[1], members * width),
+                       bias.reshape(members * width),
+                       [(layer.weight.detach(), layer.bias.detach()) for layer in net.layers[1:]],
+                       (net.max_logvar.detach(), net.min_logvar.detach()) if probabilistic else None,
+                       delta_mean.clone(), delta_std.clone(), bank)
 
-def _prepare(pedm: PEDM) -> _Prepared:
-    net = pedm.net
-    with torch.no_grad():
-        (weight, bias), bank = pedm._inference_tensors()  # [B, in, H], [B, 1, H]
-        members, width = weight.shape[0], weight.shape[-1]
-        return _Prepared(weight.permute(1, 0, 2).reshape(weight.shape[1], members * width),
-                         bias.reshape(members * width),
-                         [(layer.weight.detach(), layer.bias.detach()) for layer in net.layers[1:]],
-                         (net.max_logvar.detach(), net.min_logvar.detach()) if pedm.probabilistic else None,
-                         pedm.delta_mean.clone(), pedm.delta_std.clone(), bank)
+    @property
+    def members(self) -> int:
+        return self.rest[-1][0].shape[0]
+
+    @property
+    def out_dim(self) -> int:
+        return self.delta_mean.numel()
 
 
-def torch_step_scorer(pedm: PEDM, batch: torch.Size):
-    """The ``"torch"`` backend (see the module docstring)."""
-    p = _prepare(pedm)
-    n, members, width, out_dim = batch.numel(), pedm.members, p.flat_bias.numel() // pedm.members, pedm.observation_dim_
-    score = pedm._score_function(p.bank)
+def torch_step_scorer(p: StepTensors, score: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor],
+                      batch: torch.Size):
+    """The ``"torch"`` backend (see the module docstring); ``score(mean, var, target) -> [N]`` is the detector's."""
+    n, members, out_dim = batch.numel(), p.members, p.out_dim
+    width = p.flat_bias.numel() // members
     if not batch:  # a single env: s, a, s' are vectors
         weight_t = p.flat_weight.t().contiguous()
 
@@ -89,22 +111,26 @@ def torch_step_scorer(pedm: PEDM, batch: torch.Size):
     return step
 
 
-def numpy_step_scorer(pedm: PEDM, batch: torch.Size):
-    """The ``"numpy"`` backend (see the module docstring): CPU only, sampling (min / mean / max) or variance."""
-    sampling = pedm.scoring == "sampling"
-    if pedm.device.type != "cpu" or not (sampling and pedm.aggregation in NUMPY_AGGREGATIONS
-                                         or pedm.scoring == "variance"):
+def check_numpy_backend(scoring: str, aggregation: str, device: torch.device) -> None:
+    """``ValueError`` unless the ``"numpy"`` backend computes this score: CPU, sampling (min / mean / max) or
+    variance."""
+    if device.type != "cpu" or not (scoring == "sampling" and aggregation in NUMPY_AGGREGATIONS
+                                    or scoring == "variance"):
         raise ValueError("the numpy step scorer needs a CPU PEDM with scoring='sampling' (aggregation min, mean "
-                         f"or max) or 'variance'; got scoring={pedm.scoring!r}, aggregation={pedm.aggregation!r} "
-                         f"on {pedm.device}: use backend='torch'")
-    p = _prepare(pedm)
-    n, members, out_dim = batch.numel(), pedm.members, pedm.observation_dim_
+                         f"or max) or 'variance'; got scoring={scoring!r}, aggregation={aggregation!r} "
+                         f"on {device}: use backend='torch'")
+
+
+def numpy_step_scorer(p: StepTensors, batch: torch.Size, scoring: str, aggregation: str):
+    """The ``"numpy"`` backend (see the module docstring), for a score :func:`check_numpy_backend` accepts."""
+    sampling = scoring == "sampling"
+    n, members, out_dim = batch.numel(), p.members, p.out_dim
     width = p.flat_bias.numel() // members
     flat_weight_t, flat_weight, flat_bias = p.flat_weight.t().contiguous().numpy(), p.flat_weight.numpy(), p.flat_bias.numpy()
     rest = [(w.numpy(), b.numpy()) for w, b in p.rest]
     bounds = None if p.bounds is None else tuple(b.numpy() for b in p.bounds)
     delta_mean, delta_std, bank = p.delta_mean.numpy(), p.delta_std.numpy(), p.bank.numpy()
-    reduce, shape = NUMPY_AGGREGATIONS.get(pedm.aggregation), tuple(batch)
+    reduce, shape = NUMPY_AGGREGATIONS.get(aggregation), tuple(batch)
     from scipy.special import expit  # SciPy loads with the numpy backend only, once per scorer: import cost, issue 18
 
     def forward(observation, action):

@@ -162,7 +162,7 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
         own rounding of the result.
         """
         b = self.base
-        (weight, bias), _ = b._inference_tensors()
+        (weight, bias), _ = b.inference_tensors()
         layers, net = b.net.layers[1:], b.net
         sources = (weight, bias, *(t for layer in layers for t in (layer.weight, layer.bias)), net.max_logvar,
                    net.min_logvar)
