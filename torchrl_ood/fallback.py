@@ -60,11 +60,13 @@ from __future__ import annotations
 
 from typing import Callable
 
+import mujoco
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.envs import EnvBase
+from torchrl.envs import Compose, EnvBase, InitTracker, TransformedEnv
 
+from torchrl_ood.transforms.ood import OODTransform
 from torchrl_ood.transforms.perturbations import mujoco_physics
 
 MODES = ("immediate", "latch", "hysteresis")
@@ -214,8 +216,6 @@ class DampingFallback(TensorDictModuleBase):
     def __init__(self, env: EnvBase, gain: float = 0.1, velocity_index=None, observation_key="observation",
                  action_key="action"):
         super().__init__()
-        import mujoco
-
         self.action_spec = _action_spec_of(env, action_key)
         self.gain = float(gain)
         self.action_key, self.observation_key = action_key, observation_key
@@ -455,10 +455,6 @@ def protect(env: EnvBase, detector, policy, fallback=None, mode: str = "latch",
         >>> env.rollout(50, guarded, break_when_any_done=False)["fallback_active"].shape
         torch.Size([50, 1])
     """
-    from torchrl.envs import Compose, InitTracker, TransformedEnv
-
-    from torchrl_ood.transforms.ood import OODTransform
-
     env = TransformedEnv(env, Compose(OODTransform(detector), InitTracker()), auto_unwrap=False)
     if fallback_kwargs and not isinstance(fallback, str):
         raise TypeError(f"fallback_kwargs configure a stock fallback given by name ({', '.join(FALLBACKS)}); "

@@ -51,6 +51,8 @@ from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 
 from torchrl_ood import metrics
 from torchrl_ood.detectors.base import OODDetector
+from torchrl_ood.detectors.pedm import PEDM
+from torchrl_ood.envs import get_task, list_scenarios, make_env
 from torchrl_ood.evaluation import collect_episodes, run_episode, split_episodes
 from torchrl_ood.fallback import protect
 from torchrl_ood.transforms import InjectionSchedule
@@ -66,9 +68,6 @@ def pedm_refitter(task: str, validation_episodes: int = 1, rule: str = "max", ma
         >>> callable(fit)
         True
     """
-    from torchrl_ood.detectors.pedm import PEDM
-    from torchrl_ood.envs import get_task
-
     kwargs = {**get_task(task).pedm_kwargs(), "progress": False, "max_epochs": max_epochs, **pedm_kwargs}
 
     def fit(nominal: TensorDictBase) -> OODDetector:
@@ -152,8 +151,6 @@ class OODEvalHook:
         if every_n_frames < 1 or episodes < 1:
             raise ValueError(f"every_n_frames and episodes must be >= 1, got {every_n_frames}, {episodes}")
         if task is not None:
-            from torchrl_ood.envs import get_task, list_scenarios, make_env
-
             horizon = get_task(task).horizon
             if scenarios is None:
                 scenarios = [s.scenario for s in list_scenarios(task, severity=severity)]

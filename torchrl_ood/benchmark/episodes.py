@@ -32,6 +32,7 @@ from torchrl_ood.benchmark.store import RunStore
 from torchrl_ood.demo import resolve_policy
 from torchrl_ood.envs import get_task, make_env
 from torchrl_ood.evaluation import run_episodes_batched
+from torchrl_ood.trainers.loader import POLICY_DIR
 from torchrl_ood.transforms.perturbations import InjectionSchedule
 
 NOMINAL_FIT, NOMINAL_TEST = "nominal-fit", "nominal"
@@ -88,8 +89,6 @@ def policy_fingerprint(task: str, policy: str) -> str:
     if policy == "random":
         return "random"
     if policy == "shipped":
-        from torchrl_ood.trainers.loader import POLICY_DIR
-
         policy = POLICY_DIR / f"{task}.safetensors"
     return hashlib.sha256(Path(policy).read_bytes()).hexdigest()
 

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 from torchrl_ood.benchmark.config import BenchmarkConfig
+from torchrl_ood.detectors import BASELINES
 from torchrl_ood.detectors.base import OODDetector
 from torchrl_ood.detectors.pedm import PEDM
 from torchrl_ood.envs import get_task
@@ -112,8 +113,6 @@ def _baseline_factory(name: str, make) -> Factory:
 
 def _register_baselines() -> None:
     """Entries for the paper's baselines (``torchrl_ood.detectors.BASELINES``: name -> keyword factory)."""
-    from torchrl_ood.detectors import BASELINES
-
     for name, make in BASELINES.items():
         register_detector(name, _baseline_factory(name, make))
 

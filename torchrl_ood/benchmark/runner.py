@@ -64,7 +64,7 @@ def run_jobs(func: Callable, jobs: Sequence[tuple], workers: int = 1, ray_addres
 
 def _run_ray(func: Callable, jobs: Sequence[tuple], address: str, desc: str, progress: bool) -> list:
     try:
-        import ray
+        import ray  # optional extra torchrl-ood[ray]: imported only for --ray-address
     except ImportError:
         raise RuntimeError("--ray-address needs Ray: pip install 'torchrl-ood[ray]'") from None
     if not ray.is_initialized():

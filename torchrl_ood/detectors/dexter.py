@@ -83,7 +83,7 @@ def window_features(windows: np.ndarray, features: str = "tsfresh") -> np.ndarra
         values = [pycatch22.catch22_all(series.tolist(), catch24=True)["values"]
                   for series in windows.transpose(0, 2, 1).reshape(n * d, w)]
         return np.asarray(values, dtype=np.float64).reshape(n, d, -1)
-    import pandas as pd
+    import pandas as pd  # tsfresh's input format; installed with tsfresh (the dexter extra)
     from tsfresh import extract_features  # optional extra torchrl-ood[dexter]: a heavy import, done on first use
     from tsfresh.feature_extraction import EfficientFCParameters
 
