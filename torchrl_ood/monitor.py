@@ -49,7 +49,7 @@ from tensordict import TensorDictBase
 
 from torchrl_ood.data import episode_ids, read_transitions
 from torchrl_ood.detectors import PEDM, ResidualDetector
-from torchrl_ood.detectors.base import _check_options, _init_param_names
+from torchrl_ood.detectors.base import check_options, init_param_names
 from torchrl_ood.detectors.episode_calibration import EPISODE_RULE, probability, required_episodes
 from torchrl_ood.detectors.residual import FEATURES
 from torchrl_ood.envs import get_task
@@ -94,7 +94,7 @@ def fit_monitor(nominal_train: TensorDictBase | None, nominal_calibration: Tenso
         raise ValueError("fit_monitor needs nominal_train episodes to fit the PEDM, or a fitted base=")
     options = {**(get_task(task).pedm_kwargs() if task else {}), "seed": seed, "progress": progress, **pedm_options}
     if base is None:  # a misspelt or invalid PEDM option fails here, before anything is trained
-        _check_options(PEDM, options, _init_param_names(PEDM), _init_param_names(PEDM))
+        check_options(PEDM, options, init_param_names(PEDM), init_param_names(PEDM))
     unfitted = base if base is not None else PEDM(**options)
     ResidualDetector(unfitted, alphas=alphas, features=features)  # refuses bad alphas / features likewise
     _check_inputs(unfitted, None if base is not None else nominal_train, nominal_calibration)

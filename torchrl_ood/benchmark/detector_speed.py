@@ -41,7 +41,7 @@ from torchrl.data import Unbounded
 from torchrl.envs import SerialEnv, Transform
 
 from torchrl_ood.data import Transitions
-from torchrl_ood.detectors.base import OODDetector, _init_param_names
+from torchrl_ood.detectors.base import OODDetector, init_param_names
 from torchrl_ood.detectors.ensemble import GaussianEnsemble
 from torchrl_ood.detectors.pedm import PEDM
 from torchrl_ood.detectors.pedm_step import BACKENDS
@@ -149,7 +149,7 @@ def fit_registered(name: str) -> OODDetector:
     klass = OODDetector._registry.get(name)
     if klass is None:
         raise ValueError(f"unknown detector {name!r}; registered: {', '.join(sorted(OODDetector._registry))}")
-    params = _init_param_names(klass)
+    params = init_param_names(klass)
     quick = {k: v for k, v in {"max_epochs": 1, "progress": False}.items() if k in params}
     if "base" in params:  # a detector built on another one (ResidualDetector, SequentialDetector): the paper's PEDM
         quick["base"] = _random_detector()

@@ -58,8 +58,13 @@ SCORE_TOLERANCE: dict[str, float] = {"rtol": 1e-5, "atol": 1e-5}
 
 
 @functools.lru_cache(maxsize=16)
-def _sub_env_index(n: int) -> torch.Tensor:
-    """``arange(n)``, the ``episode`` of one step of n sub-envs, built once per n (online scoring is per step)."""
+def sub_env_index(n: int) -> torch.Tensor:
+    """``arange(n)``, the ``episode`` of one step of n sub-envs, built once per n (online scoring is per step).
+
+    Example:
+        >>> sub_env_index(3).tolist()
+        [0, 1, 2]
+    """
     return torch.arange(n)
 
 
@@ -105,13 +110,27 @@ def _init_parameters(cls) -> list[inspect.Parameter]:
     return list(found.values())
 
 
-def _init_param_names(cls) -> list[str]:
-    """Names of :func:`_init_parameters`."""
+def init_param_names(cls) -> list[str]:
+    """Names of the constructor parameters of detector class ``cls`` (with those its ``**kwargs`` pass on).
+
+    Example:
+        >>> from torchrl_ood import SequentialDetector
+        >>> init_param_names(SequentialDetector)[:3]
+        ['base', 'statistic', 'drift']
+    """
     return [p.name for p in _init_parameters(cls)]
 
 
-def _check_options(cls, given, allowed: list[str], known: list[str], note: str = "") -> None:
-    """Raise ``TypeError`` naming the first option of ``given`` not in ``allowed`` and the closest ``known`` one."""
+def check_options(cls, given, allowed: list[str], known: list[str], note: str = "") -> None:
+    """Raise ``TypeError`` naming the first option of ``given`` not in ``allowed`` and the closest ``known`` one.
+
+    Example:
+        >>> from torchrl_ood import PEDM
+        >>> check_options(PEDM, {"member": 3}, ["members"], ["members"])
+        Traceback (most recent call last):
+        ...
+        TypeError: PEDM.fit() got an unexpected keyword argument 'member'; did you mean 'members'? (valid: members)
+    """
     bad = [k for k in given if k not in allowed]
     if bad:
         close = [] if bad[0] in known else difflib.get_close_matches(bad[0], known, n=1)
@@ -140,7 +159,7 @@ class _FitMethod:
 
             @functools.wraps(func)
             def fit_instance(transitions, *args, **kwargs):
-                _check_options(cls, kwargs, fit_params, fit_params + _init_param_names(cls),
+                check_options(cls, kwargs, fit_params, fit_params + init_param_names(cls),
                                f"; constructor options go to {cls.__name__}(...) or {cls.__name__}.fit(data, ...)")
                 return func(instance, transitions, *args, **kwargs)
 
@@ -152,7 +171,7 @@ class _FitMethod:
 
         @functools.wraps(func)
         def build_and_fit(transitions, *args, **kwargs):
-            _check_options(owner, kwargs, fit_params + names, fit_params + names)
+            check_options(owner, kwargs, fit_params + names, fit_params + names)
             init_kwargs = {k: kwargs.pop(k) for k in list(kwargs) if k in names}
             return func(owner(**init_kwargs), transitions, *args, **kwargs)
 
@@ -215,7 +234,7 @@ class OODDetector(TensorDictModuleBase):
     # ----------------------------------------------------------------------------------------- parameters
     def get_params(self) -> dict[str, Any]:
         """Constructor arguments of this detector (scikit-learn convention), JSON-friendly."""
-        return {name: getattr(self, name) for name in _init_param_names(type(self))}
+        return {name: getattr(self, name) for name in init_param_names(type(self))}
 
     @property
     def is_fitted(self) -> bool:
@@ -356,7 +375,7 @@ class OODDetector(TensorDictModuleBase):
         batch = observation.shape[:-1]
         n = batch.numel()
         data = Transitions(observation.reshape(n, -1).float(), action.reshape(n, -1).float(),
-                           next_observation.reshape(n, -1).float(), _sub_env_index(n))
+                           next_observation.reshape(n, -1).float(), sub_env_index(n))
         data, finite = self._finite_inputs(data)
         with torch.no_grad():
             scores, state = self._score_step(data, state)
@@ -382,7 +401,7 @@ class OODDetector(TensorDictModuleBase):
             return self.score_step
         batch = torch.Size(batch_shape)
         n = batch.numel()
-        episode, score_step = _sub_env_index(n), self._score_step
+        episode, score_step = sub_env_index(n), self._score_step
 
         def step(observation, action, next_observation, state=None):
             data = Transitions(observation.reshape(n, -1), action.reshape(n, -1), next_observation.reshape(n, -1),

@@ -72,7 +72,7 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_ood.data import Transitions, episode_steps, read_transitions
-from torchrl_ood.detectors.base import NotFittedError, OODDetector, _sub_env_index
+from torchrl_ood.detectors.base import NotFittedError, OODDetector, sub_env_index
 from torchrl_ood.detectors.ensemble import gaussian_output
 from torchrl_ood.detectors.episode_calibration import EpisodeCalibration
 from torchrl_ood.detectors.pedm import PEDM
@@ -377,7 +377,7 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
             state = self.init_state(batch)
         n = batch.numel()
         data = Transitions(observation.reshape(n, -1).float(), action.reshape(n, -1).float(),
-                           next_observation.reshape(n, -1).float(), _sub_env_index(n))
+                           next_observation.reshape(n, -1).float(), sub_env_index(n))
         state = self._advance(state.reshape(n, *state.shape[-2:]), self._features(data))
         return self._guard_scores(self._score_of(state), None).reshape(batch), state.reshape(*batch, *state.shape[-2:])
 
