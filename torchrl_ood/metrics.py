@@ -22,7 +22,7 @@ import torch
 def _sklearn():
     """``sklearn.metrics``, imported on first use: scikit-learn (with SciPy and pandas) costs about a second, and
     ``import torchrl_ood`` must not pay it (issue 18)."""
-    import sklearn.metrics
+    import sklearn.metrics  # scikit-learn on first use (see above)
 
     return sklearn.metrics
 

@@ -59,12 +59,7 @@ SCORE_TOLERANCE: dict[str, float] = {"rtol": 1e-5, "atol": 1e-5}
 
 @functools.lru_cache(maxsize=16)
 def sub_env_index(n: int) -> torch.Tensor:
-    """``arange(n)``, the ``episode`` of one step of n sub-envs, built once per n (online scoring is per step).
-
-    Example:
-        >>> sub_env_index(3).tolist()
-        [0, 1, 2]
-    """
+    """``arange(n)``, the ``episode`` of one step of n sub-envs, built once per n (online scoring is per step)."""
     return torch.arange(n)
 
 
@@ -125,11 +120,10 @@ def check_options(cls, given, allowed: list[str], known: list[str], note: str = 
     """Raise ``TypeError`` naming the first option of ``given`` not in ``allowed`` and the closest ``known`` one.
 
     Example:
-        >>> from torchrl_ood import PEDM
-        >>> check_options(PEDM, {"member": 3}, ["members"], ["members"])
+        >>> check_options(OODDetector, {"member": 3}, ["members"], ["members"])
         Traceback (most recent call last):
         ...
-        TypeError: PEDM.fit() got an unexpected keyword argument 'member'; did you mean 'members'? (valid: members)
+        TypeError: OODDetector.fit() got an unexpected keyword argument 'member'; did you mean 'members'? (valid: members)
     """
     bad = [k for k in given if k not in allowed]
     if bad:
