@@ -54,11 +54,11 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_ood.checkpoint import atomic_writer
-from torchrl_ood.data import Transitions, read_transitions, split_by_episode
+from torchrl_ood.data import Transitions, episode_steps, read_transitions, split_by_episode
 from torchrl_ood.detectors.base import OODDetector
 from torchrl_ood.detectors.classical import (FOREST_KEYS, average_path_length, forest_depth, forest_tensors,
                                              load_forest_tensors)
-from torchrl_ood.detectors.sequential import SequentialDetector, episode_steps
+from torchrl_ood.detectors.sequential import SequentialDetector
 
 FEATURE_SETS = ("tsfresh", "catch22")
 
@@ -83,7 +83,7 @@ def window_features(windows: np.ndarray, features: str = "tsfresh") -> np.ndarra
         values = [pycatch22.catch22_all(series.tolist(), catch24=True)["values"]
                   for series in windows.transpose(0, 2, 1).reshape(n * d, w)]
         return np.asarray(values, dtype=np.float64).reshape(n, d, -1)
-    import pandas as pd
+    import pandas as pd  # tsfresh's input format; installed with tsfresh (the dexter extra)
     from tsfresh import extract_features  # optional extra torchrl-ood[dexter]: a heavy import, done on first use
     from tsfresh.feature_extraction import EfficientFCParameters
 
