@@ -1,4 +1,4 @@
-"""Module and function sizes (issue 25): no module over 500 lines, no function over 80, in the whole package."""
+"""Module and function sizes: no module over 500 lines, no function over 80, in the whole package."""
 import ast
 from pathlib import Path
 
@@ -7,9 +7,6 @@ FOLDERS = ("torchrl_ood", "envs", "trainers")  # the installed package (pyprojec
 MAX_MODULE_LINES = 500
 MAX_FUNCTION_LINES = 80
 
-# TEMPORARY (issue 25): what the apps branch still has to split. Empty both after merging it.
-LONG_MODULES_PENDING = {"trainers/td3.py"}
-LONG_FUNCTIONS_PENDING = {"trainers/bench.py::plain_td3"}
 
 
 def _modules():
@@ -20,8 +17,7 @@ def _modules():
 
 def test_no_module_over_500_lines():
     long = {rel: n for rel, source in _modules() if (n := len(source.splitlines())) > MAX_MODULE_LINES}
-    assert not set(long) - LONG_MODULES_PENDING, f"modules over {MAX_MODULE_LINES} lines: {long}"
-    assert not LONG_MODULES_PENDING - set(long), "split already: remove from LONG_MODULES_PENDING"
+    assert not long, f"modules over {MAX_MODULE_LINES} lines: {long}"
 
 
 def test_no_function_over_80_lines():
@@ -32,5 +28,4 @@ def test_no_function_over_80_lines():
                 length = node.end_lineno - node.lineno + 1  # decorators excluded, docstring included
                 if length > MAX_FUNCTION_LINES:
                     long[f"{rel}::{node.name}"] = length
-    assert not set(long) - LONG_FUNCTIONS_PENDING, f"functions over {MAX_FUNCTION_LINES} lines: {long}"
-    assert not LONG_FUNCTIONS_PENDING - set(long), "split already: remove from LONG_FUNCTIONS_PENDING"
+    assert not long, f"functions over {MAX_FUNCTION_LINES} lines: {long}"

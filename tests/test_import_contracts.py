@@ -1,4 +1,4 @@
-"""The package's structure, checked (issue 25): the layer contract, no cycles, lazy imports only where they pay.
+"""The package's structure, checked: the layer contract, no cycles, lazy imports only where they pay.
 
 The contracts live in pyproject.toml (``[tool.importlinter]``) and run through ``.ci/lint_imports.py``, which lays
 the package out as installed (``envs/`` -> ``torchrl_ood/envs``, ``trainers/`` -> ``torchrl_ood/trainers``) so
@@ -21,14 +21,6 @@ _spec.loader.exec_module(lint_imports)
 # reason in a comment on its function's first local import.
 HEAVY_OPTIONAL = {"sklearn", "tsfresh", "pandas", "pycatch22", "scipy", "statsmodels", "mujoco", "ray"}
 
-# TEMPORARY (issue 25): modules the apps branch moves or splits, with their function-local imports of the package
-# (or of the standard library, for the command lines). Empty this set after merging it.
-LOCAL_IMPORTS_PENDING = {
-    "torchrl_ood/benchmark/cli.py", "torchrl_ood/detectors/bench_baselines.py", "torchrl_ood/detectors/bench_pedm.py",
-    "torchrl_ood/soak.py", "envs/scenarios.py", "envs/tasks.py", "trainers/__init__.py", "trainers/bench.py",
-    "trainers/config.py", "trainers/loader.py", "trainers/td3.py",
-}
-
 
 @pytest.fixture(scope="module")
 def layout(tmp_path_factory) -> Path:
@@ -47,8 +39,8 @@ def test_a_broken_contract_fails(tmp_path):
     layout = lint_imports.installed_layout(tmp_path)
     with open(layout / "torchrl_ood" / "detectors" / "base.py", "a") as f:
         f.write("\nimport torchrl_ood.benchmark.registry  # deliberate violation\n")
-    with open(layout / "torchrl_ood" / "envs" / "observation.py", "a") as f:
-        f.write("\nimport torchrl_ood.envs.safety  # deliberate cycle: safety -> tasks -> observation\n")
+    with open(layout / "torchrl_ood" / "envs" / "tasks.py", "a") as f:
+        f.write("\nimport torchrl_ood.envs.safety  # deliberate cycle: safety -> tasks -> safety\n")
     result = lint_imports.lint(layout)
     assert result.returncode != 0
     assert "torchrl_ood.detectors is not allowed to import torchrl_ood.benchmark" in result.stdout
@@ -64,11 +56,8 @@ def _python_files():
 
 
 def test_function_local_imports_are_heavy_optional_libraries_with_a_reason():
-    assert all((REPO / rel).exists() for rel in LOCAL_IMPORTS_PENDING), "moved: remove from LOCAL_IMPORTS_PENDING"
     wrong, unexplained = [], []
     for rel, path in _python_files():
-        if rel in LOCAL_IMPORTS_PENDING:
-            continue
         source = path.read_text()
         lines = source.splitlines()
         for node in ast.walk(ast.parse(source)):
