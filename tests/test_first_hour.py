@@ -12,6 +12,7 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.envs import GymEnv, SerialEnv, TransformedEnv
+from torchrl.envs.utils import check_env_specs
 
 from torchrl_ood import PEDM, KNNDetector, OODDetector, OODEvalHook, protect
 from torchrl_ood.cli import main
@@ -188,18 +189,32 @@ def test_td3_trainer_passes_the_ood_eval_options_and_a_young_policy_gets_defined
 
 def test_an_onset_after_the_episode_end_warns_instead_of_labelling_nothing_silently():
     """Trap 4a. Mutation caught: dropping the end-of-episode check in ScheduledPerturbation._reset (an onset at step
-    500 of a 20-step episode then labels nothing, and every detection metric becomes NaN without a word)."""
+    500 of a 20-step episode then labels nothing, and every detection metric becomes NaN without a word). A reset
+    of an episode that did not end (``check_env_specs``' 3-step rollout) does not warn: that warning misled a
+    user of the dm-control page. Mutation caught: warning on any reset (dropping the ``_done`` condition)."""
     import warnings as _w
+
+    from torchrl.envs import StepCounter
 
     from torchrl_ood import ActionFactor, InjectionSchedule
     from torchrl_ood.envs import make_env as _make
 
-    env = TransformedEnv(_make("halfcheetah", seed=0), ActionFactor(0.5, schedule=InjectionSchedule(step=500)))
+    def short(env):  # 20-step episodes: the time limit ends them (done) long before step 500
+        return TransformedEnv(env, StepCounter(max_steps=20))
+
+    env = TransformedEnv(short(_make("halfcheetah", seed=0)), ActionFactor(0.5, schedule=InjectionSchedule(step=500)))
     with _w.catch_warnings(record=True) as caught:
         _w.simplefilter("always")
         env.rollout(20)
         env.reset()
     assert any("before its onset step 500" in str(w.message) for w in caught)
+    env = TransformedEnv(_make("halfcheetah", seed=0), ActionFactor(0.5, schedule=InjectionSchedule(step=500)))
+    with _w.catch_warnings(record=True) as caught:
+        _w.simplefilter("always")
+        check_env_specs(env)
+        env.rollout(3)
+        env.reset()
+    assert not any("before its onset" in str(w.message) for w in caught)
 
 
 def test_a_perturbation_in_the_same_compose_as_the_monitor_warns():

@@ -206,17 +206,20 @@ def register_cli(subparsers) -> None:
     p.add_argument("--task", default="halfcheetah", choices=list(TASKS), metavar="TASK",
                    help=f"task of the suite: {', '.join(TASKS)}")
     p.add_argument("--episodes", type=_at_least(3), default=20,
-                   help="nominal episodes to train on (and to hold out; at least 3)")
+                   help="nominal episodes to train on, and as many held out to measure false alarms (at least 3); "
+                        "the calibration episodes come on top: max(EPISODES, what the budget needs: 24 at 5 %%)")
     p.add_argument("--test-episodes", type=_at_least(1), default=5, help="perturbed episodes per scenario")
     names = sorted({key[1] for key in SCENARIOS})
     p.add_argument("--scenarios", nargs="+", default=list(DEFAULT_SCENARIOS), choices=names, metavar="SCENARIO",
                    help=f"perturbation scenarios: {', '.join(names)} (the task must have them)")
     p.add_argument("--severity", default="severe", choices=["minor", "severe"], help="scenario severity")
     p.add_argument("--false-alarm-rate", type=_rate, default=0.05, help="per-episode budget on nominal episodes, in (0, 1)")
-    p.add_argument("--policy", default="shipped", help="'shipped', 'random' or a policy file")
+    p.add_argument("--policy", default="shipped",
+                   help="'shipped' (the task's TD3 actor), 'random' (uniform actions), or the path of a .safetensors "
+                        "actor file written by 'torchrl-ood train-policy' (its best_actor.safetensors)")
     p.add_argument("--max-epochs", type=_at_least(1), default=60, help="PEDM training epochs at most")
     p.add_argument("--seed", type=int, default=0, help="seeds the envs, the injection draws and PEDM")
-    p.add_argument("--threads", type=_at_least(1), default=2, help="torch threads")
+    p.add_argument("--threads", type=_at_least(1), default=1, help="torch threads (the recorded runs used 1)")
     p.add_argument("--out", default=None, help="write the config and rows as JSON here")
     p.add_argument("--record", default=None, help="write the printed output with the command, machine, date, "
                                                   "config, seeds and policy SHA-256 here (a docs data file)")

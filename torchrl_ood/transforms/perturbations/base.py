@@ -71,11 +71,12 @@ class ScheduledPerturbation(Transform):
         self._onset: torch.Tensor | None = None
         self._warned_unperturbed = False
         self._episode: torch.Tensor | None = None
+        self._done: torch.Tensor | None = None  # did the sub-env's last step end its episode (done)?
 
     def reseed(self, seed: int) -> None:
         """Replay from ``seed``: the episode counters restart (onsets are drawn again from episode 0) and every noise
         generator is reseeded. The envs of :func:`torchrl_ood.envs.make_env` call it from ``set_seed``."""
-        self._clock = self._onset = self._episode = None
+        self._clock = self._onset = self._episode = self._done = None
         generators = [v for v in vars(self).values() if isinstance(v, torch.Generator)]
         for offset, generator in enumerate(generators):
             generator.manual_seed(int(seed) + offset)
@@ -102,11 +103,13 @@ class ScheduledPerturbation(Transform):
         self._clock = torch.zeros(batch_size, dtype=torch.int64)
         self._episode = torch.full(batch_size, -1, dtype=torch.int64)
         self._onset = torch.zeros(batch_size, dtype=torch.int64)
+        self._done = torch.zeros(batch_size, dtype=torch.bool)
         self._new_episodes(torch.ones(batch_size, dtype=torch.bool))
 
     def _new_episodes(self, mask: torch.Tensor) -> None:
         # out of place: a clone never shares these tensors
         self._clock = torch.where(mask, 0, self._clock)
+        self._done = torch.where(mask, False, self._done)
         self._episode = self._episode + mask.long()
         index = torch.arange(mask.numel()).reshape(mask.shape)[mask]
         onset = self._onset.clone()
@@ -125,8 +128,10 @@ class ScheduledPerturbation(Transform):
         return self._onset
 
     def _warn_if_never_perturbed(self, mask: torch.Tensor) -> None:
-        """Warn (once per transform) when an episode ends before its onset: it was labelled nominal throughout."""
-        ended = mask & (self._episode >= 0) & (self._clock > 0) & (self._clock <= self._onset)
+        """Warn (once per transform) when an episode ended (its last step was done) before its onset: it was labelled
+        nominal throughout. A reset of an episode that had not ended (``check_env_specs``' short rollout, a user's
+        ``env.reset()``) is no such case and does not warn."""
+        ended = mask & self._done & (self._episode >= 0) & (self._clock > 0) & (self._clock <= self._onset)
         if not self._warned_unperturbed and bool(ended.any()):
             self._warned_unperturbed = True
             i = int(ended.nonzero()[0][0]) if ended.dim() else 0
@@ -156,6 +161,9 @@ class ScheduledPerturbation(Transform):
         active = self.active(batch_size)
         next_tensordict = self._perturb_next(next_tensordict, active)
         self._write_label(next_tensordict, active)
+        done = next_tensordict.get("done", None)
+        if done is not None:
+            self._done = done.to("cpu", torch.bool).reshape(batch_size)
         stepped = tensordict.get("_step", None)
         if stepped is None:
             self._clock = self._clock + 1
