@@ -88,7 +88,7 @@ def make_env(
     spec = None
     if scenario not in (None, "nominal"):
         spec = get_scenario(task.name, scenario, severity)  # bad names fail before any env is built
-    env = _make_nominal(task, device)
+    env = make_nominal(task, device)
     if spec is not None:
         if isinstance(injection, InjectionSchedule):
             schedule = injection
@@ -105,7 +105,14 @@ def make_env(
     return env
 
 
-def _make_nominal(task: Task, device: str) -> EnvBase:
+def make_nominal(task: Task, device: str) -> EnvBase:
+    """The unperturbed env of ``task``: the gymnasium env (float32 observations, its time limit) or the dm-control
+    env (one float32 ``"observation"`` vector, a ``StepCounter`` at the task's horizon), without an outer layer.
+
+    Example:
+        >>> make_nominal(get_task("cartpole"), "cpu").rollout(3)["next", "observation"].shape
+        torch.Size([3, 4])
+    """
     with quiet_upstream_warnings():  # two upstream messages, once per env built: see torchrl_ood.envs.quiet
         if task.backend == "gym":
             base = GymEnv(task.env_id, max_episode_steps=task.horizon, device=device)

@@ -33,7 +33,7 @@ import torch
 from torchrl.envs import Compose, EnvBase, TransformedEnv
 
 from torchrl_ood.envs.scenarios import SEMANTIC_SCENARIOS, get_scenario
-from torchrl_ood.envs.make import _make_nominal
+from torchrl_ood.envs.make import make_nominal
 from torchrl_ood.envs.tasks import get_task
 from torchrl_ood.transforms import (
     ActionFactor,
@@ -104,7 +104,7 @@ def make_randomised_env(task: str, scenarios=SEMANTIC_SCENARIOS, probability: fl
         >>> 0.0 < abs(env.base_env.transform.magnitudes["force"]) <= 1.5
         True
     """
-    nominal = _make_nominal(get_task(task), device)
+    nominal = make_nominal(get_task(task), device)
     randomised = TransformedEnv(nominal, randomisation(task, scenarios, probability, seed), auto_unwrap=False)
     env = TransformedEnv(randomised, Compose(), auto_unwrap=False)
     env.set_seed(seed)

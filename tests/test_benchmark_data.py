@@ -10,7 +10,7 @@ import pytest
 
 from torchrl_ood.benchmark.config import BenchmarkConfig
 from torchrl_ood.benchmark.episodes import collect_episodes_for
-from torchrl_ood.benchmark.export import episode_steps, export_task
+from torchrl_ood.benchmark.export import episode_lengths, export_task
 from torchrl_ood.benchmark.protocol import run_benchmark
 from torchrl_ood.benchmark.reproduce import TOLERANCES, deviations, out_of_tolerance
 from torchrl_ood.benchmark.store import RunStore
@@ -72,7 +72,7 @@ def test_full_protocol_cell_is_recollected(record):
     policy, _ = resolve_policy(data["task"], config.policy)
     episodes, seeds = collect_episodes_for(config, data["task"], condition, policy)
     assert seeds == data["episodes"][condition]["seeds"]
-    steps = episode_steps(episodes)
+    steps = episode_lengths(episodes)
     assert len(steps) == len(seeds)
     recorded = data["episodes"][condition].get("steps")
     if recorded is not None:

@@ -37,11 +37,11 @@ def episodes_sha256(data: TensorDictBase) -> str:
     return h.hexdigest()
 
 
-def episode_steps(data: TensorDictBase) -> list[int]:
+def episode_lengths(data: TensorDictBase) -> list[int]:
     """The length of each episode of a stored flat batch (``("collector", "traj_ids")``), in order.
 
     Example:
-        >>> episode_steps(TensorDict({("collector", "traj_ids"): torch.tensor([0, 0, 1])}, [3]))
+        >>> episode_lengths(TensorDict({("collector", "traj_ids"): torch.tensor([0, 0, 1])}, [3]))
         [2, 1]
     """
     _, counts = torch.unique_consecutive(data["collector", "traj_ids"], return_counts=True)
@@ -94,7 +94,7 @@ def export_task(store: RunStore, task: str) -> dict:
     episodes = {}
     for condition in conditions:
         data, seeds = store.read_episodes(task, condition)
-        episodes[condition] = {"seeds": seeds, "sha256": episodes_sha256(data), "steps": episode_steps(data)}
+        episodes[condition] = {"seeds": seeds, "sha256": episodes_sha256(data), "steps": episode_lengths(data)}
     return {
         "task": task,
         "config": config,
