@@ -152,6 +152,28 @@ def read_transitions(td: TensorDictBase, keys: TransitionKeys) -> Transitions:
     )
 
 
+def read_fit_transitions(td: TensorDictBase, keys: TransitionKeys, name: str) -> Transitions:
+    """:func:`read_transitions` for fitting or calibrating: an empty set, or NaN/Inf in s, a or s', is a
+    ``ValueError`` that names ``name`` (the argument the user passed), before any training starts.
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({"observation": torch.zeros(4, 2), "action": torch.zeros(4, 1),
+        ...                  "next": {"observation": torch.full((4, 2), float("nan"))}}, [4])
+        >>> read_fit_transitions(td, TransitionKeys(), "nominal_train")
+        Traceback (most recent call last):
+        ValueError: 4 of 4 nominal_train transitions contain NaN/Inf in s, a or s'; clean or drop those episodes before fitting
+    """
+    data = read_transitions(td, keys)
+    if len(data) == 0:
+        raise ValueError(f"{name} is empty: no transitions to fit on")
+    bad = ~data.finite_mask()
+    if bad.any():
+        raise ValueError(f"{int(bad.sum())} of {len(data)} {name} transitions contain NaN/Inf in s, a or s'; "
+                         "clean or drop those episodes before fitting")
+    return data
+
+
 def split_by_episode(data: Transitions, fraction: float, generator: torch.Generator) -> tuple[Transitions, Transitions]:
     """Hold out ``fraction`` of the episodes (at least one) from ``data``: returns (train, held_out)."""
     episodes = data.episode.unique()

@@ -47,7 +47,7 @@ from typing import Sequence
 import torch
 from tensordict import TensorDictBase
 
-from torchrl_ood.data import episode_ids, read_transitions
+from torchrl_ood.data import episode_ids, read_fit_transitions
 from torchrl_ood.detectors import PEDM, ResidualDetector
 from torchrl_ood.detectors.base import check_options, init_param_names
 from torchrl_ood.detectors.episode_calibration import EPISODE_RULE, probability, required_episodes
@@ -116,13 +116,7 @@ def _check_inputs(base: PEDM, train: TensorDictBase | None, calibration: TensorD
             continue
         if not isinstance(td, TensorDictBase):
             raise TypeError(f"{name} must be a TensorDict of nominal episodes, got {type(td).__name__}")
-        data = read_transitions(td, base.keys)
-        if len(data) == 0:
-            raise ValueError(f"{name} holds no transitions")
-        bad = ~data.finite_mask()
-        if bad.any():
-            raise ValueError(f"{int(bad.sum())} of {len(data)} {name} transitions contain NaN/Inf in s, a or s'; "
-                             "clean or drop those episodes before fitting")
+        data = read_fit_transitions(td, base.keys, name)
         dims[name] = (data.observation.shape[-1], data.action.shape[-1])
     if len(set(dims.values())) > 1:
         found = ", ".join(f"{name} {obs} / {act}" for name, (obs, act) in dims.items())

@@ -34,7 +34,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from torchrl_ood.checkpoint import CheckpointError, load_tensors, save_tensors
-from torchrl_ood.data import TransitionKeys, Transitions, as_key, read_transitions
+from torchrl_ood.data import TransitionKeys, Transitions, as_key, read_fit_transitions, read_transitions
 from torchrl_ood.thresholds import compute_threshold
 
 
@@ -245,8 +245,8 @@ class OODDetector(TensorDictModuleBase):
 
         Returns the fitted detector. Raises ``ValueError`` on empty or non-finite data.
         """
-        train = self._read_for_fit(transitions, "transitions")
-        val = None if validation is None else self._read_for_fit(validation, "validation")
+        train = read_fit_transitions(transitions, self.keys, "transitions")
+        val = None if validation is None else read_fit_transitions(validation, self.keys, "validation")
         if val is not None and val.observation.shape[1:] != train.observation.shape[1:]:
             raise ValueError("validation and training transitions have different observation dimensions")
         self.observation_dim_ = train.observation.shape[-1]
@@ -258,15 +258,6 @@ class OODDetector(TensorDictModuleBase):
             raise
         return self
 
-    def _read_for_fit(self, td: TensorDictBase, name: str) -> Transitions:
-        data = read_transitions(td, self.keys)
-        if len(data) == 0:
-            raise ValueError(f"cannot fit on empty {name}")
-        bad = ~data.finite_mask()
-        if bad.any():
-            raise ValueError(f"{int(bad.sum())} of {len(data)} {name} contain NaN/Inf in s, a or s'; "
-                             "clean the data before fitting")
-        return data
 
     def _fit(self, train: Transitions, validation: Transitions | None) -> None:
         raise NotImplementedError
