@@ -10,11 +10,15 @@ The recipe (measured in docs/results.md, "Alarms at a calibrated budget"):
    first part;
 4. its threshold is the conformal order statistic of the per-episode maxima on the second part
    (``rule="episode_false_alarm"``): a new nominal episode like the calibration ones raises an alarm with
-   probability at most ``false_alarm_rate``. That needs at least ceil(1 / rate) - 1 threshold episodes (19 for
-   5 %), plus :data:`MIN_STANDARDISATION_EPISODES`; fewer raise a ``ValueError`` saying how many are needed.
+   probability at most ``false_alarm_rate``, on average over calibration sets. That needs at least
+   ceil(1 / rate) - 1 threshold episodes (19 for 5 %), plus :data:`MIN_STANDARDISATION_EPISODES`; fewer raise a
+   ``ValueError`` saying how many are needed. One calibration set's own rate is random (40 recalibrations on one
+   task: 0 to 24 %); ``confidence=0.9`` picks a higher order statistic so that the rate holds for 90 % of
+   calibration sets, which needs more threshold episodes (45 for 5 %, 50 calibration episodes in all).
 
-Why this configuration (all four residual features, EWMA weights 1, 0.3, 0.1, 0.03, 0.01, clip 2, each statistic
-scaled by the median of its nominal episode maxima): chosen on a Reacher pilot and on faults outside the suite
+Why this configuration (all four residual features, EWMA weights 1, 0.2, 0.05 — ``fit_monitor``'s default
+``alphas``; a bare :class:`ResidualDetector` defaults to 1, 0.3, 0.1, 0.03, 0.01 —, clip 2, each statistic scaled by
+the median of its nominal episode maxima): chosen on a Reacher pilot and on faults outside the suite
 (a weaker actuator and a heavier body on Hopper-v5 and dm-control reacher), before the suite was run once. The
 per-step value (weight 1) catches abrupt faults within a step or two; the slow EWMAs catch faults that make the
 system calmer (PEDM's error then *falls*); clipping keeps rare large nominal residuals from setting the alarm
@@ -38,6 +42,9 @@ Example:
     (19, 11)
     >>> bool(monitor.predict(episodes(4, 2, gain=0.5)).any(-1).all())  # a weaker actuator is flagged
     True
+    >>> fit_monitor(episodes(8, 0), episodes(30, 1), false_alarm_rate=0.05, confidence=0.9)  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ValueError: false_alarm_rate=0.05 with confidence=0.9 needs at least 50 nominal calibration episodes (45 ...
 """
 from __future__ import annotations
 
@@ -59,7 +66,8 @@ MIN_STANDARDISATION_EPISODES = 5
 
 
 def fit_monitor(nominal_train: TensorDictBase | None, nominal_calibration: TensorDictBase,
-                false_alarm_rate: float = 0.05, *, base: PEDM | None = None, task: str | None = None,
+                false_alarm_rate: float = 0.05, *, confidence: float | None = None, base: PEDM | None = None,
+                task: str | None = None,
                 alphas: Sequence[float] = (1.0, 0.2, 0.05), features: Sequence[str] = FEATURES, seed: int = 0,
                 progress: bool = False, **pedm_options) -> ResidualDetector:
     """Fit the project's monitor on nominal episodes and calibrate it to ``false_alarm_rate`` per episode.
@@ -70,6 +78,9 @@ def fit_monitor(nominal_train: TensorDictBase | None, nominal_calibration: Tenso
             "traj_ids")``), split here into standardisation and threshold episodes.
         false_alarm_rate: the target probability that a nominal episode ever raises an alarm, in (0, 1) (any
             real number type: numpy and 0-dim torch values are stored as a Python float).
+        confidence: ``None`` (default): the rate holds on average over calibration sets; a probability in
+            (0, 1): the rate holds with that probability over calibration sets (needs more episodes, see
+            :func:`~torchrl_ood.detectors.episode_calibration.required_episodes`).
         base: an already fitted :class:`PEDM` to reuse (it must not have been trained on the calibration episodes).
         task: a suite task name: its paper network sizes (``get_task(task).pedm_kwargs()``) for the PEDM.
         alphas, features: the :class:`ResidualDetector`'s EWMA weights and residual features.
@@ -78,15 +89,18 @@ def fit_monitor(nominal_train: TensorDictBase | None, nominal_calibration: Tenso
         **pedm_options: further :class:`PEDM` arguments (``hidden``, ``max_epochs``, ...).
 
     Returns:
-        the fitted, calibrated :class:`ResidualDetector`; ``calibration_`` records the episodes of each part.
+        the fitted, calibrated :class:`ResidualDetector`; ``calibration_`` records the episodes of each part
+        and the confidence.
 
     Raises:
-        ValueError: before any training, for a rate outside (0, 1), too few calibration episodes, NaN/Inf in the
+        ValueError: before any training, for a rate or confidence outside (0, 1), too few calibration episodes
+            for the pair (the message says how many), NaN/Inf in the
             episodes, dims that differ between train, calibration and ``base``, or invalid ``alphas`` / ``features``.
         TypeError: before any training, for episodes that are not TensorDicts or a misspelt PEDM option.
         KeyError: before any training, for episodes that lack the observation, action or next-observation key.
     """
     false_alarm_rate = probability("false_alarm_rate", false_alarm_rate)
+    confidence = None if confidence is None else probability("confidence", confidence)
     if base is not None and (not isinstance(base, PEDM) or not base.is_fitted):
         raise ValueError(f"base must be a fitted PEDM, got {type(base).__name__}"
                          f"{'' if not isinstance(base, PEDM) else ' (not fitted)'}")
@@ -98,11 +112,11 @@ def fit_monitor(nominal_train: TensorDictBase | None, nominal_calibration: Tenso
     unfitted = base if base is not None else PEDM(**options)
     ResidualDetector(unfitted, alphas=alphas, features=features)  # refuses bad alphas / features likewise
     _check_inputs(unfitted, None if base is not None else nominal_train, nominal_calibration)
-    standardise, threshold = split_calibration(nominal_calibration, false_alarm_rate, seed)
+    standardise, threshold = split_calibration(nominal_calibration, false_alarm_rate, seed, confidence=confidence)
     if base is None:
         base = unfitted.fit(nominal_train)
     detector = ResidualDetector(base, alphas=alphas, features=features).fit(standardise)
-    detector.calibrate(threshold, rule=EPISODE_RULE, target=false_alarm_rate)
+    detector.calibrate(threshold, rule=EPISODE_RULE, target=false_alarm_rate, confidence=confidence)
     detector.calibration_["standardisation_episodes"] = int(episode_ids(standardise).unique().numel())
     return detector
 
@@ -129,10 +143,11 @@ def _check_inputs(base: PEDM, train: TensorDictBase | None, calibration: TensorD
         raise ValueError(f"observation / action dims differ: {found}; train and calibrate on episodes of the same env")
 
 
-def split_calibration(nominal: TensorDictBase, false_alarm_rate: float, seed: int = 0
-                      ) -> tuple[TensorDictBase, TensorDictBase]:
+def split_calibration(nominal: TensorDictBase, false_alarm_rate: float, seed: int = 0, *,
+                      confidence: float | None = None) -> tuple[TensorDictBase, TensorDictBase]:
     """Split nominal episodes into (standardisation, threshold) parts, whole episodes each, flat with
-    ``("collector", "traj_ids")``: the threshold part gets max(ceil(1/rate) - 1, half) of the episodes.
+    ``("collector", "traj_ids")``: the threshold part gets max(required, half) of the episodes, where required
+    is :func:`~torchrl_ood.detectors.episode_calibration.required_episodes` of the rate and confidence.
 
     Example:
         >>> import torch
@@ -141,6 +156,9 @@ def split_calibration(nominal: TensorDictBase, false_alarm_rate: float, seed: in
         >>> td = TensorDict({"observation": torch.zeros(40, 10, 1)}, [40, 10])
         >>> [part["collector", "traj_ids"].unique().numel() for part in split_calibration(td, 0.05)]
         [20, 20]
+        >>> td = TensorDict({"observation": torch.zeros(60, 10, 1)}, [60, 10])
+        >>> [part["collector", "traj_ids"].unique().numel() for part in split_calibration(td, 0.05, confidence=0.9)]
+        [15, 45]
     """
     if not isinstance(nominal, TensorDictBase):
         raise TypeError(f"nominal_calibration must be a TensorDict of nominal episodes, got {type(nominal).__name__}")
@@ -148,12 +166,15 @@ def split_calibration(nominal: TensorDictBase, false_alarm_rate: float, seed: in
     ids = episode_ids(nominal).reshape(-1)
     flat.set(("collector", "traj_ids"), ids)
     episodes = ids.unique()
-    n, needed = episodes.numel(), required_episodes(false_alarm_rate)
+    n, needed = episodes.numel(), required_episodes(false_alarm_rate, confidence)
     if n < needed + MIN_STANDARDISATION_EPISODES:
-        raise ValueError(f"false_alarm_rate={false_alarm_rate:g} needs at least {needed + MIN_STANDARDISATION_EPISODES} "
-                         f"nominal calibration episodes ({needed} = ceil(1/rate) - 1 to set the threshold, "
-                         f"{MIN_STANDARDISATION_EPISODES} to standardise the residuals), got {n}; collect more "
-                         "nominal episodes or raise the rate")
+        pair, rule, fix = ((f"false_alarm_rate={false_alarm_rate:g}", " = ceil(1/rate) - 1", "")
+                           if confidence is None else
+                           (f"false_alarm_rate={false_alarm_rate:g} with confidence={confidence:g}", "",
+                            ", lower the confidence"))
+        raise ValueError(f"{pair} needs at least {needed + MIN_STANDARDISATION_EPISODES} nominal calibration episodes "
+                         f"({needed}{rule} to set the threshold, {MIN_STANDARDISATION_EPISODES} to standardise the "
+                         f"residuals), got {n}; collect more nominal episodes{fix} or raise the rate")
     n_threshold = max(needed, math.ceil(n / 2))
     order = episodes[torch.randperm(n, generator=torch.Generator().manual_seed(seed))]
     threshold = torch.isin(ids, order[:n_threshold])

@@ -7,10 +7,19 @@ smallest of the n maxima: for a new nominal episode exchangeable with the calibr
 horizon), the probability that its score ever exceeds the threshold is then at most ``target`` (the finite-sample,
 "conformal" form of the (1 - target)-quantile). This needs n >= 1/target - 1 episodes (19 for 5 %).
 
+That rate holds on average over calibration sets; one calibration set's own rate is random. With the k-th
+smallest of n maxima as threshold (continuous scores), a new episode's alarm probability is Beta(n + 1 - k, k)
+distributed over calibration sets: it exceeds ``target`` with probability P(Binomial(n, 1 - target) >= k).
+``calibrate(..., confidence=0.9)`` takes the smallest k for which that is at most 1 - confidence
+(:func:`confident_rank`), so the rate holds for 90 % of calibration sets; even k = n needs
+n >= log(1 - confidence) / log(1 - target) episodes (45 for 5 % at 0.9), fewer raise a ``ValueError``.
+
 Example:
-    >>> from torchrl_ood.detectors.episode_calibration import conformal_rank, required_episodes
+    >>> from torchrl_ood.detectors.episode_calibration import conformal_rank, confident_rank, required_episodes
     >>> required_episodes(0.05), conformal_rank(20, 0.05), conformal_rank(40, 0.05)
     (19, 20, 39)
+    >>> required_episodes(0.05, confidence=0.9), confident_rank(45, 0.05, 0.9), confident_rank(80, 0.05, 0.9)
+    (45, 45, 79)
 """
 from __future__ import annotations
 
@@ -46,14 +55,48 @@ def probability(name: str, value) -> float:
     return number
 
 
-def required_episodes(target: float) -> int:
-    """Fewest nominal episodes whose conformal threshold guarantees a per-episode false-alarm rate ``target``."""
-    return math.ceil(1.0 / target - 1.0 - 1e-9)
+def required_episodes(target: float, confidence: float | None = None) -> int:
+    """Fewest nominal episodes whose threshold guarantees a per-episode false-alarm rate ``target``: on average
+    over calibration sets (``confidence=None``: ceil(1/target) - 1), or with probability ``confidence`` (the
+    largest maximum as threshold exceeds the target with probability (1 - target)^n <= 1 - confidence)."""
+    if confidence is None:
+        return math.ceil(1.0 / target - 1.0 - 1e-9)
+    return math.ceil(math.log1p(-confidence) / math.log1p(-target) - 1e-9)
 
 
 def conformal_rank(n: int, target: float) -> int:
     """The 1-based rank, among n sorted episode maxima, of the conformal threshold: ceil((n + 1)(1 - target))."""
     return math.ceil((n + 1) * (1.0 - target) - 1e-9)
+
+
+def confident_rank(n: int, target: float, confidence: float) -> int:
+    """The smallest 1-based rank k, among n sorted episode maxima, whose threshold keeps the per-episode
+    false-alarm rate at most ``target`` with probability ``confidence`` over calibration sets: the rate is
+    Beta(n + 1 - k, k), so k is the smallest with P(Binomial(n, 1 - target) >= k) <= 1 - confidence.
+
+    Raises ``ValueError`` naming :func:`required_episodes` when even k = n cannot.
+
+    Example:
+        >>> from torchrl_ood.detectors.episode_calibration import confident_rank
+        >>> confident_rank(100, 0.05, 0.9), confident_rank(100, 0.05, 0.5)
+        (99, 96)
+    """
+    needed = required_episodes(target, confidence)
+    if n < needed:
+        raise ValueError(f"{n} nominal episodes cannot hold a false-alarm rate of {target:g} per episode with "
+                         f"confidence {confidence:g}: that needs at least {needed} episodes ((1 - target)^n <= "
+                         "1 - confidence); collect more nominal episodes, lower the confidence or raise the target")
+    rank, tail = n, _binomial_pmf(n, n, 1.0 - target)  # tail = P(Binomial(n, 1 - target) >= rank)
+    while rank > 1 and tail + _binomial_pmf(n, rank - 1, 1.0 - target) <= 1.0 - confidence + 1e-12:  # float sums
+        rank -= 1
+        tail += _binomial_pmf(n, rank, 1.0 - target)
+    return rank
+
+
+def _binomial_pmf(n: int, j: int, p: float) -> float:
+    """P(Binomial(n, p) = j), through logarithms so that large n does not overflow."""
+    log_choose = math.lgamma(n + 1) - math.lgamma(j + 1) - math.lgamma(n - j + 1)
+    return math.exp(log_choose + j * math.log(p) + (n - j) * math.log1p(-p))
 
 
 class EpisodeCalibration:
@@ -75,18 +118,23 @@ class EpisodeCalibration:
         return maxima.scatter_reduce(0, episode, scores, reduce="amax")
 
     def calibrate(self, validation: TensorDictBase, rule: str = EPISODE_RULE, target: float = 0.05,
-                  k: float = 1.5, q: float = 0.99):
+                  k: float = 1.5, q: float = 0.99, confidence: float | None = None):
         """Set ``threshold_`` from nominal episodes ``validation``.
 
         ``rule="episode_false_alarm"`` (default): at most a ``target`` share of nominal episodes ever exceed the
-        threshold (see the module docstring); ``calibration_`` records the episodes used and the rate they
-        give. With fewer than :func:`required_episodes` episodes the threshold is the largest maximum and a
-        warning says the target is not guaranteed. Other rules (``"max"``, ``"quantile"``, ...) act on the
-        per-step values of the score as for any detector.
+        threshold (see the module docstring), on average over calibration sets (``confidence=None``) or with
+        probability ``confidence`` (:func:`confident_rank`; too few episodes raise a ``ValueError`` naming how
+        many it needs); ``calibration_`` records the episodes used, the confidence and the rate they give.
+        Without a confidence and with fewer than :func:`required_episodes` episodes the threshold is the
+        largest maximum and a warning says the target is not guaranteed. Other rules (``"max"``,
+        ``"quantile"``, ...) act on the per-step values of the score as for any detector.
         """
         if rule != EPISODE_RULE:
+            if confidence is not None:
+                raise ValueError(f"confidence applies to rule={EPISODE_RULE!r} only, not rule={rule!r}")
             return super().calibrate(validation, rule, k=k, q=q)
         target = probability("target", target)
+        confidence = None if confidence is None else probability("confidence", confidence)
         maxima = self.episode_maxima(validation).double()
         n = maxima.numel()
         if n == 0:
@@ -94,12 +142,12 @@ class EpisodeCalibration:
         if not torch.isfinite(maxima).all():
             raise ValueError(f"{int((~torch.isfinite(maxima)).sum())} of {n} nominal episodes reach a NaN/Inf "
                              "statistic: the calibration data holds non-finite values or is not nominal")
-        rank = conformal_rank(n, target)
+        rank = conformal_rank(n, target) if confidence is None else confident_rank(n, target, confidence)
         if rank > n:
             warnings.warn(f"{n} nominal episodes cannot guarantee a false-alarm rate of {target:g} per episode "
                           f"(needs at least {required_episodes(target)}); using the largest episode maximum")
         self.threshold_ = float(torch.sort(maxima).values[min(rank, n) - 1])
-        self.calibration_ = {"rule": rule, "target": target, "episodes": n,
+        self.calibration_ = {"rule": rule, "target": target, "confidence": confidence, "episodes": n,
                              "false_alarm_rate": float((maxima > self.threshold_).double().mean())}
         return self
 
