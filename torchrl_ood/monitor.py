@@ -16,9 +16,9 @@ The recipe (measured in docs/results.md, "Alarms at a calibrated budget"):
    task: 0 to 24 %); ``confidence=0.9`` picks a higher order statistic so that the rate holds for 90 % of
    calibration sets, which needs more threshold episodes (45 for 5 %, 50 calibration episodes in all).
 
-Why this configuration (all four residual features, EWMA weights 1, 0.2, 0.05 — ``fit_monitor``'s default
-``alphas``; a bare :class:`ResidualDetector` defaults to 1, 0.3, 0.1, 0.03, 0.01 —, clip 2, each statistic scaled by
-the median of its nominal episode maxima): chosen on a Reacher pilot and on faults outside the suite
+Why this configuration (all four residual features; EWMA weights 1, 0.2, 0.05, the default ``alphas`` here, where a
+bare :class:`ResidualDetector` defaults to 1, 0.3, 0.1, 0.03, 0.01; clip 2; each statistic scaled by the median of
+its nominal episode maxima): chosen on a Reacher pilot and on faults outside the suite
 (a weaker actuator and a heavier body on Hopper-v5 and dm-control reacher), before the suite was run once. The
 per-step value (weight 1) catches abrupt faults within a step or two; the slow EWMAs catch faults that make the
 system calmer (PEDM's error then *falls*); clipping keeps rare large nominal residuals from setting the alarm
