@@ -67,9 +67,9 @@ MIN_STANDARDISATION_EPISODES = 5
 
 def fit_monitor(nominal_train: TensorDictBase | None, nominal_calibration: TensorDictBase,
                 false_alarm_rate: float = 0.05, *, confidence: float | None = None, base: PEDM | None = None,
-                task: str | None = None,
-                alphas: Sequence[float] = (1.0, 0.2, 0.05), features: Sequence[str] = FEATURES, seed: int = 0,
-                progress: bool = False, **pedm_options) -> ResidualDetector:
+                task: str | None = None, alphas: Sequence[float] = (1.0, 0.2, 0.05),
+                features: Sequence[str] = FEATURES, seed: int = 0, progress: bool = False,
+                **pedm_options) -> ResidualDetector:
     """Fit the project's monitor on nominal episodes and calibrate it to ``false_alarm_rate`` per episode.
 
     Args:
@@ -94,8 +94,8 @@ def fit_monitor(nominal_train: TensorDictBase | None, nominal_calibration: Tenso
 
     Raises:
         ValueError: before any training, for a rate or confidence outside (0, 1), too few calibration episodes
-            for the pair (the message says how many), NaN/Inf in the
-            episodes, dims that differ between train, calibration and ``base``, or invalid ``alphas`` / ``features``.
+            for them (the message says how many), NaN/Inf in the episodes, dims that differ between train,
+            calibration and ``base``, or invalid ``alphas`` / ``features``.
         TypeError: before any training, for episodes that are not TensorDicts or a misspelt PEDM option.
         KeyError: before any training, for episodes that lack the observation, action or next-observation key.
     """
