@@ -169,6 +169,12 @@ class PhysicsPerturbation(ScheduledPerturbation):
     def _each_step(self) -> None:
         """Re-applied before every perturbed transition."""
 
+    def write_nominal(self, model: mujoco.MjModel | None, data: mujoco.MjData | None) -> None:
+        """Write this perturbation's nominal values into another ``(model, data)`` of the same MuJoCo model, e.g. the
+        unperturbed copy of :mod:`torchrl_ood.oracle`; either may be ``None`` (leave it alone). Nothing to write
+        before the perturbation is bound."""
+        raise NotImplementedError(f"{type(self).__name__} has no nominal values to write into a copy")
+
 
 class _ModelFieldPerturbation(PhysicsPerturbation):
     """Edits model arrays at the onset (then recomputes derived constants); restores copies at reset."""
@@ -178,9 +184,14 @@ class _ModelFieldPerturbation(PhysicsPerturbation):
         self._nominal = {f: _resolve_field(self._model, f).copy() for f in dict.fromkeys(fields)}
 
     def _restore(self) -> None:
-        for f, value in self._nominal.items():
-            np.copyto(_resolve_field(self._model, f), value)
+        self.write_nominal(self._model, self._data)
         mujoco.mj_forward(self._model, self._data)
+
+    def write_nominal(self, model: mujoco.MjModel | None, data: mujoco.MjData | None) -> None:
+        if model is None:
+            return
+        for f, value in getattr(self, "_nominal", {}).items():
+            np.copyto(_resolve_field(model, f), value)
 
     def _recompute(self) -> None:
         _set_const_keep_state(self._model, self._data)
@@ -270,7 +281,11 @@ class ExternalForce(PhysicsPerturbation):
         self._data.xfrc_applied[self._id] = self._nominal_row + self.magnitude * self.force
 
     def _restore(self):
-        self._data.xfrc_applied[self._id] = self._nominal_row
+        self.write_nominal(self._model, self._data)
+
+    def write_nominal(self, model: mujoco.MjModel | None, data: mujoco.MjData | None) -> None:
+        if self._model is not None and data is not None:
+            data.xfrc_applied[self._id] = self._nominal_row
 
     def _describe(self):
         return f"body={self.body!r}, force={self.force.tolist()}"
@@ -404,14 +419,14 @@ class PhysicsParameter(_ModelFieldPerturbation):
             array[self._index] = self._target(array[self._index])
         self._recompute()
 
-    def _restore(self):
-        if self._scalar:
+    def write_nominal(self, model: mujoco.MjModel | None, data: mujoco.MjData | None) -> None:
+        if model is not None and self._model is not None and self._scalar:
             *path, last = self.field.split(".")
-            obj = self._model
+            obj = model
             for part in path:
                 obj = getattr(obj, part)
             setattr(obj, last, self._nominal_scalar)
-        super()._restore()
+        super().write_nominal(model, data)
 
     def _describe(self):
         return f"field={self.field!r}, value={self.value.tolist()}, index={self.index!r}, op={self.operation!r}"
