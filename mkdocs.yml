@@ -112,6 +112,7 @@ nav:
       - Thresholds: api/thresholds.md
       - Metrics: api/metrics.md
       - Evaluation: api/evaluation.md
+      - Visibility oracle: api/oracle.md
       - Data: api/data.md
       - Checkpoints: api/checkpoint.md
       - Task suite: api/envs.md

@@ -28,6 +28,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "soak": ("torchrl_ood.apps.soak", "long monitored run on a batched env: memory and steps/s, start vs end"),
     "bench-dexter": ("torchrl_ood.apps.bench_dexter",
                      "DEXTER and the package's detectors on AR-noise and severe scenarios"),
+    "visibility": ("torchrl_ood.apps.visibility",
+                   "how visible each scenario of a task is from transitions (the simulator's counterfactual)"),
     "docs-pages": ("torchrl_ood.apps.docs_pages",
                    "rewrite the generated blocks of the docs pages from docs/data/ (--check: verify)"),
 }

@@ -11,8 +11,9 @@ observation dimension; for a sensor fault it is the corruption itself (the copy 
 
 Units. :func:`step_change_spread` gives the default yardstick ``sigma_d``: the standard deviation, per dimension,
 of the step change ``s' - s`` on nominal episodes of the same policy (the residual of the trivial model
-``s' = s``: conservative, a learnt model's residual is smaller). :func:`residual_spread` gives a fitted PEDM's
-residual standard deviation on nominal data instead. A step's **scaled effect** is ``max_d |effect_d| / sigma_d``
+``s' = s``: conservative, a learnt model's residual is smaller). :func:`linear_residual_spread` gives the residual
+standard deviation of a least-squares linear model ``s' - s ~ [s, a, 1]`` fitted on the same data (cheap, closer to
+what a dynamics model achieves), and :func:`residual_spread` a fitted PEDM's residual standard deviation. A step's **scaled effect** is ``max_d |effect_d| / sigma_d``
 (``reduce="max"``, the default: the most visible dimension) or the root mean square over dimensions
 (``reduce="rms"``, the scale of PEDM's per-step score). An episode's **visibility** is the share of its post-onset
 steps (``("next", "ood_label")`` True) whose scaled effect exceeds 1: a step below 1 changes the next state by less
@@ -47,8 +48,8 @@ from torchrl_ood.data import TransitionKeys, read_transitions
 from torchrl_ood.transforms.perturbations import PhysicsPerturbation, ScheduledPerturbation, mujoco_physics
 from torchrl_ood.transforms.perturbations.ar_noise import ARStateNoise
 
-__all__ = ["OracleRollout", "nominal_copy", "oracle_rollout", "step_change_spread", "residual_spread",
-           "scenario_visibility"]
+__all__ = ["OracleRollout", "nominal_copy", "oracle_rollout", "step_change_spread", "linear_residual_spread",
+           "residual_spread", "scenario_visibility"]
 
 _STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 _SUPPORTED = "a gymnasium-MuJoCo GymEnv or a DMControlEnv (under any TransformedEnv layers, not batched)"
@@ -254,6 +255,30 @@ def step_change_spread(episodes: TensorDictBase | Sequence[TensorDictBase],
     return torch.cat(deltas).std(0)
 
 
+def _deltas(episodes, keys: TransitionKeys | None = None):
+    parts = [episodes] if isinstance(episodes, TensorDictBase) else list(episodes)
+    ts = [read_transitions(td.reshape(-1), keys or TransitionKeys()) for td in parts]
+    return (torch.cat([t.observation for t in ts]).double(), torch.cat([t.action for t in ts]).double(),
+            torch.cat([t.next_observation - t.observation for t in ts]).double())
+
+
+def linear_residual_spread(episodes: TensorDictBase | Sequence[TensorDictBase], ridge: float = 1e-6,
+                           keys: TransitionKeys | None = None) -> torch.Tensor:
+    """Per-dimension standard deviation of the residual of a ridge least-squares linear model of the step change,
+    ``s' - s ~ W [s, a, 1]``, fitted and evaluated on the nominal transitions ``episodes``: float64 ``[D]``.
+
+    Example:
+        >>> from torchrl_ood.envs import make_env
+        >>> data = make_env("cartpole", seed=0).rollout(30, break_when_any_done=False)
+        >>> bool((linear_residual_spread(data) <= step_change_spread(data) + 1e-9).all())
+        True
+    """
+    obs, action, delta = _deltas(episodes, keys)
+    x = torch.cat([obs, action, torch.ones(len(obs), 1, dtype=obs.dtype)], -1)
+    weights = torch.linalg.solve(x.T @ x + ridge * torch.eye(x.shape[-1], dtype=x.dtype), x.T @ delta)
+    return (delta - x @ weights).std(0)
+
+
 def residual_spread(detector: PEDM, episodes: TensorDictBase | Sequence[TensorDictBase]) -> torch.Tensor:
     """Per-dimension standard deviation of a fitted PEDM's residual ``s' - s - predicted change`` (members'
     mean prediction) over nominal transitions, float64 ``[D]``: the oracle's unit in the model's own terms.
@@ -293,7 +318,7 @@ def scenario_visibility(runs: Sequence[OracleRollout], spread: torch.Tensor, red
         scaled = run.scaled_effect(spread, reduce)
         shares.append(run.visibility(spread, reduce))
         after = scaled[run.label]
-        medians.append(float(after.median()) if after.numel() else math.nan)
+        medians.append(float(np.median(after.numpy())) if after.numel() else math.nan)
         if (~run.label).any():
             pre = max(pre, float(scaled[~run.label].max()))
     return {"visibility": _nanmedian(shares), "scaled_effect": _nanmedian(medians), "pre_onset_max": pre,
