@@ -123,7 +123,7 @@ def test_an_env_without_mujoco_is_refused():
 def test_visibility_command_prints_a_table(capsys, tmp_path):
     out = tmp_path / "v.json"
     assert main(["visibility", "--task", "cartpole", "--episodes", "1", "--policy", "random",
-                 "--scenario", "sensor_calibration", "--out", str(out)]) == 0
+                 "--scenario", "sensor_calibration", "--unit", "linear", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "sensor_calibration" in printed and "visibility" in printed
     assert out.read_text().count('"scenario"') == 1
