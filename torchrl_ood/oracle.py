@@ -151,7 +151,8 @@ def nominal_copy(env: EnvBase) -> EnvBase:
     for p in _perturbations(env):
         if isinstance(p, ARStateNoise):
             raise ValueError("ARStateNoise edits the state between steps: the visibility oracle does not support it")
-    copy = type(base)(**base._constructor_kwargs, device=base.device)
+    kwargs = {"device": base.device, **base._constructor_kwargs}
+    copy = type(base)(**kwargs)
     for layer in reversed(layers):
         copy = TransformedEnv(copy, _without_perturbations(layer.transform), auto_unwrap=False)
     return copy

@@ -61,7 +61,7 @@ def nominal_spread(task: str, policy=None, episodes: int = 3, unit: str = "step"
 
 def visibility_table(task: str, policy=None, episodes: int = 3, seed: int = 0, scenario: str | None = None,
                      severity: str | None = None, reduce: str = "max", unit: str = "step",
-                     nominal_episodes: int | None = None) -> dict:
+                     nominal_episodes: int | None = None, pedm_epochs: int = 50) -> dict:
     """The visibility of every (matching) scenario of ``task``: ``{"spread": [...], "rows": [...]}``, one row per
     scenario with ``task, scenario, severity, visibility, scaled_effect, pre_onset_max, episodes``.
 
@@ -71,7 +71,7 @@ def visibility_table(task: str, policy=None, episodes: int = 3, seed: int = 0, s
         ['sensor_shutdown']
     """
     horizon = get_task(task).horizon
-    spread = nominal_spread(task, policy, nominal_episodes or episodes, unit, seed + 10_000)
+    spread = nominal_spread(task, policy, nominal_episodes or episodes, unit, seed + 10_000, pedm_epochs)
     rows = []
     for s in list_scenarios(task, scenario, severity):
         env = make_env(task, s.scenario, s.severity, seed=seed)
@@ -80,8 +80,9 @@ def visibility_table(task: str, policy=None, episodes: int = 3, seed: int = 0, s
             runs = [oracle_rollout(env, policy, horizon, nominal=copy) for _ in range(episodes)]
         rows.append({"task": task, "scenario": s.scenario, "severity": s.severity,
                      **scenario_visibility(runs, spread, reduce)})
-    return {"task": task, "episodes": episodes, "seed": seed, "reduce": reduce, "unit": unit, "spread": spread.tolist(),
-            "rows": rows}
+    return {"task": task, "episodes": episodes, "nominal_episodes": nominal_episodes or episodes, "seed": seed,
+            "reduce": reduce, "unit": unit, **({"pedm_epochs": pedm_epochs} if unit == "pedm" else {}),
+            "spread": spread.tolist(), "rows": rows}
 
 
 def format_table(rows: list[dict]) -> str:
@@ -100,7 +101,7 @@ def _cli(args) -> int:
     torch.set_num_threads(1)
     policy, name = resolve_policy(args.task, args.policy)
     out = visibility_table(args.task, policy, args.episodes, args.seed, args.scenario, args.severity, args.reduce,
-                           args.unit, args.nominal_episodes)
+                           args.unit, args.nominal_episodes, args.pedm_epochs)
     out["policy"] = name
     print(f"# {args.task}, {name}, {args.episodes} episodes per scenario, unit={args.unit}, reduce={args.reduce}")
     print(format_table(out["rows"]))
@@ -125,5 +126,6 @@ def register_cli(subparsers) -> None:
     p.add_argument("--unit", choices=UNITS, default="step",
                    help="the spread effects are scaled by: nominal step change, linear-model or PEDM residual")
     p.add_argument("--nominal-episodes", type=int, help="nominal episodes for the spread (default: --episodes)")
+    p.add_argument("--pedm-epochs", type=int, default=50, help="most training epochs of the PEDM of --unit pedm")
     p.add_argument("--out", help="write the table (and the spread) as JSON here")
     p.set_defaults(func=_cli)
