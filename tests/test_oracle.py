@@ -65,7 +65,9 @@ def test_an_incomplete_restore_is_caught(task, mutation, monkeypatch):
 @pytest.mark.parametrize("task, scenario", [("reacher", "body_mass"), ("cartpole", "action_factor"),
                                             ("dm-cartpole", "body_mass")])
 def test_a_fault_acts_from_its_onset(task, scenario):
-    run = oracle_rollout(make_env(task, scenario, "severe", seed=0, injection=6), None, 15)
+    env = make_env(task, scenario, "severe", seed=0, injection=6)
+    push = torch.full(env.action_spec.shape, 0.1)  # a small constant action: cartpole stays up for these steps
+    run = oracle_rollout(env, lambda td: td.set("action", push.clone()), 15)
     size = run.effect.abs().amax(-1)
     assert run.label.tolist() == [False] * 6 + [True] * (len(run.label) - 6)
     assert size[:6].max().item() == 0.0
