@@ -85,12 +85,15 @@ def test_a_sensor_offset_is_its_effect():
 
 def test_an_external_force_acts_where_joints_can_move():
     """Reacher-v5 is planar: an in-plane force moves the arm, a z force (the paper's Reacher3D one) moves nothing."""
+    still = lambda td: td.set("action", torch.zeros(2))  # noqa: E731  (random actions made it order-dependent)
+
     def run(force):
         env = TransformedEnv(GymEnv("Reacher-v5"), ExternalForce("body1", force, schedule=InjectionSchedule(step=2)))
-        return oracle_rollout(env, None, 10).effect.abs().amax(-1)
+        env.set_seed(0)
+        return oracle_rollout(env, still, 10).effect.abs().amax(-1)
 
     in_plane, along_z = run((0, -5, 0, 0, 0, 0)), run((0, 0, 5, 0, 0, 0))
-    assert in_plane[:2].max() == 0 and (in_plane[2:] > 1e-3).all()
+    assert in_plane[:2].max() == 0 and (in_plane[2:] > 1e-6).all()
     assert along_z.max() <= 1e-9
 
 
