@@ -100,3 +100,17 @@ def episode_alarm_stats(flags: list, onsets: list) -> dict:
         "detected_share": len(detected) / n_pert if n_pert else float("nan"),
         "median_delay": float(torch.tensor(detected, dtype=torch.float).quantile(0.5)) if detected else float("nan"),
     }
+
+
+def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """95 % Wilson score interval of a share ``k / n``.
+
+    Example:
+        >>> [round(x, 3) for x in wilson(0, 20)]
+        [0.0, 0.161]
+    """
+    if n == 0:
+        return (math.nan, math.nan)
+    p = k / n
+    centre, half = (p + z * z / (2 * n)), z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return (max(0.0, (centre - half) / (1 + z * z / n)), min(1.0, (centre + half) / (1 + z * z / n)))

@@ -36,6 +36,7 @@ import torchrl
 from torchrl_ood.detectors.episode_calibration import required_episodes
 from torchrl_ood.envs import SCENARIOS, TASKS, list_scenarios, make_env
 from torchrl_ood.evaluation import collect_episodes, detection_metrics, monitored_episodes
+from torchrl_ood.metrics import wilson
 from torchrl_ood.monitor import MIN_STANDARDISATION_EPISODES, fit_monitor
 from torchrl_ood.provenance import provenance
 from torchrl_ood.trainers.loader import policy_sha256, resolve_policy, shipped_tasks
@@ -120,13 +121,14 @@ def run_demo(task: str = "halfcheetah", episodes: int = 20, test_episodes: int =
     monitor = fit_monitor(train, calibration, false_alarm_rate, task=task, seed=seed, max_epochs=max_epochs)
     false_alarms = monitor.false_alarm_rate(held_out)
     say(f"monitor fitted in {time.perf_counter() - started:.0f} s; budget {false_alarm_rate:.0%} of nominal "
-        f"episodes; held-out nominal episodes alarmed: {false_alarms:.0%} of {episodes}")
+        f"episodes; held-out nominal episodes alarmed: {share_with_interval(false_alarms, episodes)} of "
+        f"{episodes} (in brackets, here and below: the 95 % Wilson interval of the share)")
     rows, scenario_seeds = [], {}
     for i, scenario in enumerate(scenarios):
         scenario_seeds[scenario] = seed + 1 + i
         runs = monitored_episodes(task, scenario, severity, monitor, actor, test_episodes, seed=seed + 1 + i)
         rows.append({"scenario": scenario, "severity": severity, "nominal_false_alarms": false_alarms,
-                     **detection_metrics(runs)})
+                     "held_out_episodes": episodes, "episodes": test_episodes, **detection_metrics(runs)})
     say(format_table(rows))
     say(f"total wall time {time.perf_counter() - started:.0f} s")
     config = dict(task=task, episodes=episodes, test_episodes=test_episodes, scenarios=list(scenarios),
@@ -155,14 +157,28 @@ def run_demo(task: str = "halfcheetah", episodes: int = 20, test_episodes: int =
     return rows
 
 
+def share_with_interval(share: float, n: int) -> str:
+    """A share of ``n`` episodes with its 95 % Wilson interval.
+
+    Example:
+        >>> share_with_interval(0.1, 10)
+        '10% (2%-40%)'
+    """
+    lo, hi = wilson(round(share * n), n)
+    return f"{share:.0%} ({lo:.0%}-{hi:.0%})"
+
+
 def format_table(rows: list[dict]) -> str:
-    cols = [("scenario", "scenario", "{}"), ("detected_share", "detected", "{:.0%}"),
-            ("median_delay", "median delay", "{:.0f}"), ("nominal_false_alarms", "held-out false alarms", "{:.0%}"),
-            ("false_alarm_episodes", "alarmed before onset", "{:.0%}"), ("auroc", "AUROC", "{:.3f}"),
-            ("return", "return", "{:.0f}")]
-    lines = [" | ".join(h for _, h, _ in cols), " | ".join("---" for _ in cols)]
-    for row in rows:
-        lines.append(" | ".join(fmt.format(row[k]) for k, _, fmt in cols))
+    """The demo's table: each episode share with its 95 % Wilson interval, and the episodes it rests on."""
+    cols = [("scenario", lambda r: r["scenario"]),
+            ("episodes", lambda r: str(r["episodes"])),
+            ("detected", lambda r: share_with_interval(r["detected_share"], r["episodes"])),
+            ("median delay", lambda r: f"{r['median_delay']:.0f}"),
+            ("held-out false alarms", lambda r: share_with_interval(r["nominal_false_alarms"], r["held_out_episodes"])),
+            ("alarmed before onset", lambda r: share_with_interval(r["false_alarm_episodes"], r["episodes"])),
+            ("AUROC", lambda r: f"{r['auroc']:.3f}"), ("return", lambda r: f"{r['return']:.0f}")]
+    lines = [" | ".join(h for h, _ in cols), " | ".join("---" for _ in cols)]
+    lines += [" | ".join(cell(row) for _, cell in cols) for row in rows]
     return "\n".join(lines)
 
 

@@ -23,6 +23,7 @@ from statistics import mean, median, stdev
 from scipy.stats import t as student_t
 
 from torchrl_ood.envs.safety import UNSAFE_EVENTS
+from torchrl_ood.metrics import wilson
 
 #: how the page names each condition (column headers).
 LABELS = {"primary": "primary", "robust": "robust", "guarded:robust": "guarded: robust",
@@ -48,20 +49,6 @@ def t_interval(values: list[float]) -> float:
     if len(values) < 2:
         return 0.0
     return float(student_t.ppf(0.975, len(values) - 1) * stdev(values) / math.sqrt(len(values)))
-
-
-def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
-    """95 % Wilson score interval of a share ``k / n``.
-
-    Example:
-        >>> [round(x, 3) for x in wilson(0, 20)]
-        [0.0, 0.161]
-    """
-    if n == 0:
-        return (math.nan, math.nan)
-    p = k / n
-    centre, half = (p + z * z / (2 * n)), z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
-    return (max(0.0, (centre - half) / (1 + z * z / n)), min(1.0, (centre + half) / (1 + z * z / n)))
 
 
 def _false_takeovers(rec: dict, key: str) -> int:
