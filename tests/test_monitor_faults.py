@@ -109,7 +109,7 @@ def _other_dims(td):
     ("dims", ValueError, "dims differ"),
     ("missing key", KeyError, "action"),
     ("misspelt option", TypeError, "did you mean 'hidden'"),
-    ("bad alphas", ValueError, "alphas"),
+    ("bad smoothing", ValueError, "smoothing"),
 ])
 def test_fit_monitor_refuses_bad_inputs_before_training(no_training, case, error, match):
     """Catches: calibration episodes checked only after the PEDM fit (minutes wasted at real sizes)."""
@@ -125,7 +125,7 @@ def test_fit_monitor_refuses_bad_inputs_before_training(no_training, case, error
     elif case == "misspelt option":
         options = {"hiden": (8,)}
     else:
-        options = {"alphas": (0.0,)}
+        options = {"smoothing": (0.0,)}
     with pytest.raises(error, match=match):
         fit_monitor(train, calibration, **options)
 
@@ -137,14 +137,14 @@ def test_fit_monitor_refuses_calibration_of_other_dims_than_its_base(pedm):
 
 # ----------------------------------------------------------------------------- checkpoint header vs tensors
 @pytest.mark.parametrize("edit, match", [
-    (lambda meta: meta["params"].update(features=["magnitude"]), "'standardisation' has shape"),
-    (lambda meta: meta["params"].update(alphas=[1.0, 0.1]), "'statistic_scale' has shape"),
-    (lambda meta: meta["params"].update(features=["magnitude", "motion", "action"]), r"shape \[2, 5\].*need \[2, 3\]"),
+    (lambda meta: meta["params"].update(statistics=["step"]), "'gumbel' has shape"),
+    (lambda meta: meta["params"].update(smoothing=[0.2, 0.05]), "'projection_scale' has shape"),
+    (lambda meta: meta["params"].update(statistics=["step", "motion", "action"]), r"shape \[4, 2\].*need \[3, 2\]"),
     (lambda meta: meta.update(observation_dim=3), "differ from the monitor's 3"),
 ])
 def test_checkpoint_whose_header_disagrees_with_its_tensors_is_refused(monitor, tmp_path, edit, match):
     """A header edited and its digests recomputed (written again through save_tensors). Catches: loading
-    features=['magnitude'] against 7-feature tensors and scoring without error."""
+    statistics=['step'] against the tensors of four statistics and scoring without error."""
     from torchrl_ood.checkpoint import CheckpointError, load_tensors, save_tensors
 
     path = tmp_path / "monitor.safetensors"

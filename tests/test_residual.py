@@ -66,8 +66,8 @@ def first_alarms(flags: torch.Tensor) -> torch.Tensor:
 
 # ----------------------------------------------------------------------------- the fault that calms the system
 def test_weaker_actuator_lowers_the_magnitude_score_but_the_residual_monitor_flags_it(linear_pedm, linear_monitor):
-    """Catches: a monitor built on the error magnitude alone (dropping the signed 'motion' / 'action' features,
-    or a one-sided magnitude): the weaker actuator is then missed like PEDM's score misses it."""
+    """Catches: a monitor built on the error magnitude alone (dropping the signed 'motion' / 'action' projections):
+    the weaker actuator is then missed like PEDM's score misses it."""
     faulty = linear_episodes(30, seed=5, gain=0.3)
     label = faulty["next", "ood_label"].squeeze(-1)
     magnitude = auroc(linear_pedm.score(faulty).flatten(), label.flatten())
@@ -83,9 +83,9 @@ def test_weaker_actuator_lowers_the_magnitude_score_but_the_residual_monitor_fla
 
 
 def test_magnitude_only_monitor_misses_the_weaker_actuator(linear_pedm):
-    """The same fault through the magnitude feature alone: the signal is in the residual's direction."""
+    """The same fault through the per-step magnitude statistic alone: the signal is in the residual's direction."""
     std, thr = split_calibration(linear_episodes(40, seed=1), 0.05)
-    only = ResidualDetector(linear_pedm, features=("magnitude",)).fit(std).calibrate(thr, target=0.05)
+    only = ResidualDetector(linear_pedm, statistics=("step",)).fit(std).calibrate(thr, target=0.05)
     full = ResidualDetector(linear_pedm).fit(std).calibrate(thr, target=0.05)
     faulty = linear_episodes(30, seed=5, gain=0.3)
     detected = lambda d: float((first_alarms(d.predict(faulty)) < HORIZON).float().mean())
@@ -160,7 +160,7 @@ def test_attribution_entry_only_for_detectors_that_support_it(fitted_pedm, pendu
     """Catches: declaring ood_attribution in the spec of a detector that cannot fill it."""
     plain = TransformedEnv(pendulum(), OODTransform(fitted_pedm))
     assert "ood_attribution" not in plain.observation_spec.keys()
-    no_offset = ResidualDetector(fitted_pedm, features=("magnitude", "action")).fit(pendulum_data)
+    no_offset = ResidualDetector(fitted_pedm, statistics=("motion", "action")).fit(pendulum_data)
     no_offset.calibrate(pendulum_data, target=0.2)
     env = TransformedEnv(pendulum(), OODTransform(no_offset))
     assert "ood_attribution" not in env.observation_spec.keys() and not no_offset.supports_attribution
@@ -184,10 +184,12 @@ def test_save_load_round_trip(linear_monitor, tmp_path):
 def test_bad_arguments_are_refused(fitted_pedm, linear_pedm):
     with pytest.raises(TypeError, match="PEDM"):
         ResidualDetector(SequentialDetector(fitted_pedm))
-    with pytest.raises(ValueError, match="alphas"):
-        ResidualDetector(fitted_pedm, alphas=(0.0,))
-    with pytest.raises(ValueError, match="features"):
-        ResidualDetector(fitted_pedm, features=("speed",))
+    with pytest.raises(ValueError, match="smoothing"):
+        ResidualDetector(fitted_pedm, smoothing=(1.0,))
+    with pytest.raises(ValueError, match="statistics"):
+        ResidualDetector(fitted_pedm, statistics=("speed",))
+    with pytest.raises(ValueError, match="smoothing weight"):
+        ResidualDetector(fitted_pedm, statistics=("mewma",), smoothing=())
     with pytest.raises(NotFittedError, match="base"):
         ResidualDetector(PEDM()).fit(linear_episodes(2, seed=0))
     with pytest.raises(ValueError, match="observation / action dims"):

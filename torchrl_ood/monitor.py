@@ -4,10 +4,10 @@ The recipe (measured in docs/results.md, "Alarms at a calibrated budget"):
 
 1. a :class:`PEDM` ensemble is fitted on ``nominal_train`` (or ``base=`` reuses a fitted one);
 2. the nominal calibration episodes are split by episode, inside the call, into a *standardisation* part and a
-   *threshold* part, so that the statistics that standardise the features and the threshold never come from
+   *threshold* part, so that the statistics that standardise the residuals and the threshold never come from
    the same episodes (when they do, the threshold is optimistic and held-out false alarms leak above target);
-3. a :class:`ResidualDetector` (signed whitened residual features, multi-scale EWMAs) is standardised on the
-   first part;
+3. a :class:`ResidualDetector` (a few statistics of the signed, empirically whitened residual) is standardised
+   on the first part: its whitening, the spread of its EWMAs and the law of each statistic's episode maxima;
 4. its threshold is the conformal order statistic of the per-episode maxima on the second part
    (``rule="episode_false_alarm"``): a new nominal episode like the calibration ones raises an alarm with
    probability at most ``false_alarm_rate``, on average over calibration sets. That needs at least
@@ -16,13 +16,10 @@ The recipe (measured in docs/results.md, "Alarms at a calibrated budget"):
    task: 0 to 24 %); ``confidence=0.9`` picks a higher order statistic so that the rate holds for 90 % of
    calibration sets, which needs more threshold episodes (45 for 5 %, 50 calibration episodes in all).
 
-Why this configuration (all four residual features; EWMA weights 1, 0.2, 0.05, the default ``alphas`` here, where a
-bare :class:`ResidualDetector` defaults to 1, 0.3, 0.1, 0.03, 0.01; clip 2; each statistic scaled by the median of
-its nominal episode maxima): chosen on a Reacher pilot and on faults outside the suite
-(a weaker actuator and a heavier body on Hopper-v5 and dm-control reacher), before the suite was run once. The
-per-step value (weight 1) catches abrupt faults within a step or two; the slow EWMAs catch faults that make the
-system calmer (PEDM's error then *falls*); clipping keeps rare large nominal residuals from setting the alarm
-level; scaling by nominal episode maxima lets statistics with different tails share one threshold.
+Why these statistics (the per-step chi^2, the signed projections on the predicted motion and action effect and
+the multivariate EWMA, all on the empirically whitened residual, one EWMA weight; each on the scale of its own
+nominal episode maxima): see :mod:`torchrl_ood.detectors.residual` and docs/design.md, which give the
+generalisation panel's design-half figures that chose them.
 
 The returned detector goes straight into ``OODTransform`` or :func:`torchrl_ood.protect`. The false-alarm rate
 is per *episode*: calibrate on episodes as long as, and from the same policy as, the ones you will monitor.
@@ -58,17 +55,17 @@ from torchrl_ood.data import episode_ids, read_fit_transitions
 from torchrl_ood.detectors import PEDM, ResidualDetector
 from torchrl_ood.detectors.base import check_options, init_param_names
 from torchrl_ood.detectors.episode_calibration import EPISODE_RULE, probability, required_episodes
-from torchrl_ood.detectors.residual import FEATURES
+from torchrl_ood.detectors.residual import SMOOTHING, STATISTICS
 from torchrl_ood.envs import get_task
 
-#: Nominal calibration episodes that standardise the residual features, beyond those that set the threshold.
+#: Nominal calibration episodes that standardise the residuals, beyond those that set the threshold.
 MIN_STANDARDISATION_EPISODES = 5
 
 
 def fit_monitor(nominal_train: TensorDictBase | None, nominal_calibration: TensorDictBase,
                 false_alarm_rate: float = 0.05, *, confidence: float | None = None, base: PEDM | None = None,
-                task: str | None = None, alphas: Sequence[float] = (1.0, 0.2, 0.05),
-                features: Sequence[str] = FEATURES, seed: int = 0, progress: bool = False,
+                task: str | None = None, statistics: Sequence[str] = STATISTICS,
+                smoothing: Sequence[float] = SMOOTHING, seed: int = 0, progress: bool = False,
                 **pedm_options) -> ResidualDetector:
     """Fit the project's monitor on nominal episodes and calibrate it to ``false_alarm_rate`` per episode.
 
@@ -83,7 +80,7 @@ def fit_monitor(nominal_train: TensorDictBase | None, nominal_calibration: Tenso
             :func:`~torchrl_ood.detectors.episode_calibration.required_episodes`).
         base: an already fitted :class:`PEDM` to reuse (it must not have been trained on the calibration episodes).
         task: a suite task name: its paper network sizes (``get_task(task).pedm_kwargs()``) for the PEDM.
-        alphas, features: the :class:`ResidualDetector`'s EWMA weights and residual features.
+        statistics, smoothing: the :class:`ResidualDetector`'s statistics and EWMA weights.
         seed: seeds the PEDM and the split of the calibration episodes.
         progress: show PEDM's training progress bar.
         **pedm_options: further :class:`PEDM` arguments (``hidden``, ``max_epochs``, ...).
@@ -95,7 +92,7 @@ def fit_monitor(nominal_train: TensorDictBase | None, nominal_calibration: Tenso
     Raises:
         ValueError: before any training, for a rate or confidence outside (0, 1), too few calibration episodes
             for them (the message says how many), NaN/Inf in the episodes, dims that differ between train,
-            calibration and ``base``, or invalid ``alphas`` / ``features``.
+            calibration and ``base``, or invalid ``statistics`` / ``smoothing``.
         TypeError: before any training, for episodes that are not TensorDicts or a misspelt PEDM option.
         KeyError: before any training, for episodes that lack the observation, action or next-observation key.
     """
@@ -110,12 +107,12 @@ def fit_monitor(nominal_train: TensorDictBase | None, nominal_calibration: Tenso
     if base is None:  # a misspelt or invalid PEDM option fails here, before anything is trained
         check_options(PEDM, options, init_param_names(PEDM), init_param_names(PEDM))
     unfitted = base if base is not None else PEDM(**options)
-    ResidualDetector(unfitted, alphas=alphas, features=features)  # refuses bad alphas / features likewise
+    ResidualDetector(unfitted, statistics=statistics, smoothing=smoothing)  # refuses bad ones likewise
     _check_inputs(unfitted, None if base is not None else nominal_train, nominal_calibration)
     standardise, threshold = split_calibration(nominal_calibration, false_alarm_rate, seed, confidence=confidence)
     if base is None:
         base = unfitted.fit(nominal_train)
-    detector = ResidualDetector(base, alphas=alphas, features=features).fit(standardise)
+    detector = ResidualDetector(base, statistics=statistics, smoothing=smoothing).fit(standardise)
     detector.calibrate(threshold, rule=EPISODE_RULE, target=false_alarm_rate, confidence=confidence)
     detector.calibration_["standardisation_episodes"] = int(episode_ids(standardise).unique().numel())
     return detector

@@ -1,53 +1,59 @@
-"""Residual monitor: the *signed, whitened* prediction residual of a PEDM ensemble, accumulated over the episode.
+"""Residual monitor: a few statistics of the *signed, empirically whitened* prediction residual of a PEDM ensemble,
+each on the scale of its own nominal episode maxima, accumulated over the episode.
 
 PEDM's score measures how *large* the prediction error is. A fault that makes the system calmer (a weaker
-actuator, a heavier body) lowers that error with the motion, and the score falls. The residual vector
-e = (s' - s) - prediction carries more: under such a fault the realised motion is systematically *smaller than
-predicted along the predicted motion*; under an offset it is biased in a fixed direction. Per step, from the
-ensemble's mixture mean m(s, a) and total predictive variance v (mean member variance + member disagreement) in
-PEDM's normalised units, with w = e / sqrt(v) the whitened residual:
+actuator, a heavier body) lowers that error with the motion, and the score falls. The residual vector carries
+more: under such a fault the realised motion is systematically *smaller than predicted along the predicted
+motion*; under an offset it is biased in a fixed direction. Per step, from the ensemble's mixture mean m(s, a)
+and total predictive variance v (mean member variance + member disagreement), in PEDM's normalised units:
 
-- ``"magnitude"``: (mean_i w_i^2)^(1/3) (the cube root makes a chi^2 / D nearly normal, Wilson-Hilferty),
-  two-sided: it rises under a disturbance and falls under a calmer system;
-- ``"motion"``: the projection of w on the whitened predicted motion, <w, u> / |u| with u = (predicted s' - s) / sqrt(v);
-- ``"action"``: the projection on the whitened predicted *action effect* m(s, a) - m(s, 0) (one more batched
-  forward pass): a weaker or stronger actuator scales exactly this part of the motion;
-- ``"offset"``: every w_i (one feature per state dimension): biases and drifts.
+1. w = (s' - s - m) / sqrt(v), then **whitened with the empirical nominal statistics**: r = L^-1 (w - mu), with
+   mu and L L^T = Sigma the mean and (shrunk) covariance of w on standardisation episodes. The model's own
+   variance is not calibrated on nominal data (the spread of nominal w is not 1, and its dimensions correlate);
+   r is, on those episodes, zero-mean with identity covariance.
+2. Two signed projections of r, on the whitened predicted **motion** (m + mean delta) / sqrt(v) and on the
+   whitened predicted **action effect** (m(s, a) - m(s, 0)) / sqrt(v) (one more batched forward pass): a weaker or
+   stronger actuator scales exactly the second; a calmer or livelier system the first.
 
-Each feature is standardised by its nominal mean and standard deviation and smoothed by EWMAs
-E_t = (1 - alpha) E_{t-1} + alpha z_t (E_0 = 0) for every ``alphas``: 1 is the per-step value itself (abrupt
-faults), small alphas accumulate weak sustained evidence (a calmer system). The smoothed EWMAs see each z_t
-clipped to ``[-clip, clip]`` (Huber-style: a rare large nominal residual cannot dominate a slow statistic). The
-statistics are |E| of the scalar features and, for the offsets, one multivariate EWMA statistic per alpha: the
-root mean square over dimensions of E_i / (its nominal rms). Nominal residuals are autocorrelated and
-heavy-tailed, so theory does not say how far each statistic strays in a nominal episode: each is divided by the
-median, over the nominal episodes, of its episode maximum, so that every statistic reaches about 1 in a typical
-nominal episode and none dominates the alarm by its tail alone. The score is the largest of them: it is high
-when any signed residual statistic, at any time scale, leaves its nominal range. The threshold comes from
-:class:`~torchrl_ood.detectors.episode_calibration.EpisodeCalibration` (per-episode false-alarm rate: the conformal order
-statistic of nominal episode maxima). Standardise and calibrate on *different* nominal episodes, neither used
-to train the ensemble: :func:`torchrl_ood.fit_monitor` does it.
+The statistics (``statistics``, a subset of :data:`STATISTICS`), for every EWMA weight lambda of ``smoothing``
+(E_t = (1 - lambda) E_{t-1} + lambda x_t, E_0 = 0, each x_t clipped to [-clip, clip] so that a rare large nominal
+residual cannot set a slow statistic's level):
 
-Attribution: with the ``"offset"`` feature, :meth:`ResidualDetector.attribute` (and ``OODTransform`` online, as
-``("next", "ood_attribution")``) gives each state dimension's share (summing to 1) of the multivariate offset
-statistic at that step (at its largest time scale): the dimensions of the state *change* whose whitened residual
-left its nominal range, i.e. what the model mispredicts — not the input that caused it. A physics fault shows where
-it acts (a stronger actuator on s_1: s_1). A sensor fault on s_k shows at s_k at its onset (the reported s_k jumps),
-then at the dimensions whose predicted motion depends on s_k: the corrupted *input* s_k makes the model mispredict
-them (tests/test_monitor_faults.py: an offset on s_0 of a system where s_0 drives s_2: s_0 at the onset in 6/6
-episodes, then s_2 on 282 of 288 flagged steps).
+- ``"step"``: (|r_t|^2 / D)^(1/3), the per-step chi^2 (cube root: Wilson-Hilferty) — abrupt faults, a push, a
+  sensor jump;
+- ``"motion"``, ``"action"``: |E| of each projection over its nominal standard deviation (the EWMA's long-run
+  spread, autocorrelation included, measured on the standardisation episodes) — two-sided, so a weaker and a
+  stronger actuator alike;
+- ``"mewma"``: the multivariate EWMA of r, (E^T S^-1 E / D)^(1/3) with S the empirical covariance of E on the
+  standardisation episodes (Hotelling's T^2 of a MEWMA chart) — persistent biases, sensor offsets and stuck
+  values on any dimension.
 
-Online use in ``OODTransform`` keeps one [features, alphas] state per sub-env, reset with the episode (partial
-resets included); offline ``score(td)`` runs each episode in time order (as :class:`SequentialDetector`) and
-equals the online values within ``SCORE_TOLERANCE`` (the features are computed in float64, see
-``_ensemble64``).
+**One false-alarm budget for all of them.** Each statistic is put on the scale of its own nominal *episode
+maxima*: a Gumbel law (the law of a maximum) fitted to its per-episode maxima on the standardisation episodes by
+its moments, and the statistic reported in that law's reduced
+units (x - location) / scale. A nominal episode's maximum then has about the same law for every statistic, so
+the maximum over the K statistics spends about 1/K of the budget on each, whatever their tails; the final
+threshold on that maximum is the conformal order statistic of *other* nominal episodes' maxima
+(:class:`~torchrl_ood.detectors.episode_calibration.EpisodeCalibration`), which makes the per-episode false-alarm
+rate exact whatever the dependence between the statistics. Few statistics, because each one added raises the
+threshold of all the others (the alarm issue measured a max over dozens of statistics lose a calm fault's signal).
+
+The reasons and the measurements that chose this set are in docs/design.md ("The residual monitor").
+
+Attribution (:meth:`ResidualDetector.attribute`, and ``OODTransform`` online as ``("next", "ood_attribution")``):
+each state dimension's share (summing to 1) of the residual at the time scale whose ``"step"`` / ``"mewma"``
+statistic is largest, mapped back from r to w (L E) and standardised per dimension: the dimensions of the state
+*change* that the model mispredicts, not the input that caused it. A sensor fault on s_k shows at s_k at its
+onset (the reported s_k jumps), then at the dimensions whose predicted motion depends on s_k.
+
+Online use in ``OODTransform`` keeps one EWMA state [features, time scales] per sub-env, reset with the episode
+(partial resets included); offline ``score(td)`` runs each episode in time order and equals the online values
+within ``SCORE_TOLERANCE`` (the residuals are computed in float64, see ``_ensemble64``).
 
 Safety: a step the model cannot judge scores ``+inf`` (flagged), and every statistic of its episode then stays
-``+inf`` (latched) until the episode is reset — one unjudgeable value is an alarm for the rest of the episode,
-online and offline alike. Unjudgeable: NaN/Inf in s, a or s'; an s or a more than :data:`MAX_INPUT_Z` training
-standard deviations out (the members' disagreement grows with such an input and would whiten the residual back
-to a nominal size; in float32 the predicted variance overflows from about 2e19, whitening it to 0); a predicted
-mean or variance that is not finite.
+``+inf`` (latched) until the episode is reset. Unjudgeable: NaN/Inf in s, a or s'; an s or a more than
+:data:`MAX_INPUT_Z` training standard deviations out (the members' disagreement grows with such an input and would
+whiten the residual back to a nominal size); a predicted mean or variance that is not finite.
 
 Example:
     >>> import torch
@@ -60,6 +66,8 @@ Example:
     ...     return TensorDict({"observation": obs, "action": act, "next": {"observation": nxt}}, [n, 60])
     >>> pedm = PEDM.fit(episodes(8, 0), hidden=(32,), max_epochs=30, progress=False)
     >>> monitor = ResidualDetector(pedm).fit(episodes(10, 1)).calibrate(episodes(20, 2), target=0.05)
+    >>> monitor.statistic_names
+    ['step', 'motion@0.05', 'action@0.05', 'mewma@0.05']
     >>> bool(monitor.predict(episodes(4, 3, gain=0.5)).any(-1).all())  # the actuator lost half its gain
     True
 """
@@ -78,84 +86,98 @@ from torchrl_ood.detectors.episode_calibration import EpisodeCalibration
 from torchrl_ood.detectors.pedm import PEDM
 from torchrl_ood.detectors.wrapped import BaseWrapper, base_spec, resolve_base
 
-FEATURES = ("magnitude", "motion", "action", "offset")
-ALPHAS = (1.0, 0.3, 0.1, 0.03, 0.01)
+STATISTICS = ("step", "motion", "action", "mewma")
+SMOOTHING = (0.05,)
+_PROJECTIONS = ("motion", "action")
 _CHUNK = 8192
 _TINY = 1e-6
+#: Covariance shrinkage towards its diagonal (and a floor of this share of the mean variance): a state dimension
+#: that never moves in nominal data (a constant sensor) has zero residual variance, which no inverse survives.
+SHRINKAGE = 1e-3
+_EULER = 0.5772156649015329  # the mean of a standard Gumbel law
 #: An input (s or a) farther than this many training standard deviations from the training mean scores +inf:
 #: the model cannot judge it (no sensor or actuator reading is nominal a million standard deviations out).
 MAX_INPUT_Z = 1e6
 
 
 class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
-    """Multi-scale EWMAs of standardised signed residual features of a fitted PEDM (see the module docstring).
+    """Statistics of the empirically whitened signed residual of a fitted PEDM, one budget (see the module docstring).
 
     Args:
         base: the fitted :class:`PEDM` whose ensemble predicts (its mean and variance only: no particles). The
             dict form is what ``get_params`` returns and checkpoints store.
-        alphas: EWMA weights of the newest step, each in (0, 1] (1: the per-step features themselves).
-        features: any of ``"magnitude"``, ``"motion"``, ``"action"``, ``"offset"`` (in that order).
-        clip: bound on the standardised per-step features that enter the smoothed (alpha < 1) EWMAs; None: none.
+        statistics: any of ``"step"``, ``"motion"``, ``"action"``, ``"mewma"`` (in that order).
+        smoothing: EWMA weights of the newest step for the smoothed statistics, each in (0, 1).
+        clip: bound on the whitened per-step values that enter the smoothed statistics; None: none.
 
-    Fitted attributes: ``feature_mean_``, ``feature_std_`` [F] (nominal per-step features; ``"offset"`` counts
-    one per state dimension), ``offset_rms_`` [D, A] (nominal rms of the offsets' EWMAs) and ``statistic_scale_``
-    [S, A] (median over nominal episodes of each statistic's episode maximum), A alphas; ``threshold_`` after
-    :meth:`calibrate`.
+    Fitted attributes (from standardisation episodes, see :meth:`fit`): ``residual_mean_`` [D] and
+    ``residual_cholesky_`` [D, D] (mu and L of w), ``projection_scale_`` [2, A] (nominal spread of the projections'
+    EWMAs), ``mewma_precision_`` [A, D, D] (S^-1 per weight) and ``gumbel_`` [S, 2] (location and scale of each
+    statistic's episode maxima), A weights, S statistics; ``threshold_`` after :meth:`calibrate`.
 
     Example:
-        >>> from torchrl_ood import ResidualDetector
-        >>> ResidualDetector.fit  # doctest: +ELLIPSIS
-        <function ...>
+        >>> from torchrl_ood import PEDM, ResidualDetector
+        >>> ResidualDetector(PEDM(), statistics=("step", "action"), smoothing=(0.2, 0.05)).statistic_names
+        ['step', 'action@0.2', 'action@0.05']
     """
 
     sequential = True
 
-    def __init__(self, base: PEDM | dict, alphas: Sequence[float] = ALPHAS, features: Sequence[str] = FEATURES,
-                 clip: float | None = 2.0):
+    def __init__(self, base: PEDM | dict, statistics: Sequence[str] = STATISTICS,
+                 smoothing: Sequence[float] = SMOOTHING, clip: float | None = 3.0):
         base, pending_dims = resolve_base(base, PEDM, "a fitted PEDM (its ensemble predicts the residual)")
         super().__init__(base.observation_key, base.action_key, base.next_observation_key, base.score_key)
-        alphas = [float(a) for a in alphas]
-        if not alphas or not all(0.0 < a <= 1.0 for a in alphas):
-            raise ValueError(f"alphas must be a non-empty list of values in (0, 1], got {alphas}")
-        unknown = [f for f in features if f not in FEATURES]
-        if unknown or not features:
-            raise ValueError(f"unknown or no features {list(features)}; valid: {', '.join(FEATURES)}")
-        self.base = base
-        self.alphas = alphas
-        alpha_tensor = torch.tensor(alphas)
-        self._alpha_tensors = alpha_tensor, 1.0 - alpha_tensor, alpha_tensor < 1.0
-        self.features = [f for f in FEATURES if f in features]
+        smoothing = [float(a) for a in smoothing]
+        if not all(0.0 < a < 1.0 for a in smoothing):
+            raise ValueError(f"smoothing must be EWMA weights in (0, 1), got {smoothing}")
+        unknown = [s for s in statistics if s not in STATISTICS]
+        if unknown or not statistics:
+            raise ValueError(f"unknown or no statistics {list(statistics)}; valid: {', '.join(STATISTICS)}")
+        self.statistics = [s for s in STATISTICS if s in statistics]
+        if not smoothing and self.statistics != ["step"]:
+            raise ValueError(f"statistics {self.statistics} need at least one smoothing weight")
         if clip is not None and not clip > 0:
             raise ValueError(f"clip must be > 0 (or None), got {clip}")
+        self.base = base
+        self.smoothing = smoothing
+        weights = torch.tensor([1.0, *smoothing])  # column 0: the per-step values themselves
+        self._weights = weights, 1.0 - weights, weights < 1.0
         self.clip = None if clip is None else float(clip)
-        self.feature_mean_: torch.Tensor | None = None
-        self.feature_std_: torch.Tensor | None = None
-        self.statistic_scale_: torch.Tensor | None = None
-        self.offset_rms_: torch.Tensor | None = None
+        self.residual_mean_: torch.Tensor | None = None
+        self.residual_cholesky_: torch.Tensor | None = None
+        self.projection_scale_: torch.Tensor | None = None
+        self.mewma_precision_: torch.Tensor | None = None
+        self.gumbel_: torch.Tensor | None = None
         self._pending_base_dims = pending_dims
         self._cache64 = None
 
     # ----------------------------------------------------------------------------------------- parameters
     def get_params(self) -> dict[str, Any]:
         """Constructor arguments, JSON-friendly: ``base`` is given as its spec (class, params, dims, threshold)."""
-        return {"base": base_spec(self.base), "alphas": list(self.alphas), "features": list(self.features),
+        return {"base": base_spec(self.base), "statistics": list(self.statistics), "smoothing": list(self.smoothing),
                 "clip": self.clip}
 
     @property
+    def statistic_names(self) -> list[str]:
+        """The statistics in the order of ``gumbel_``: ``"step"``, then each smoothed one per weight."""
+        names = ["step"] if "step" in self.statistics else []
+        return names + [f"{s}@{a:g}" for s in self.statistics if s != "step" for a in self.smoothing]
+
+    @property
     def supports_attribution(self) -> bool:
-        return "offset" in self.features
+        return "step" in self.statistics or "mewma" in self.statistics
 
     def _require_fitted(self):
         super()._require_fitted()
-        if self.statistic_scale_ is None:
+        if self.gumbel_ is None:
             raise NotFittedError("this ResidualDetector is not fitted yet: call fit(nominal transitions) first")
 
-    # ----------------------------------------------------------------------------------------- features
+    # ----------------------------------------------------------------------------------------- residuals
     def _ensemble64(self):
         """The base ensemble's layers in float64 (first layer with its input z-scoring folded in) and its
         log-variance bounds: cached, rebuilt when a source tensor changes.
 
-        The features run in float64 because they cancel: the action effect m(s, a) - m(s, 0) and the projections
+        The residuals run in float64 because they cancel: the action effect m(s, a) - m(s, 0) and the projections
         divide differences of nearly equal predictions by their norm. In float32 the rounding of one kernel order
         (a rollout's single-row products online, its batched product offline) was amplified up to 3.7e-4 at a
         score of 2.93 under a noisy policy, ten times ``SCORE_TOLERANCE``; in float64 it stays at float32's
@@ -176,68 +198,57 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
             self._cache64 = key, (params, bounds)
         return self._cache64[1]
 
-    def _raw_features(self, data: Transitions, ensemble=None) -> torch.Tensor:
-        """Per-step residual features [N, F] (float64) of finite transitions (see the module docstring)."""
+    def _residuals(self, data: Transitions, ensemble=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Model-whitened residuals w [N, D] and the directions [N, 2, D] (predicted motion, predicted action
+        effect; zeros when no projection statistic needs it) in the same units, float64; rows the model cannot
+        judge are +inf (see the module docstring)."""
         b, n = self.base, len(data)
         params, bounds = self._ensemble64() if ensemble is None else ensemble
         x = torch.cat([data.observation, data.action], -1).double()
-        if "action" in self.features:  # the same states with zero action, in the same batched forward pass
+        if "action" in self.statistics:  # the same states with zero action, in the same batched forward pass
             x = torch.cat([x, torch.cat([data.observation.double(), torch.zeros_like(data.action, dtype=x.dtype)],
                                         -1)])
         mean, logvar = gaussian_output(x.unsqueeze(0).expand(b.members, -1, -1), params, bounds, b.observation_dim_,
                                        inplace=True)
-        var = logvar.exp()
         m = mean[:, :n].mean(0)
-        sd = (var[:, :n].mean(0) + mean[:, :n].var(0, unbiased=False)).sqrt().clamp_min(_TINY)
+        sd = (logvar[:, :n].exp().mean(0) + mean[:, :n].var(0, unbiased=False)).sqrt().clamp_min(_TINY)
         w = (b._targets(data).double() - m) / sd
-        out = []
-        if "magnitude" in self.features:
-            out.append(w.square().mean(-1).pow(1.0 / 3.0))  # Wilson-Hilferty: a chi^2 / D near normal
-        directions = []
-        if "motion" in self.features:
-            directions.append(m + (b.delta_mean / b.delta_std).double())
-        if "action" in self.features:
-            directions.append(m - mean[:, n:].mean(0))
-        if directions:  # both projections in one pass: [N, P, D]
-            u = torch.stack(directions, -2) / sd.unsqueeze(-2)
-            out += list(((w.unsqueeze(-2) * u).sum(-1) / u.norm(dim=-1).clamp_min(_TINY)).unbind(-1))
-        out = [f.unsqueeze(-1) for f in out]
-        if "offset" in self.features:
-            out.append(w)
-        out = torch.cat(out, -1)
-        # No evidence of nominal behaviour, so the whole row is +inf ("maximally anomalous"): an input so far out
-        # (> MAX_INPUT_Z training stds) that the members' disagreement, which grows with it, would whiten the
-        # residual back to nominal size (or, in float32 from about 2e19, overflow and whiten it to 0), or any
-        # NaN / Inf in the prediction or on the way
+        motion = (m + (b.delta_mean / b.delta_std).double()) / sd
+        effect = (m - mean[:, n:].mean(0)) / sd if "action" in self.statistics else torch.zeros_like(w)
+        directions = torch.stack([motion, effect], -2)
         far = ((torch.cat([data.observation, data.action], -1) - b.input_mean) / b.input_std).abs() > MAX_INPUT_Z
-        finite = torch.isfinite(torch.cat([out, m, sd], -1)).all(-1, keepdim=True)
-        return torch.where(finite & ~far.any(-1, keepdim=True), out, math.inf)
+        ok = (torch.isfinite(torch.cat([w, m, sd], -1)).all(-1) & ~far.any(-1)).unsqueeze(-1)
+        return torch.where(ok, w, math.inf), torch.where(ok.unsqueeze(-1), directions, 0.0)
+
+    def _whiten(self, w: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
+        """Per-step features [N, 2 + D] (float32): the projections of r = L^-1 (w - mu) on the whitened
+        directions, then r itself; +inf rows stay +inf."""
+        chol = self.residual_cholesky_.to(w)
+        bad = ~torch.isfinite(w).all(-1, keepdim=True)
+        r = torch.linalg.solve_triangular(chol, (torch.where(bad, 0.0, w) - self.residual_mean_.to(w)).T,
+                                          upper=False).T
+        u = torch.linalg.solve_triangular(chol, directions.reshape(-1, w.shape[-1]).T, upper=False).T
+        u = u.reshape(directions.shape)
+        projections = (r.unsqueeze(-2) * u).sum(-1) / u.norm(dim=-1).clamp_min(_TINY)
+        return torch.where(bad, math.inf, torch.cat([projections, r], -1)).float()
 
     def _features(self, data: Transitions) -> torch.Tensor:
-        """Standardised features [N, F] (float32) of any transitions; +inf where s, a or s' is non-finite."""
+        """Per-step features [N, 2 + D] (float32) of any transitions; +inf where s, a or s' is non-finite."""
         data, finite = self._finite_inputs(data)
         with torch.no_grad():
-            if len(data) <= _CHUNK:  # one env step, or a small batch
-                raw = self._raw_features(data) if len(data) else self._empty_features()
-            else:
-                raw = torch.cat([self._raw_features(data.select(slice(i, i + _CHUNK)))
-                                 for i in range(0, len(data), _CHUNK)])
-        z = raw if self.feature_mean_ is None else (raw - self.feature_mean_) / self.feature_std_
-        # keep inf as inf (a bare nan_to_num turns it into 3.4e38, a finite value the EWMAs would not latch)
-        z = z.float().cpu().nan_to_num(nan=math.inf, posinf=math.inf, neginf=-math.inf)
+            parts = [self._whiten(*self._residuals(data.select(slice(i, i + _CHUNK))))
+                     for i in range(0, len(data), _CHUNK)]
+        z = torch.cat(parts) if parts else torch.empty(0, 2 + self.observation_dim_)
+        z = z.cpu().nan_to_num(nan=math.inf, posinf=math.inf, neginf=math.inf)
         if finite is not None:
             z = torch.where(finite.cpu().unsqueeze(-1), z, math.inf)
         return z
 
-    def _empty_features(self) -> torch.Tensor:
-        width = len(self.features) + (self.observation_dim_ - 1 if "offset" in self.features else 0)
-        return torch.empty(0, width, dtype=torch.float64, device=self.device)
-
-    # ----------------------------------------------------------------------------------------- statistic
+    # ----------------------------------------------------------------------------------------- statistics
     def init_state(self, batch_shape: torch.Size) -> torch.Tensor:
-        """EWMA state [*batch, F, A] of ``batch_shape`` new episodes (zeros: the nominal mean)."""
-        width = len(self.features) + (self.observation_dim_ - 1 if "offset" in self.features else 0)
-        return torch.zeros(*batch_shape, width, len(self.alphas))
+        """EWMA state [*batch, 2 + D, 1 + A] of ``batch_shape`` new episodes (zeros: the nominal mean); column 0
+        holds the newest step's values, the others one EWMA per ``smoothing`` weight."""
+        return torch.zeros(*batch_shape, 2 + self.observation_dim_, 1 + len(self.smoothing))
 
     def reset_state(self, state: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         if mask is None:
@@ -245,46 +256,48 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
         return state.masked_fill(mask.reshape(state.shape[:-2]).cpu()[..., None, None], 0.0)
 
     def _advance(self, state: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        """One EWMA step: ``state`` [*b, F, A], ``z`` [*b, F] -> new state. A step with any non-finite feature
+        """One EWMA step: ``state`` [*b, F, 1 + A], ``z`` [*b, F] -> new state. A step with any non-finite feature
         sets every statistic of its sub-env to +inf, which stays (latched) until the episode is reset."""
-        alphas, keep, smoothed = self._alpha_tensors
+        weights, keep, smoothed = self._weights
         bad = ~torch.isfinite(z).all(-1) | torch.isinf(state).flatten(-2).any(-1)
-        z = z.unsqueeze(-1).expand(*z.shape, len(self.alphas))
-        if self.clip is not None:  # the smoothed statistics see bounded steps; the per-step one the raw value
+        z = z.unsqueeze(-1).expand(*z.shape, len(weights))
+        if self.clip is not None:  # the smoothed statistics see bounded steps; column 0 the raw value
             z = torch.where(smoothed, z.clamp(-self.clip, self.clip), z)
-        state = keep * state + alphas * z
+        state = keep * state + weights * z
         return torch.where(bad[..., None, None], math.inf, state)
 
-    def _n_scalar(self) -> int:
-        return len(self.features) - ("offset" in self.features)
-
     def _raw_statistics(self, state: torch.Tensor) -> torch.Tensor:
-        """Unscaled statistics [*b, S, A]: |E| of each scalar feature, then (with ``"offset"``) the root mean
-        square over dimensions of the offsets' E_i / nominal rms_i (a multivariate EWMA, one statistic)."""
-        k = self._n_scalar()
-        stats = [state[..., :k, :].abs()]
-        if "offset" in self.features:
-            stats.append(self._offset_terms(state).mean(-2, keepdim=True).sqrt())
-        return torch.cat(stats, -2)
-
-    def _offset_terms(self, state: torch.Tensor) -> torch.Tensor:
-        """(E_i / nominal rms_i)^2 of every offset dimension: [*b, D, A]."""
-        return (state[..., self._n_scalar():, :] / self.offset_rms_).square()
+        """The statistics [*b, S] in ``statistic_names`` order, before the Gumbel scaling."""
+        d = self.observation_dim_
+        r = state[..., 2:, :]
+        out = []
+        if "step" in self.statistics:
+            out.append(r[..., 0].square().mean(-1, keepdim=True))
+        for i, name in enumerate(_PROJECTIONS):
+            if name in self.statistics:
+                out.append((state[..., i, 1:] / self.projection_scale_[i]).square())
+        if "mewma" in self.statistics:
+            e = r[..., 1:].movedim(-1, -2)  # [*b, A, D]
+            quad = (e.unsqueeze(-2) @ self.mewma_precision_ @ e.unsqueeze(-1)).squeeze(-1).squeeze(-1)
+            out.append(quad.clamp_min(0.0) / d)
+        return torch.cat(out, -1).log1p()
 
     def _statistics(self, state: torch.Tensor) -> torch.Tensor:
-        """Every statistic on its nominal scale: [*b, S, A]."""
-        return self._raw_statistics(state) / self.statistic_scale_
+        """Every statistic in reduced Gumbel units of its nominal episode maxima: [*b, S]."""
+        location, scale = self.gumbel_.unbind(-1)
+        stats = (self._raw_statistics(state) - location) / scale
+        return torch.where(torch.isinf(state).flatten(-2).any(-1, keepdim=True), math.inf, stats)
 
     def _score_of(self, state: torch.Tensor) -> torch.Tensor:
-        return self._statistics(state).flatten(-2).amax(-1)
+        return self._statistics(state).amax(-1)
 
     def _run(self, z: torch.Tensor, episode: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
-        """EWMA states [N, F, A] of every row, each episode run in time order from a zero state."""
+        """EWMA states [N, F, 1 + A] of every row, each episode run in time order from a zero state."""
         episodes = int(episode.max()) + 1 if len(step) else 0
         length = int(step.max()) + 1 if len(step) else 0
         padded = torch.zeros(episodes, length, z.shape[-1])
         padded[episode, step] = z
-        states = torch.empty(episodes, length, z.shape[-1], len(self.alphas))
+        states = torch.empty(episodes, length, z.shape[-1], 1 + len(self.smoothing))
         state = self.init_state(torch.Size([episodes]))
         for t in range(length):
             state = states[:, t] = self._advance(state, padded[:, t])
@@ -296,7 +309,8 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
 
     # ----------------------------------------------------------------------------------------- fitting
     def _fit(self, train: Transitions, validation: Transitions | None) -> None:
-        """Nominal feature mean / std and EWMA scales on ``train`` (+ ``validation``): episodes PEDM never saw."""
+        """Whitening, EWMA spreads and Gumbel laws of the episode maxima on ``train`` (+ ``validation``):
+        nominal episodes the PEDM never saw (:func:`torchrl_ood.fit_monitor` keeps them apart)."""
         if not self.base.is_fitted:
             raise NotFittedError("the base PEDM is not fitted: fit it on nominal data first, then fit the "
                                  "ResidualDetector on other nominal episodes")
@@ -306,20 +320,28 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
                              f"{self.action_dim_}")
         data = train if validation is None else _concat(train, validation)
         if len(data) < 2:
-            raise ValueError("need at least 2 nominal transitions to standardise the residual features")
-        self.feature_mean_ = self.feature_std_ = None
-        raw = self._features(data).double()
-        self.feature_mean_ = raw.mean(0)
-        self.feature_std_ = raw.std(0).clamp_min(_TINY)
+            raise ValueError("need at least 2 nominal transitions to standardise the residuals")
+        data, finite = self._finite_inputs(data)
+        if finite is not None:
+            raise ValueError(f"{int((~finite).sum())} nominal transitions hold NaN/Inf: standardise on finite data")
+        with torch.no_grad():
+            parts = [self._residuals(data.select(slice(i, i + _CHUNK))) for i in range(0, len(data), _CHUNK)]
+        w, directions = (torch.cat(p) for p in zip(*parts))
+        if not torch.isfinite(w).all():
+            raise ValueError("the base PEDM cannot judge some nominal transitions (non-finite prediction, or an "
+                             f"input more than {MAX_INPUT_Z:g} training standard deviations out)")
+        self.residual_mean_ = w.mean(0)
+        self.residual_cholesky_ = torch.linalg.cholesky(_shrunk_covariance(w))
         episode, step = episode_steps(data.episode)
-        z = ((raw - self.feature_mean_) / self.feature_std_).float()
-        states = self._run(z, episode, step)
-        k = self._n_scalar()
-        self.offset_rms_ = states[:, k:].square().mean(0).sqrt().clamp_min(_TINY)
-        stats = self._raw_statistics(states).flatten(1)  # [N, S * A]
-        index = episode.unsqueeze(-1).expand_as(stats)
-        maxima = torch.zeros(int(episode.max()) + 1, stats.shape[1]).scatter_reduce_(0, index, stats, "amax")
-        self.statistic_scale_ = maxima.median(0).values.reshape(-1, len(self.alphas)).clamp_min(_TINY)
+        states = self._run(self._whiten(w, directions).cpu(), episode, step)
+        smoothed = states[..., 1:].double()  # [N, F, A]
+        self.projection_scale_ = smoothed[:, :2].square().mean(0).sqrt().clamp_min(_TINY).float()
+        self.mewma_precision_ = torch.stack([torch.linalg.inv(_shrunk_covariance(smoothed[:, 2:, a], centred=False))
+                                             for a in range(len(self.smoothing))]).float()
+        stats = self._raw_statistics(states)
+        maxima = torch.full((int(episode.max()) + 1, stats.shape[1]), -math.inf).scatter_reduce_(
+            0, episode.unsqueeze(-1).expand_as(stats), stats, "amax")
+        self.gumbel_ = _gumbel_fit(maxima)
 
     # ----------------------------------------------------------------------------------------- scoring
     def _safe_score(self, data: Transitions) -> torch.Tensor:
@@ -327,20 +349,28 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
         return self._guard_scores(self._score_of(self._states(data)), None)
 
     def attribute(self, transitions: TensorDictBase) -> torch.Tensor:
-        """Each state dimension's share of the residual offset statistic at every step: [*batch, observation_dim]
-        (rows sum to 1): the dimensions the model mispredicts, not the corrupted input (see the module docstring)."""
+        """Each state dimension's share of the residual at every step: [*batch, observation_dim] (rows sum to 1):
+        the dimensions the model mispredicts, not the corrupted input (see the module docstring)."""
         self._require_fitted()
         data = read_transitions(transitions, self.keys)
         return self.state_attribution(self._states(data)).reshape(*transitions.batch_size, -1)
 
     def state_attribution(self, state: torch.Tensor) -> torch.Tensor:
-        """Attribution [*batch, observation_dim] from an online state [*batch, F, A] (see the module docstring)."""
+        """Attribution [*batch, observation_dim] from an online state [*batch, F, 1 + A] (see the module docstring):
+        the residual of the time scale whose ``"step"`` / ``"mewma"`` statistic is largest, as L E, per dimension
+        over its nominal spread; uniform on a latched (+inf) state."""
         if not self.supports_attribution:
-            raise ValueError("attribution needs the 'offset' feature (one residual statistic per dimension)")
-        terms = self._offset_terms(state)  # [*b, D, A]: each dimension's part of the multivariate statistic
-        per_dim = terms.gather(-1, terms.sum(-2, keepdim=True).argmax(-1, keepdim=True).expand(*terms.shape[:-1], 1))
-        per_dim = per_dim.squeeze(-1).nan_to_num(nan=1.0, posinf=1.0).clamp_max(1e30)
-        latched = torch.isinf(state).flatten(-2).any(-1, keepdim=True)
+            raise ValueError("attribution needs the 'step' or 'mewma' statistic (the residual vector)")
+        names, stats = self.statistic_names, self._statistics(state)
+        columns = [(0, names.index("step"))] if "step" in names else []
+        if "mewma" in self.statistics:
+            columns += [(1 + a, names.index(f"mewma@{w:g}")) for a, w in enumerate(self.smoothing)]
+        best = stats[..., [s for _, s in columns]].nan_to_num(posinf=0.0).argmax(-1, keepdim=True)  # [*b, 1]
+        column = torch.tensor([c for c, _ in columns])[best]
+        r = state[..., 2:, :].gather(-1, column.unsqueeze(-2).expand(*state.shape[:-2], self.observation_dim_, 1))
+        scale = self.residual_cholesky_.square().sum(-1).sqrt()  # the nominal spread of each w_i
+        per_dim = ((self.residual_cholesky_.float() @ r).squeeze(-1) / scale.float()).square()
+        latched = torch.isinf(state).flatten(-2).any(-1, keepdim=True) | ~torch.isfinite(per_dim).all(-1, True)
         per_dim = torch.where(latched, torch.ones_like(per_dim), per_dim)
         total = per_dim.sum(-1, keepdim=True)
         shares = per_dim / total.clamp_min(1e-30)
@@ -348,14 +378,13 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
 
     def step_scorer(self, batch_shape: torch.Size, backend: str = "torch"):
         """:meth:`score_step` without its per-call checks, for finite float32 inputs on the detector's device (see
-        :meth:`OODDetector.step_scorer`): the ensemble's first layer and the standardisation are hoisted here."""
+        :meth:`OODDetector.step_scorer`): the ensemble's float64 layers are hoisted here."""
         self._require_fitted()
         if backend != "torch":
             raise ValueError(f"ResidualDetector has only the 'torch' step scorer, got backend={backend!r}")
         batch = torch.Size(batch_shape)
         n = batch.numel()
         ensemble = self._ensemble64()
-        mean, std = self.feature_mean_.to(self.device), self.feature_std_.to(self.device)
 
         def step(observation, action, next_observation, state=None):
             if state is None:
@@ -363,14 +392,14 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
             data = Transitions(observation.reshape(n, -1), action.reshape(n, -1), next_observation.reshape(n, -1),
                                None)
             with torch.no_grad():
-                z = ((self._raw_features(data, ensemble) - mean) / std).float().cpu()
+                z = self._whiten(*self._residuals(data, ensemble)).cpu()
                 state = self._advance(state.reshape(n, *state.shape[-2:]), z)
             return self._score_of(state).reshape(batch), state.reshape(*batch, *state.shape[-2:])
 
         return step
 
     def score_step(self, observation, action, next_observation, state=None):
-        """Advance every sub-env's EWMAs by one step: returns (score [*batch], new state [*batch, F, A])."""
+        """Advance every sub-env's statistics by one step: returns (score [*batch], new state [*batch, F, 1 + A])."""
         self._require_fitted()
         batch = observation.shape[:-1]
         if state is None:
@@ -382,42 +411,54 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
         return self._guard_scores(self._score_of(state), None).reshape(batch), state.reshape(*batch, *state.shape[-2:])
 
     # ----------------------------------------------------------------------------------------- persistence
+    _FITTED = ("residual_mean_", "residual_cholesky_", "projection_scale_", "mewma_precision_", "gumbel_")
+
     def _state_tensors(self) -> dict[str, torch.Tensor]:
         tensors = self._base_state_tensors()
-        tensors["standardisation"] = torch.stack([self.feature_mean_, self.feature_std_])
-        tensors["statistic_scale"] = self.statistic_scale_
-        if self.offset_rms_ is not None:
-            tensors["offset_rms"] = self.offset_rms_
+        tensors.update({name.rstrip("_"): getattr(self, name).contiguous() for name in self._FITTED})
         return tensors
 
     def _load_state_tensors(self, tensors: dict[str, torch.Tensor]) -> None:
         self._restore_base_dims()
         self._check_header(tensors)
         self._load_base_state_tensors(tensors)
-        self.feature_mean_, self.feature_std_ = tensors["standardisation"].double().unbind(0)
-        self.statistic_scale_ = tensors["statistic_scale"].float()
-        self.offset_rms_ = tensors.get("offset_rms")
+        for name in self._FITTED:
+            setattr(self, name, tensors[name.rstrip("_")])
 
     def _check_header(self, tensors: dict[str, torch.Tensor]) -> None:
-        """``ValueError`` naming the first tensor whose shape disagrees with the parameters (``features``,
-        ``alphas``) and dims of the header: digests prove a file unchanged since written, not consistent."""
+        """``ValueError`` naming the first tensor whose shape disagrees with the parameters (``statistics``,
+        ``smoothing``) and dims of the header: digests prove a file unchanged since written, not consistent."""
         dims = (self.observation_dim_, self.action_dim_)
         if (self.base.observation_dim_, self.base.action_dim_) != dims:
             raise ValueError(f"the base PEDM's dims {self.base.observation_dim_} / {self.base.action_dim_} differ from "
                              f"the monitor's {dims[0]} / {dims[1]}")
-        width, n_alphas = self.init_state(torch.Size()).shape
-        expected = {"standardisation": (2, width), "statistic_scale": (self._n_scalar() + ("offset" in self.features),
-                                                                        n_alphas)}
-        if "offset" in self.features:
-            expected["offset_rms"] = (self.observation_dim_, n_alphas)
+        d, a = dims[0], len(self.smoothing)
+        expected = {"residual_mean": (d,), "residual_cholesky": (d, d), "projection_scale": (2, a),
+                    "mewma_precision": (a, d, d), "gumbel": (len(self.statistic_names), 2)}
         for name, shape in expected.items():
             if name not in tensors:
-                raise ValueError(f"no {name!r} tensor (features {self.features}, {n_alphas} alphas need one)")
+                raise ValueError(f"no {name!r} tensor: not a checkpoint of this ResidualDetector version")
             if tuple(tensors[name].shape) != shape:
-                raise ValueError(f"{name!r} has shape {list(tensors[name].shape)}, but features {self.features} "
-                                 f"and {n_alphas} alphas on {dims[0]} state dims need {list(shape)}")
-        if "offset_rms" in tensors and "offset" not in self.features:
-            raise ValueError(f"the file holds offset statistics but its features {self.features} have no 'offset'")
+                raise ValueError(f"{name!r} has shape {list(tensors[name].shape)}, but statistics {self.statistics} "
+                                 f"and smoothing {self.smoothing} on {d} state dims need {list(shape)}")
+
+
+def _shrunk_covariance(x: torch.Tensor, centred: bool = True) -> torch.Tensor:
+    """Covariance (``centred``) or second moment of the rows of ``x`` [N, D], shrunk by :data:`SHRINKAGE` towards its
+    diagonal, with every variance floored at that share of the mean variance: invertible even for a constant dim."""
+    x = x.double()
+    cov = torch.cov(x.T, correction=1).reshape(x.shape[-1], -1) if centred else x.T @ x / len(x)
+    diag = cov.diagonal().clamp_min(SHRINKAGE * cov.diagonal().mean().clamp_min(_TINY))
+    return (1.0 - SHRINKAGE) * cov + torch.diag_embed(SHRINKAGE * cov.diagonal() + (diag - cov.diagonal()))
+
+
+def _gumbel_fit(maxima: torch.Tensor) -> torch.Tensor:
+    """Location and scale [S, 2] of a Gumbel law fitted to episode maxima [E, S] by its moments (the mean and the
+    standard deviation, which the largest maxima drive: a statistic whose nominal maxima spread widely gets a
+    wide law, not a narrow one that an unlucky episode would exceed by many units)."""
+    maxima = maxima.double()
+    scale = (maxima.std(0) * math.sqrt(6.0) / math.pi).clamp_min(_TINY)
+    return torch.stack([maxima.mean(0) - _EULER * scale, scale], -1).float()
 
 
 def _concat(a: Transitions, b: Transitions) -> Transitions:
