@@ -105,9 +105,10 @@ def make_env(
     return env
 
 
-def make_nominal(task: Task, device: str) -> EnvBase:
+def make_nominal(task: Task, device: str, **env_kwargs) -> EnvBase:
     """The unperturbed env of ``task``: the gymnasium env (float32 observations, its time limit) or the dm-control
     env (one float32 ``"observation"`` vector, a ``StepCounter`` at the task's horizon), without an outer layer.
+    ``env_kwargs`` go to ``GymEnv`` / ``DMControlEnv`` (e.g. ``terminate_when_unhealthy=False``).
 
     Example:
         >>> make_nominal(get_task("cartpole"), "cpu").rollout(3)["next", "observation"].shape
@@ -115,10 +116,10 @@ def make_nominal(task: Task, device: str) -> EnvBase:
     """
     with quiet_upstream_warnings():  # two upstream messages, once per env built: see torchrl_ood.envs.quiet
         if task.backend == "gym":
-            base = GymEnv(task.env_id, max_episode_steps=task.horizon, device=device)
+            base = GymEnv(task.env_id, max_episode_steps=task.horizon, device=device, **env_kwargs)
             return TransformedEnv(base, DoubleToFloat(), auto_unwrap=False)
         domain, name = task.env_id.split("/")
-        base = DMControlEnv(domain, name, device=device)
+        base = DMControlEnv(domain, name, device=device, **env_kwargs)
     env = TransformedEnv(base, observation_vector(base), auto_unwrap=False)
     env.transform.append(StepCounter(max_steps=task.horizon))
     return env

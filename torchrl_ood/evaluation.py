@@ -123,3 +123,55 @@ def detection_metrics(runs: list[TensorDictBase]) -> dict:
         "return": float(torch.stack([r["next", "reward"].sum() for r in runs]).mean()),
         **metrics.episode_alarm_stats(flags, onsets),
     }
+
+
+def episode_lengths(data: TensorDictBase) -> list[int]:
+    """Lengths of the consecutive episodes of a flat batch (by ``("collector", "traj_ids")``)."""
+    return torch.unique_consecutive(data["collector", "traj_ids"], return_counts=True)[1].tolist()
+
+
+def cell_row(detector: OODDetector, data: TensorDictBase) -> dict:
+    """The alarm measurement of a calibrated per-episode detector on a flat batch of labelled perturbed episodes.
+
+    ``detected``: share of episodes whose first alarm (score > ``threshold_``) is at or after the onset (the first
+    ``("next", "ood_label")``); ``median_delay``: median of first alarm - onset over the detected episodes (None
+    if none); ``pre_onset``: share of episodes alarmed before the onset; ``auroc``: pooled over the batch's steps.
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> class Obs:  # any calibrated detector: score() and threshold_ (here: the observation, 0.5)
+        ...     threshold_ = 0.5
+        ...     def score(self, data): return data["next", "observation"][:, 0]
+        >>> det = Obs()
+        >>> x = torch.tensor([0., 0., 1., 1., 0., 1., 0., 0.]).unsqueeze(-1)
+        >>> data = TensorDict({"observation": x, "action": x, "next": {"observation": x, "ood_label": x > 0.5},
+        ...                    "collector": {"traj_ids": torch.tensor([0] * 4 + [1] * 4)}}, [8])
+        >>> cell_row(det, data)
+        {'episodes': 2, 'detected': 1.0, 'median_delay': 0.0, 'pre_onset': 0.0, 'auroc': 1.0}
+    """
+    scores = detector.score(data).flatten()
+    labels = data["next", "ood_label"].flatten().bool()
+    detected = pre = 0
+    delays = []
+    for s, y in zip(scores.split(episode_lengths(data)), labels.split(episode_lengths(data))):
+        onset = int(y.nonzero()[0]) if y.any() else len(y)
+        hits = (s > detector.threshold_).nonzero()
+        first = int(hits[0]) if hits.numel() else None
+        if first is not None and first < onset:
+            pre += 1
+        elif first is not None:
+            detected += 1
+            delays.append(first - onset)
+    n = len(episode_lengths(data))
+    median = float(torch.tensor(delays, dtype=torch.float).quantile(0.5)) if delays else None
+    return {"episodes": n, "detected": detected / n, "median_delay": median, "pre_onset": pre / n,
+            "auroc": metrics.auroc(scores, labels)}
+
+
+def false_alarm_row(detector: OODDetector, data: TensorDictBase) -> dict:
+    """Held-out nominal false alarms of a calibrated per-episode detector: ``false_alarms`` of ``episodes`` whose
+    maximum exceeds ``threshold_``, with the Clopper-Pearson 95 % interval ``ci``."""
+    maxima = detector.episode_maxima(data)
+    k, n = int((maxima > detector.threshold_).sum()), maxima.numel()
+    low, high = metrics.clopper_pearson(k, n)
+    return {"false_alarms": k, "episodes": n, "ci": [round(low, 4), round(high, 4)]}

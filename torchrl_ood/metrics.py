@@ -114,3 +114,19 @@ def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
     p = k / n
     centre, half = (p + z * z / (2 * n)), z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
     return (max(0.0, (centre - half) / (1 + z * z / n)), min(1.0, (centre + half) / (1 + z * z / n)))
+
+
+def clopper_pearson(k: int, n: int, alpha: float = 0.05) -> tuple[float, float]:
+    """The exact (Clopper-Pearson) ``1 - alpha`` interval of a share ``k / n``.
+
+    Example:
+        >>> [round(x, 4) for x in clopper_pearson(1, 40)]
+        [0.0006, 0.1316]
+    """
+    from scipy.stats import beta
+
+    if n == 0:
+        return (math.nan, math.nan)
+    low = float(beta.ppf(alpha / 2, k, n - k + 1)) if k > 0 else 0.0
+    high = float(beta.ppf(1 - alpha / 2, k + 1, n - k)) if k < n else 1.0
+    return (low, high)

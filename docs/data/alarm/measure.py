@@ -7,7 +7,7 @@ fitted PEDMs (ROOT/models) and per-(task, policy) results (ROOT/results, so a re
 policy): PEDM is fitted on ``nominal-train`` (the task's paper network, 200 epochs, seed 0); the 40 ``nominal-cal``
 episodes are split by :func:`torchrl_ood.monitor.split_calibration` into standardisation / threshold halves, used
 alike by the three detectors; the 40 ``nominal-test`` episodes give the held-out false alarms (Clopper-Pearson 95 %
-interval); each perturbed cell gives detected share (first alarm at or after the onset), median delay over the
+interval); each perturbed cell gives (:func:`torchrl_ood.evaluation.cell_row`) detected share (first alarm at or after the onset), median delay over the
 detected episodes, pre-onset alarm share and the pooled AUROC of the cell's steps (pre-onset steps negative).
 """
 import datetime
@@ -19,20 +19,16 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 import torch  # noqa: E402
-from statsmodels.stats.proportion import proportion_confint  # noqa: E402
 
-from torchrl_ood import PEDM, SequentialDetector, fit_monitor, metrics  # noqa: E402
+from torchrl_ood import PEDM, SequentialDetector, fit_monitor  # noqa: E402
 from torchrl_ood.envs import get_task  # noqa: E402
+from torchrl_ood.evaluation import cell_row, false_alarm_row  # noqa: E402
 from torchrl_ood.monitor import split_calibration  # noqa: E402
 from torchrl_ood.provenance import provenance  # noqa: E402
 
 torch.set_num_threads(1)
 RATE, EPOCHS = 0.05, 200
 SUITE = ("cartpole", "dm-cartpole", "halfcheetah", "pusher", "reacher")
-
-
-def lengths(data):
-    return torch.unique_consecutive(data["collector", "traj_ids"], return_counts=True)[1].tolist()
 
 
 def detectors(pedm, cal):
@@ -43,26 +39,6 @@ def detectors(pedm, cal):
         "PEDM + CUSUM": SequentialDetector(pedm, statistic="cusum", standardise="step").fit(std).calibrate(
             thr, target=RATE),
     }
-
-
-def cell_row(det, data):
-    scores = det.score(data).flatten()
-    labels = data["next", "ood_label"].flatten().bool()
-    detected = pre = 0
-    delays = []
-    for s, y in zip(scores.split(lengths(data)), labels.split(lengths(data))):
-        onset = int(y.nonzero()[0]) if y.any() else len(y)
-        hits = (s > det.threshold_).nonzero()
-        first = int(hits[0]) if hits.numel() else None
-        if first is not None and first < onset:
-            pre += 1
-        elif first is not None:
-            detected += 1
-            delays.append(first - onset)
-    n = len(lengths(data))
-    median = float(torch.tensor(delays, dtype=torch.float).quantile(0.5)) if delays else None
-    return {"episodes": n, "detected": detected / n, "median_delay": median, "pre_onset": pre / n,
-            "auroc": metrics.auroc(scores, labels)}
 
 
 def measure(root: Path, task: str, policy: str) -> dict:
@@ -82,11 +58,8 @@ def measure(root: Path, task: str, policy: str) -> dict:
     test = load("nominal-test")
     rows = []
     for name, det in detectors(pedm, load("nominal-cal")).items():
-        maxima = det.episode_maxima(test)
-        k, n = int((maxima > det.threshold_).sum()), maxima.numel()
-        lo, hi = proportion_confint(k, n, 0.05, method="beta")
-        rows.append({"task": task, "policy": policy, "detector": name, "cell": "nominal", "false_alarms": k,
-                     "episodes": n, "ci": [round(lo, 4), round(hi, 4)]})
+        rows.append({"task": task, "policy": policy, "detector": name, "cell": "nominal",
+                     **false_alarm_row(det, test)})
         for path in sorted(d.glob("*.pt")):
             if path.stem.startswith("nominal"):
                 continue
