@@ -30,6 +30,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
                      "DEXTER and the package's detectors on AR-noise and severe scenarios"),
     "visibility": ("torchrl_ood.apps.visibility",
                    "how visible each scenario of a task is from transitions (the simulator's counterfactual)"),
+    "panel": ("torchrl_ood.apps.panel", "the generalisation panel: envs x policies x faults, every detector"),
     "docs-pages": ("torchrl_ood.apps.docs_pages",
                    "rewrite the generated blocks of the docs pages from docs/data/ (--check: verify)"),
 }

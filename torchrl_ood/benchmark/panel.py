@@ -61,8 +61,14 @@ class PanelEnv:
 
     @property
     def onset_range(self) -> tuple[int, int]:
-        """``(low, high)``: onsets are drawn uniformly in ``[low, high)``."""
-        return self.horizon // 10, self.horizon // 2
+        """``(low, high)``: onsets are drawn uniformly in ``[low, high)`` (see :func:`onset_range`)."""
+        return onset_range(self.horizon)
+
+
+def onset_range(horizon: int) -> tuple[int, int]:
+    """``(horizon // 10, horizon // 2)`` (at least one step wide): the onset range of episodes of ``horizon`` steps."""
+    low = max(1, horizon // 10)
+    return low, max(low + 1, horizon // 2)
 
 
 _ALIVE = {"terminate_when_unhealthy": False}

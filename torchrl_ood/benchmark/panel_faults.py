@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torchrl.envs import EnvBase, TransformedEnv
 
-from torchrl_ood.benchmark.panel import get_env, get_fault
+from torchrl_ood.benchmark.panel import get_env, get_fault, onset_range
 from torchrl_ood.envs.make import make_nominal
 from torchrl_ood.envs.tasks import Task
 from torchrl_ood.transforms.perturbations import (
@@ -41,10 +41,12 @@ GRAVITY = 9.81
 _HINGE_SLIDE = (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE)
 
 
-def make_panel_env(name: str, device: str = "cpu") -> EnvBase:
-    """The nominal env of panel env ``name`` at its capped horizon (float32 ``"observation"`` vector)."""
+def make_panel_env(name: str, horizon: int | None = None, device: str = "cpu") -> EnvBase:
+    """The nominal env of panel env ``name`` at its capped horizon, or ``horizon`` when shorter (float32
+    ``"observation"`` vector)."""
     spec = get_env(name)
-    return make_nominal(Task(spec.name, spec.env_id, spec.backend, spec.horizon), device, **spec.env_kwargs)
+    steps = min(spec.horizon, horizon or spec.horizon)
+    return make_nominal(Task(spec.name, spec.env_id, spec.backend, steps), device, **spec.env_kwargs)
 
 
 def damping_target(model: mujoco.MjModel) -> np.ndarray:
@@ -111,13 +113,13 @@ def build_fault(env: EnvBase, fault: str, schedule: InjectionSchedule, seed: int
 
 
 def perturbed_env(env: EnvBase, fault: str, seed: int, obs_std: Sequence[float], onset: int | None = None,
-                  panel_env: str | None = None) -> EnvBase:
-    """``env`` under ``fault``: from a fixed ``onset``, or from an onset drawn per episode in the panel env's
-    onset range (``panel_env`` names it) with ``seed``."""
+                  horizon: int | None = None) -> EnvBase:
+    """``env`` under ``fault``: from a fixed ``onset``, or from an onset drawn with ``seed`` in the onset range
+    of episodes of ``horizon`` steps (:func:`~torchrl_ood.benchmark.panel.onset_range`)."""
     if onset is not None:
         schedule = InjectionSchedule(step=onset)
     else:
-        low, high = get_env(panel_env).onset_range
+        low, high = onset_range(horizon)
         schedule = InjectionSchedule(low=low, horizon=high, seed=seed)
     with torch.no_grad():
         return TransformedEnv(env, build_fault(env, fault, schedule, seed, obs_std), auto_unwrap=False)

@@ -58,15 +58,11 @@ def policy_seed(env: str, index: int) -> int:
 
 def make_policy(env_name: str, policy: str, env: EnvBase) -> tuple[TensorDictModule, dict]:
     """``(policy module, record)``: the record holds the seed and gain (random) or the file's SHA-256 (shipped)."""
-    spec = get_env(env_name)
     if policy == "shipped":
-        if spec.shipped is None:
-            raise ValueError(f"panel env {env_name!r} has no shipped policy; use random-I")
-        return load_policy(spec.shipped, env=env), {"task": spec.shipped, "sha256": policy_sha256(spec.shipped)}
-    kind, _, index = policy.partition("-")
-    if kind != "random" or not index.isdigit():
-        raise ValueError(f"unknown panel policy {policy!r}; valid: 'random-I' (I >= 0) or 'shipped'")
-    seed, gain = policy_seed(env_name, int(index)), GAINS[int(index) % len(GAINS)]
+        record = policy_record(env_name, policy)
+        return load_policy(record["task"], env=env), record
+    record = policy_record(env_name, policy)
+    seed, gain = record["seed"], record["gain"]
     low = env.action_spec.space.low.flatten().float()
     high = env.action_spec.space.high.flatten().float()
     torch.manual_seed(seed)
@@ -79,4 +75,18 @@ def make_policy(env_name: str, policy: str, env: EnvBase) -> tuple[TensorDictMod
     policy_module = TensorDictSequential(actor, noise)
     for p in policy_module.parameters():
         p.requires_grad_(False)
-    return policy_module, {"seed": seed, "gain": gain, "hidden": list(HIDDEN), "noise": NOISE}
+    return policy_module, record
+
+
+def policy_record(env: str, policy: str) -> dict:
+    """What identifies a panel policy: seed, gain, hidden sizes and noise (random), or task and SHA-256 (shipped)."""
+    spec = get_env(env)
+    if policy == "shipped":
+        if spec.shipped is None:
+            raise ValueError(f"panel env {env!r} has no shipped policy; use random-I")
+        return {"task": spec.shipped, "sha256": policy_sha256(spec.shipped)}
+    kind, _, index = policy.partition("-")
+    if kind != "random" or not index.isdigit():
+        raise ValueError(f"unknown panel policy {policy!r}; valid: 'random-I' (I >= 0) or 'shipped'")
+    return {"seed": policy_seed(env, int(index)), "gain": GAINS[int(index) % len(GAINS)], "hidden": list(HIDDEN),
+            "noise": NOISE}

@@ -1,0 +1,84 @@
+"""The detectors the panel measures, all calibrated per episode at the same false-alarm budget.
+
+A registry ``name -> factory(inputs)``: ``inputs`` (:class:`DetectorInputs`) holds the (env, policy)'s fitted
+PEDM, its nominal training episodes, the calibration episodes and their standardisation / threshold halves
+(:func:`torchrl_ood.monitor.split_calibration`), the rate and the seed; the factory returns a calibrated detector
+(``score``, ``episode_maxima``, ``threshold_``). Add a variant with :func:`register_panel_detector` and run only it
+with ``torchrl-ood panel --detectors NAME``: it reuses the stored episodes and PEDMs.
+
+- ``monitor``: :func:`~torchrl_ood.monitor.fit_monitor` on the calibration episodes with the PEDM as base.
+- ``PEDM per-step`` and ``PEDM + CUSUM``: as in ``docs/data/alarm/measure.py`` (a 1-step window, and CUSUM with
+  per-step standardisation, over PEDM's log-scores).
+- ``KNN+``: the paper's KNN+ (1-NN distance of the z-scored transition (s, a, s') to the training transitions),
+  calibrated per episode as PEDM per-step (``SequentialDetector(statistic="window", window=1)``).
+
+Example:
+    >>> from torchrl_ood.benchmark.panel_detectors import detector_names, get_panel_detector
+    >>> detector_names()
+    ['monitor', 'PEDM per-step', 'PEDM + CUSUM', 'KNN+']
+    >>> get_panel_detector("nope")
+    Traceback (most recent call last):
+    ...
+    ValueError: unknown panel detector 'nope'; registered: monitor, PEDM per-step, PEDM + CUSUM, KNN+
+"""
+from __future__ import annotations
+
+import re
+from typing import Callable, NamedTuple
+
+from tensordict import TensorDictBase
+
+from torchrl_ood.detectors.classical import KNNDetector
+from torchrl_ood.detectors.pedm import PEDM
+from torchrl_ood.detectors.sequential import SequentialDetector
+from torchrl_ood.monitor import fit_monitor
+
+
+class DetectorInputs(NamedTuple):
+    """What a panel detector factory gets for one (env, policy)."""
+
+    pedm: PEDM
+    train: TensorDictBase
+    calibration: TensorDictBase
+    standardise: TensorDictBase
+    threshold: TensorDictBase
+    rate: float
+    seed: int
+
+
+Factory = Callable[[DetectorInputs], object]
+_REGISTRY: dict[str, Factory] = {}
+
+
+def register_panel_detector(name: str, factory: Factory) -> str:
+    """Add (or replace) the panel detector ``name``; returns the name."""
+    _REGISTRY[name] = factory
+    return name
+
+
+def get_panel_detector(name: str) -> Factory:
+    """The factory of panel detector ``name``; an unknown name raises ``ValueError`` listing the registered ones."""
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown panel detector {name!r}; registered: {', '.join(_REGISTRY)}")
+    return _REGISTRY[name]
+
+
+def detector_names() -> list[str]:
+    """Names of the registered panel detectors, in registration order."""
+    return list(_REGISTRY)
+
+
+def slug(name: str) -> str:
+    """A file-name form of a detector name (``"PEDM + CUSUM"`` -> ``"pedm-plus-cusum"``)."""
+    return re.sub(r"[^a-z0-9]+", "-", name.lower().replace("+", " plus ")).strip("-")
+
+
+def _per_step(base, inputs: DetectorInputs, **options) -> SequentialDetector:
+    return SequentialDetector(base, **options).fit(inputs.standardise).calibrate(inputs.threshold, target=inputs.rate)
+
+
+register_panel_detector("monitor", lambda i: fit_monitor(None, i.calibration, i.rate, base=i.pedm, seed=i.seed))
+register_panel_detector("PEDM per-step", lambda i: _per_step(i.pedm, i, statistic="window", window=1))
+register_panel_detector("PEDM + CUSUM", lambda i: _per_step(i.pedm, i, statistic="cusum", standardise="step"))
+register_panel_detector("KNN+", lambda i: _per_step(KNNDetector(features="transition").fit(i.train), i,
+                                                    statistic="window", window=1))
