@@ -96,6 +96,7 @@ nav:
       - Per disturbance (Table 7): results-per-disturbance.md
       - The paper's parameters: paper-parameters.md
       - DEXTER and time-correlated noise: dexter.md
+      - Generalisation panel: panel.md
   - API reference:
       - api/index.md
       - Top-level package: api/package.md

@@ -123,7 +123,7 @@ def clopper_pearson(k: int, n: int, alpha: float = 0.05) -> tuple[float, float]:
         >>> [round(x, 4) for x in clopper_pearson(1, 40)]
         [0.0006, 0.1316]
     """
-    from scipy.stats import beta
+    from scipy.stats import beta  # SciPy on first use, as scikit-learn in _sklearn (import time)
 
     if n == 0:
         return (math.nan, math.nan)

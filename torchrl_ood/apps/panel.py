@@ -7,7 +7,7 @@ the rows with the split, config, seeds, policy records and provenance as a docs 
 feeds ``docs/panel.md`` through ``torchrl-ood docs-pages``). ``--write-split FILE`` writes the split alone.
 
 Sizes: the default (full) is 20 train / 40 calibration / 20 held-out nominal episodes and 10 per fault, of at most
-200 steps, 2 random policies per env plus the shipped one, PEDM (64, 64) × 5 members, 30 epochs; ``--quick`` is 2
+200 steps, 3 random policies per env plus the shipped one, PEDM (64, 64) × 5 members, 100 epochs; ``--quick`` is 2
 envs, 1 policy, 3 faults, 30-step episodes and a tiny PEDM (about a minute).
 
 Example:
@@ -51,7 +51,7 @@ def jobs(config: PanelConfig, out: str, detectors: list[str], half: str) -> list
     result = []
     for env in config.envs:
         faults = [f for f in config.faults if half == "all" or halves[env, f] == half]
-        result += [(config.to_json(), out, env, p, detectors, faults)
+        result += [(config.to_json(), out, env, p, detectors, faults, True)
                    for p in policy_names(env, config.random_policies)]
     return result
 
@@ -59,6 +59,7 @@ def jobs(config: PanelConfig, out: str, detectors: list[str], half: str) -> list
 def export(config: PanelConfig, out: str, detectors: list[str], command: str) -> dict:
     """The docs data file of the run under ``out``: rows, split, config, seeds, policies and provenance."""
     pairs = [(e, p) for e in config.envs for p in policy_names(e, config.random_policies)]
+    records = {f"{e}/{p}": policy_record(e, p) for e, p in pairs}
     return {
         "command": command,
         "machine": "2-core shared CPU, 1 torch thread per job (see provenance)",
@@ -67,7 +68,8 @@ def export(config: PanelConfig, out: str, detectors: list[str], command: str) ->
         "config": json.loads(config.to_json()),
         "seeds": "episode i of a condition: crc32('panel/ENV/POLICY/CONDITION/i'); random policy I: "
                  "crc32('panel/ENV/I'); PEDM, calibration split and detectors: config.seed",
-        "policies": {f"{e}/{p}": policy_record(e, p) for e, p in pairs},
+        "policies": {r["task"]: r["sha256"] for r in records.values() if "sha256" in r},
+        "policy_records": records,
         "renderer": "torchrl_ood.apps.panel_report:render",
         "detectors": detectors,
         "split": split_record(),
@@ -88,10 +90,8 @@ def _cli(parser: argparse.ArgumentParser, args) -> int:
     config = panel_config(args.quick, args.envs, args.faults)
     check_run_dir(Path(args.out), config)
     if not args.export_only:
-        for r in run_jobs(pair_job, jobs(config, args.out, detectors, args.half), workers=args.workers,
-                          ray_address=args.ray_address, desc="panel (env, policy)", progress=False):
-            print(f"{r['env']}/{r['policy']}: measured {', '.join(r['computed']) or 'nothing (stored)'} in "
-                  f"{r['seconds']} s (episodes {r['collect_s']} s)", flush=True)
+        run_jobs(pair_job, jobs(config, args.out, detectors, args.half), workers=args.workers,
+                 ray_address=args.ray_address, desc="panel (env, policy)", progress=False)
     if args.export:
         command = "torchrl-ood " + " ".join(shlex.quote(a) for a in sys.argv[1:])
         data = export(config, args.out, detectors, command)

@@ -62,7 +62,7 @@ class PanelConfig:
 
     envs: list = field(default_factory=list)
     faults: list = field(default_factory=lambda: list(FAULTS))
-    random_policies: int = 2
+    random_policies: int = 3
     train: int = 20
     calibration: int = 40
     held_out: int = 20
@@ -70,7 +70,7 @@ class PanelConfig:
     max_steps: int = 200
     hidden: list = field(default_factory=lambda: [64, 64])
     members: int = 5
-    max_epochs: int = 30
+    max_epochs: int = 100
     rate: float = 0.05
     seed: int = 0
 
@@ -174,9 +174,10 @@ def _fault_row(detector, stored: dict) -> dict:
 
 
 def pair_job(config_json: str, out: str, env: str, policy: str, detectors: list[str],
-             faults: list[str] | None = None) -> dict:
+             faults: list[str] | None = None, verbose: bool = False) -> dict:
     """Collect, fit and measure one (env, policy) for ``detectors`` on ``faults`` (default: the config's);
-    returns ``{"env", "policy", "computed": [detector names measured now], "seconds"}``."""
+    returns ``{"env", "policy", "computed": [detector names measured now], "collect_s", "seconds"}`` (and prints
+    it as one line when ``verbose``, as soon as the job ends)."""
     config = PanelConfig.from_json(config_json)
     faults = [get_fault(f).name for f in (config.faults if faults is None else faults)]
     factories = {name: get_panel_detector(name) for name in detectors}
@@ -211,8 +212,12 @@ def pair_job(config_json: str, out: str, env: str, policy: str, detectors: list[
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(result, indent=1) + "\n")
         computed.append(name)
-    return {"env": env, "policy": policy, "computed": computed, "collect_s": round(collected - started, 1),
-            "seconds": round(time.time() - started, 1)}
+    summary = {"env": env, "policy": policy, "computed": computed, "collect_s": round(collected - started, 1),
+               "seconds": round(time.time() - started, 1)}
+    if verbose:
+        print(f"{env}/{policy}: measured {', '.join(computed) or 'nothing (stored)'} in {summary['seconds']} s "
+              f"(episodes {summary['collect_s']} s)", flush=True)
+    return summary
 
 
 def result_rows(out: str, env: str, policy: str, detectors: list[str]) -> list[dict]:
