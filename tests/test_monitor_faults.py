@@ -138,13 +138,13 @@ def test_fit_monitor_refuses_calibration_of_other_dims_than_its_base(pedm):
 # ----------------------------------------------------------------------------- checkpoint header vs tensors
 @pytest.mark.parametrize("edit, match", [
     (lambda meta: meta["params"].update(statistics=["step"]), "'gumbel' has shape"),
-    (lambda meta: meta["params"].update(smoothing=[0.2, 0.05]), "'projection_scale' has shape"),
-    (lambda meta: meta["params"].update(statistics=["step", "motion", "action"]), r"shape \[4, 2\].*need \[3, 2\]"),
+    (lambda meta: meta["params"].update(smoothing=[0.2, 0.05]), "'scalar_scale' has shape"),
+    (lambda meta: meta["params"].update(statistics=["step", "motion", "action"]), r"shape \[5, 2\].*need \[3, 2\]"),
     (lambda meta: meta.update(observation_dim=3), "differ from the monitor's 3"),
 ])
 def test_checkpoint_whose_header_disagrees_with_its_tensors_is_refused(monitor, tmp_path, edit, match):
     """A header edited and its digests recomputed (written again through save_tensors). Catches: loading
-    statistics=['step'] against the tensors of four statistics and scoring without error."""
+    statistics=['step'] against the tensors of five statistics and scoring without error."""
     from torchrl_ood.checkpoint import CheckpointError, load_tensors, save_tensors
 
     path = tmp_path / "monitor.safetensors"

@@ -55,7 +55,10 @@ def linear_pedm():
 
 @pytest.fixture(scope="module")
 def linear_monitor(linear_pedm):
-    return fit_monitor(None, linear_episodes(40, seed=1), base=linear_pedm)
+    """80 calibration episodes (40 set the threshold): the threshold from 20 episodes' maxima (their largest)
+    varies between calibration sets by more than this weak fault's effect (split seeds 0 / 1 / 2 gave 7.5 / 3.1 /
+    4.7 Gumbel units with 40 episodes, 4.3 / 3.9 / 3.9 with 80), and these tests are about the statistics."""
+    return fit_monitor(None, linear_episodes(80, seed=1), base=linear_pedm)
 
 
 def first_alarms(flags: torch.Tensor) -> torch.Tensor:
@@ -84,7 +87,7 @@ def test_weaker_actuator_lowers_the_magnitude_score_but_the_residual_monitor_fla
 
 def test_magnitude_only_monitor_misses_the_weaker_actuator(linear_pedm):
     """The same fault through the per-step magnitude statistic alone: the signal is in the residual's direction."""
-    std, thr = split_calibration(linear_episodes(40, seed=1), 0.05)
+    std, thr = split_calibration(linear_episodes(80, seed=1), 0.05)
     only = ResidualDetector(linear_pedm, statistics=("step",)).fit(std).calibrate(thr, target=0.05)
     full = ResidualDetector(linear_pedm).fit(std).calibrate(thr, target=0.05)
     faulty = linear_episodes(30, seed=5, gain=0.3)

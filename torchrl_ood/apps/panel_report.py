@@ -70,3 +70,26 @@ def render(data: dict) -> str:
             "### Design half (used to tune methods; not evidence of generalisation)", "",
             *_fault_table(rows, detectors, "design"), "", *_summary(rows, detectors, "design")]
     return "\n".join(head + body)
+
+
+def render_design_choice(data: dict) -> str:
+    """The alarm redesign's candidates on the panel's design half (``docs/data/alarm-design.json``, written by
+    ``docs/data/panel/variants.py``): one row per detector, the chosen default in bold.
+
+    Example:
+        >>> row = dict(detector="v2 all", options={}, cells=2, mean_detected=0.75, below_half=1, median_delay=2.0,
+        ...            false_alarms=[1, 40])
+        >>> render_design_choice({"rows": [row], "default": "v2 all", "config": {"pairs": 3}}).splitlines()[2]
+        '| **v2 all** (the default) | – | 2 | 75 % | 1 | 2 | 1/40 (0–13 %) |'
+    """
+    lines = ["| detector | options | cells | mean detected | cells below 50 % | median delay | held-out false alarms |",
+             "|---|---|---|---|---|---|---|"]
+    for row in data["rows"]:
+        name = f"**{row['detector']}** (the default)" if row["detector"] == data["default"] else row["detector"]
+        options = ", ".join(f"{k}={'+'.join(str(x) for x in v)}" for k, v in row["options"].items()) or "–"
+        k, n = row["false_alarms"]
+        lo, hi = clopper_pearson(k, n)
+        delay = "–" if row["median_delay"] is None else f"{row['median_delay']:g}"
+        lines.append(f"| {name} | {options} | {row['cells']} | {100 * row['mean_detected']:.0f} % | "
+                     f"{row['below_half']} | {delay} | {k}/{n} ({100 * lo:.0f}–{100 * hi:.0f} %) |")
+    return "\n".join(lines) + f"\n\n{data['config']['pairs']} (env, policy) pairs of the design half."

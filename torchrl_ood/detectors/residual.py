@@ -19,12 +19,14 @@ The statistics (``statistics``, a subset of :data:`STATISTICS`), for every EWMA 
 (E_t = (1 - lambda) E_{t-1} + lambda x_t, E_0 = 0, each x_t clipped to [-clip, clip] so that a rare large nominal
 residual cannot set a slow statistic's level):
 
-- ``"step"``: (|r_t|^2 / D)^(1/3), the per-step chi^2 (cube root: Wilson-Hilferty) — abrupt faults, a push, a
-  sensor jump;
-- ``"motion"``, ``"action"``: |E| of each projection over its nominal standard deviation (the EWMA's long-run
+- ``"step"``: |r_t|^2 / D, the per-step chi^2 — abrupt faults, a push, a sensor jump;
+- ``"magnitude"``: the EWMA of |r_t|^2 / D less its nominal mean, squared over its nominal spread — a sustained rise of the
+  error (a slippery floor, noise) or fall (a calmer system), two-sided;
+- ``"motion"``, ``"action"``: the EWMA of each projection less its nominal mean (a model biased along the
+  direction has one, which a fault can remove), squared over its nominal spread (the EWMA's long-run
   spread, autocorrelation included, measured on the standardisation episodes) — two-sided, so a weaker and a
   stronger actuator alike;
-- ``"mewma"``: the multivariate EWMA of r, (E^T S^-1 E / D)^(1/3) with S the empirical covariance of E on the
+- ``"mewma"``: the multivariate EWMA of r, E^T S^-1 E / D with S the empirical covariance of E on the
   standardisation episodes (Hotelling's T^2 of a MEWMA chart) — persistent biases, sensor offsets and stuck
   values on any dimension.
 
@@ -67,7 +69,7 @@ Example:
     >>> pedm = PEDM.fit(episodes(8, 0), hidden=(32,), max_epochs=30, progress=False)
     >>> monitor = ResidualDetector(pedm).fit(episodes(10, 1)).calibrate(episodes(20, 2), target=0.05)
     >>> monitor.statistic_names
-    ['step', 'motion@0.05', 'action@0.05', 'mewma@0.05']
+    ['step', 'magnitude@0.05', 'motion@0.05', 'action@0.05', 'mewma@0.05']
     >>> bool(monitor.predict(episodes(4, 3, gain=0.5)).any(-1).all())  # the actuator lost half its gain
     True
 """
@@ -86,9 +88,10 @@ from torchrl_ood.detectors.episode_calibration import EpisodeCalibration
 from torchrl_ood.detectors.pedm import PEDM
 from torchrl_ood.detectors.wrapped import BaseWrapper, base_spec, resolve_base
 
-STATISTICS = ("step", "motion", "action", "mewma")
+STATISTICS = ("step", "magnitude", "motion", "action", "mewma")
 SMOOTHING = (0.05,)
-_PROJECTIONS = ("motion", "action")
+_SCALARS = ("magnitude", "motion", "action")  # the per-step features before r (rows of the EWMA state)
+_R = len(_SCALARS)
 _CHUNK = 8192
 _TINY = 1e-6
 #: Covariance shrinkage towards its diagonal (and a floor of this share of the mean variance): a state dimension
@@ -106,14 +109,15 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
     Args:
         base: the fitted :class:`PEDM` whose ensemble predicts (its mean and variance only: no particles). The
             dict form is what ``get_params`` returns and checkpoints store.
-        statistics: any of ``"step"``, ``"motion"``, ``"action"``, ``"mewma"`` (in that order).
+        statistics: any of ``"step"``, ``"magnitude"``, ``"motion"``, ``"action"``, ``"mewma"`` (in that order).
         smoothing: EWMA weights of the newest step for the smoothed statistics, each in (0, 1).
         clip: bound on the whitened per-step values that enter the smoothed statistics; None: none.
 
     Fitted attributes (from standardisation episodes, see :meth:`fit`): ``residual_mean_`` [D] and
-    ``residual_cholesky_`` [D, D] (mu and L of w), ``projection_scale_`` [2, A] (nominal spread of the projections'
-    EWMAs), ``mewma_precision_`` [A, D, D] (S^-1 per weight) and ``gumbel_`` [S, 2] (location and scale of each
-    statistic's episode maxima), A weights, S statistics; ``threshold_`` after :meth:`calibrate`.
+    ``residual_cholesky_`` [D, D] (mu and L of w), ``scalar_mean_`` [3] and ``scalar_scale_`` [3, A] (nominal mean
+    of the magnitude and the projections, spread of their EWMAs), ``mewma_precision_`` [A, D, D] (S^-1 per weight)
+    and ``gumbel_`` [S, 2] (location and scale of each statistic's episode maxima), A weights, S statistics;
+    ``threshold_`` after :meth:`calibrate`.
 
     Example:
         >>> from torchrl_ood import PEDM, ResidualDetector
@@ -145,7 +149,8 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
         self.clip = None if clip is None else float(clip)
         self.residual_mean_: torch.Tensor | None = None
         self.residual_cholesky_: torch.Tensor | None = None
-        self.projection_scale_: torch.Tensor | None = None
+        self.scalar_mean_: torch.Tensor | None = None
+        self.scalar_scale_: torch.Tensor | None = None
         self.mewma_precision_: torch.Tensor | None = None
         self.gumbel_: torch.Tensor | None = None
         self._pending_base_dims = pending_dims
@@ -221,8 +226,8 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
         return torch.where(ok, w, math.inf), torch.where(ok.unsqueeze(-1), directions, 0.0)
 
     def _whiten(self, w: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
-        """Per-step features [N, 2 + D] (float32): the projections of r = L^-1 (w - mu) on the whitened
-        directions, then r itself; +inf rows stay +inf."""
+        """Per-step features [N, 3 + D] (float32): |r|^2 / D and the projections of r = L^-1 (w - mu) on the
+        whitened directions, each less its nominal mean (once fitted), then r itself; +inf rows stay +inf."""
         chol = self.residual_cholesky_.to(w)
         bad = ~torch.isfinite(w).all(-1, keepdim=True)
         r = torch.linalg.solve_triangular(chol, (torch.where(bad, 0.0, w) - self.residual_mean_.to(w)).T,
@@ -230,15 +235,18 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
         u = torch.linalg.solve_triangular(chol, directions.reshape(-1, w.shape[-1]).T, upper=False).T
         u = u.reshape(directions.shape)
         projections = (r.unsqueeze(-2) * u).sum(-1) / u.norm(dim=-1).clamp_min(_TINY)
-        return torch.where(bad, math.inf, torch.cat([projections, r], -1)).float()
+        scalars = torch.cat([r.square().mean(-1, keepdim=True), projections], -1)
+        if self.scalar_mean_ is not None:
+            scalars = scalars - self.scalar_mean_.to(scalars)
+        return torch.where(bad, math.inf, torch.cat([scalars, r], -1)).float()
 
     def _features(self, data: Transitions) -> torch.Tensor:
-        """Per-step features [N, 2 + D] (float32) of any transitions; +inf where s, a or s' is non-finite."""
+        """Per-step features [N, 3 + D] (float32) of any transitions; +inf where s, a or s' is non-finite."""
         data, finite = self._finite_inputs(data)
         with torch.no_grad():
             parts = [self._whiten(*self._residuals(data.select(slice(i, i + _CHUNK))))
                      for i in range(0, len(data), _CHUNK)]
-        z = torch.cat(parts) if parts else torch.empty(0, 2 + self.observation_dim_)
+        z = torch.cat(parts) if parts else torch.empty(0, _R + self.observation_dim_)
         z = z.cpu().nan_to_num(nan=math.inf, posinf=math.inf, neginf=math.inf)
         if finite is not None:
             z = torch.where(finite.cpu().unsqueeze(-1), z, math.inf)
@@ -246,9 +254,9 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
 
     # ----------------------------------------------------------------------------------------- statistics
     def init_state(self, batch_shape: torch.Size) -> torch.Tensor:
-        """EWMA state [*batch, 2 + D, 1 + A] of ``batch_shape`` new episodes (zeros: the nominal mean); column 0
+        """EWMA state [*batch, 3 + D, 1 + A] of ``batch_shape`` new episodes (zeros: the nominal mean); column 0
         holds the newest step's values, the others one EWMA per ``smoothing`` weight."""
-        return torch.zeros(*batch_shape, 2 + self.observation_dim_, 1 + len(self.smoothing))
+        return torch.zeros(*batch_shape, _R + self.observation_dim_, 1 + len(self.smoothing))
 
     def reset_state(self, state: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         if mask is None:
@@ -269,13 +277,13 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
     def _raw_statistics(self, state: torch.Tensor) -> torch.Tensor:
         """The statistics [*b, S] in ``statistic_names`` order, before the Gumbel scaling."""
         d = self.observation_dim_
-        r = state[..., 2:, :]
+        r = state[..., _R:, :]
         out = []
         if "step" in self.statistics:
             out.append(r[..., 0].square().mean(-1, keepdim=True))
-        for i, name in enumerate(_PROJECTIONS):
+        for i, name in enumerate(_SCALARS):
             if name in self.statistics:
-                out.append((state[..., i, 1:] / self.projection_scale_[i]).square())
+                out.append((state[..., i, 1:] / self.scalar_scale_[i]).square())
         if "mewma" in self.statistics:
             e = r[..., 1:].movedim(-1, -2)  # [*b, A, D]
             quad = (e.unsqueeze(-2) @ self.mewma_precision_ @ e.unsqueeze(-1)).squeeze(-1).squeeze(-1)
@@ -333,10 +341,12 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
         self.residual_mean_ = w.mean(0)
         self.residual_cholesky_ = torch.linalg.cholesky(_shrunk_covariance(w))
         episode, step = episode_steps(data.episode)
+        self.scalar_mean_ = None
+        self.scalar_mean_ = self._whiten(w, directions)[:, :_R].double().mean(0)
         states = self._run(self._whiten(w, directions).cpu(), episode, step)
         smoothed = states[..., 1:].double()  # [N, F, A]
-        self.projection_scale_ = smoothed[:, :2].square().mean(0).sqrt().clamp_min(_TINY).float()
-        self.mewma_precision_ = torch.stack([torch.linalg.inv(_shrunk_covariance(smoothed[:, 2:, a], centred=False))
+        self.scalar_scale_ = smoothed[:, :_R].square().mean(0).sqrt().clamp_min(_TINY).float()
+        self.mewma_precision_ = torch.stack([torch.linalg.inv(_shrunk_covariance(smoothed[:, _R:, a], centred=False))
                                              for a in range(len(self.smoothing))]).float()
         stats = self._raw_statistics(states)
         maxima = torch.full((int(episode.max()) + 1, stats.shape[1]), -math.inf).scatter_reduce_(
@@ -367,7 +377,7 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
             columns += [(1 + a, names.index(f"mewma@{w:g}")) for a, w in enumerate(self.smoothing)]
         best = stats[..., [s for _, s in columns]].nan_to_num(posinf=0.0).argmax(-1, keepdim=True)  # [*b, 1]
         column = torch.tensor([c for c, _ in columns])[best]
-        r = state[..., 2:, :].gather(-1, column.unsqueeze(-2).expand(*state.shape[:-2], self.observation_dim_, 1))
+        r = state[..., _R:, :].gather(-1, column.unsqueeze(-2).expand(*state.shape[:-2], self.observation_dim_, 1))
         scale = self.residual_cholesky_.square().sum(-1).sqrt()  # the nominal spread of each w_i
         per_dim = ((self.residual_cholesky_.float() @ r).squeeze(-1) / scale.float()).square()
         latched = torch.isinf(state).flatten(-2).any(-1, keepdim=True) | ~torch.isfinite(per_dim).all(-1, True)
@@ -376,12 +386,18 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
         shares = per_dim / total.clamp_min(1e-30)
         return torch.where(total > 0, shares, torch.full_like(shares, 1.0 / per_dim.shape[-1]))
 
-    def step_scorer(self, batch_shape: torch.Size, backend: str = "torch"):
+    def step_scorer(self, batch_shape: torch.Size, backend: str | None = None):
         """:meth:`score_step` without its per-call checks, for finite float32 inputs on the detector's device (see
-        :meth:`OODDetector.step_scorer`): the ensemble's float64 layers are hoisted here."""
+        :meth:`OODDetector.step_scorer`). ``backend``: ``"numpy"`` (the default on CPU, a fixed sequence of numpy
+        operations: :mod:`~torchrl_ood.detectors.residual_step`) or ``"torch"`` (any device)."""
         self._require_fitted()
-        if backend != "torch":
-            raise ValueError(f"ResidualDetector has only the 'torch' step scorer, got backend={backend!r}")
+        backend = backend or ("numpy" if self.device.type == "cpu" else "torch")
+        if backend not in ("torch", "numpy") or (backend == "numpy" and self.device.type != "cpu"):
+            raise ValueError(f"ResidualDetector's step scorers are 'torch' (any device) and 'numpy' (CPU), got "
+                             f"backend={backend!r} on {self.device}")
+        if backend == "numpy":
+            from torchrl_ood.detectors.residual_step import numpy_residual_scorer  # it reads this module's constants
+            return numpy_residual_scorer(self, torch.Size(batch_shape).numel(), torch.Size(batch_shape))
         batch = torch.Size(batch_shape)
         n = batch.numel()
         ensemble = self._ensemble64()
@@ -411,7 +427,7 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
         return self._guard_scores(self._score_of(state), None).reshape(batch), state.reshape(*batch, *state.shape[-2:])
 
     # ----------------------------------------------------------------------------------------- persistence
-    _FITTED = ("residual_mean_", "residual_cholesky_", "projection_scale_", "mewma_precision_", "gumbel_")
+    _FITTED = ("residual_mean_", "residual_cholesky_", "scalar_mean_", "scalar_scale_", "mewma_precision_", "gumbel_")
 
     def _state_tensors(self) -> dict[str, torch.Tensor]:
         tensors = self._base_state_tensors()
@@ -433,7 +449,7 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
             raise ValueError(f"the base PEDM's dims {self.base.observation_dim_} / {self.base.action_dim_} differ from "
                              f"the monitor's {dims[0]} / {dims[1]}")
         d, a = dims[0], len(self.smoothing)
-        expected = {"residual_mean": (d,), "residual_cholesky": (d, d), "projection_scale": (2, a),
+        expected = {"residual_mean": (d,), "residual_cholesky": (d, d), "scalar_mean": (_R,), "scalar_scale": (_R, a),
                     "mewma_precision": (a, d, d), "gumbel": (len(self.statistic_names), 2)}
         for name, shape in expected.items():
             if name not in tensors:
