@@ -3,6 +3,7 @@ validated inside the rollout (fail-safe), failures visible from ParallelEnv work
 import copy
 import functools
 import math
+import warnings
 
 import pytest
 import torch
@@ -54,6 +55,23 @@ def test_numpy_step_scorer_equals_batched_score(pendulum_data, options):
         scores, _ = detector.step_scorer(torch.Size(batch), backend="numpy")(obs, act, nxt, None)
         assert scores.shape == batch and scores.dtype == torch.float32
         torch.testing.assert_close(scores, detector.score(flat).reshape(batch), rtol=RTOL, atol=ATOL)
+
+
+@pytest.mark.parametrize("below", [8.0, 150.0])
+def test_numpy_step_scorer_far_below_the_variance_bound(pendulum_data, below):
+    """Catches: the numpy backend's closed-form log-variance bound wrong where the raw log-variance falls far below
+    its lower bound (mutation checked: the cap on e^-raw at 3 instead of 30 fails at 8 below), or overflowing there
+    (a RuntimeWarning, an error here, at 150 below)."""
+    detector = PEDM.fit(pendulum_data, hidden=(16,), max_epochs=1, particles=30, progress=False)
+    dim = detector.observation_dim_
+    with torch.no_grad():  # raw log-variance = min_logvar - below for every input
+        detector.net.head.weight[..., dim:] = 0.0
+        detector.net.head.bias[..., dim:] = detector.net.min_logvar - below
+    (obs, act, nxt), flat = _steps(pendulum_data, (4,))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        scores, _ = detector.step_scorer(torch.Size([4]), backend="numpy")(obs, act, nxt, None)
+    torch.testing.assert_close(scores, detector.score(flat), rtol=RTOL, atol=ATOL)
 
 
 def test_numpy_backend_online_equals_offline_and_refuses_what_it_lacks(fitted_pedm, pendulum_data):

@@ -25,7 +25,7 @@ import torch
 from torchrl_ood.data import Transitions, split_by_episode
 from torchrl_ood.detectors.base import OODDetector, StepScorer
 from torchrl_ood.detectors.ensemble import GaussianEnsemble
-from torchrl_ood.detectors.pedm_step import BACKENDS, StepTensors, check_numpy_backend, numpy_step_scorer, \
+from torchrl_ood.detectors.pedm_step import BACKENDS, StepTensors, numpy_backend_error, numpy_step_scorer, \
     torch_step_scorer
 from torchrl_ood.detectors.training import fit_device, standardisation, train_epochs
 from torchrl_ood.scores import AGGREGATIONS, SCORES, aggregate, mixture_nll, particle_bank, particle_errors, \
@@ -243,15 +243,18 @@ class PEDM(OODDetector):
         return torch.cat(chunks)
 
     # ----------------------------------------------------------------------------------------- online
-    def step_scorer(self, batch_shape: torch.Size, backend: str = "torch") -> StepScorer:
+    def step_scorer(self, batch_shape: torch.Size, backend: str | None = None) -> StepScorer:
         """One env step's score from tensors prepared here (see :mod:`torchrl_ood.detectors.pedm_step`):
-        ``backend="torch"`` (about 30 tensor operations) or the optional ``"numpy"``. Equal to :meth:`score` to
-        float32 rounding; the contract is :meth:`OODDetector.step_scorer`."""
+        ``backend="numpy"`` (CPU; the sampling score with min / mean / max, or the variance score) or ``"torch"``
+        (any score, any device); ``None``: numpy where it computes this score, torch otherwise. Equal to
+        :meth:`score` to float32 rounding; the contract is :meth:`OODDetector.step_scorer`."""
         self._require_fitted()
+        if backend is None:
+            backend = "numpy" if numpy_backend_error(self.scoring, self.aggregation, self.device) is None else "torch"
         if backend not in BACKENDS:
             raise ValueError(f"unknown step-scorer backend {backend!r}; valid: {', '.join(BACKENDS)}")
-        if backend == "numpy":
-            check_numpy_backend(self.scoring, self.aggregation, self.device)
+        if backend == "numpy" and (error := numpy_backend_error(self.scoring, self.aggregation, self.device)):
+            raise ValueError(error)
         first_layer, bank = self.inference_tensors()
         tensors = StepTensors.of(self.net, first_layer, bank, self.delta_mean, self.delta_std, self.probabilistic)
         batch = torch.Size(batch_shape)

@@ -3,15 +3,34 @@
 An env step scores one transition per sub-env, where the cost is the number of operations, not the arithmetic
 (5 members of 4 × 200 are ~0.66 M multiply-adds). The scorers here take plain tensors prepared at build time —
 the first layer of all members, input z-scoring folded in, as one [in, B·H] matrix; the further layers' weights;
-the log-variance bounds; the noise bank — so a step is ``cat``, one matrix-vector product, one batched matmul per
-further layer, the log-variance bounds, the standardised target and the score: no module calls, no checks (the
-caller, ``OODTransform``, checks once). Two backends compute the same thing:
+the log-variance bounds; the noise bank — so a step is a fixed sequence of operations, no module calls, no checks
+(the caller, ``OODTransform``, checks once). Two backends compute the same thing:
 
-- ``"torch"`` (default): about 30 tensor operations, any scoring, any device;
-- ``"numpy"`` (optional, CPU, sampling score with min / mean / max aggregation or the variance score): the same
-  arithmetic in numpy, whose per-operation cost on small arrays is a fraction of torch's.
+- ``"numpy"`` (the default on CPU, for the sampling score with min / mean / max aggregation and the variance
+  score): about 30 numpy calls (5 more per further hidden layer), each into a buffer allocated at build, on
+  layers rewritten so that fewer and cheaper calls remain (:func:`_numpy_layers`: biases folded, SiLU as
+  ``tanh``, the target's shift in the head, the log-variance bound in closed form, ‖r‖² inside the particle
+  matmul); no host sync (CPU);
+- ``"torch"``: any score, any device, about 30 tensor operations, no host sync.
 
-Both equal :meth:`PEDM.score` to float32 rounding (the matmuls sum in another order).
+Why numpy on CPU, measured (tight loop of one scorer call, 1 thread, AMD EPYC 2-core machine shared at load
+≈ 2.2; µs per step, single env / 8 sub-envs):
+
+=====================================  ============  ============  ============
+scorer                                 1 × 16        5 × 4 × 200   5 × 4 × 200,
+                                       (K = 200)     (K = 200)     8 sub-envs
+=====================================  ============  ============  ============
+``"torch"`` (this module)              118–132       202–256       372–560
+torch hand-fused (out= buffers, the    96–100        204–244       302–397
+same rewrites; a prototype, not kept)
+``"numpy"`` before these rewrites      57–60         128–142       620
+``"numpy"`` (this module)              29.5          96            210
+=====================================  ============  ============  ============
+
+A torch call costs 1–3 µs before any arithmetic, a numpy call on small arrays 0.5–1 µs; ``torch.tanh`` and
+``silu`` on 1000 floats cost 3–6 µs against numpy's ``tanh`` 1.1 µs (SciPy's ``expit`` 7 µs). Fusing the torch
+path by hand (preallocated ``out=`` buffers) saved 20 % at most: the per-call cost remains. Both equal
+:meth:`PEDM.score` to float32 rounding (the matmuls sum in another order; the rewrites round differently).
 
 Example:
     >>> import torch
@@ -35,7 +54,7 @@ from torch.nn import functional as F
 
 from torchrl_ood.detectors.ensemble import GaussianEnsemble, gaussian_output
 
-__all__ = ["BACKENDS", "StepTensors", "check_numpy_backend", "numpy_step_scorer", "torch_step_scorer"]
+__all__ = ["BACKENDS", "StepTensors", "numpy_backend_error", "numpy_step_scorer", "torch_step_scorer"]
 
 BACKENDS = ("torch", "numpy")
 NUMPY_AGGREGATIONS = {"min": np.min, "mean": np.mean, "max": np.max}
@@ -111,59 +130,105 @@ def torch_step_scorer(p: StepTensors, score: Callable[[torch.Tensor, torch.Tenso
     return step
 
 
-def check_numpy_backend(scoring: str, aggregation: str, device: torch.device) -> None:
-    """``ValueError`` unless the ``"numpy"`` backend computes this score: CPU, sampling (min / mean / max) or
-    variance."""
+def numpy_backend_error(scoring: str, aggregation: str, device: torch.device) -> str | None:
+    """Why the ``"numpy"`` backend cannot compute this score (``None`` when it can: CPU, sampling with min / mean /
+    max aggregation, or variance)."""
     if device.type != "cpu" or not (scoring == "sampling" and aggregation in NUMPY_AGGREGATIONS
                                     or scoring == "variance"):
-        raise ValueError("the numpy step scorer needs a CPU PEDM with scoring='sampling' (aggregation min, mean "
-                         f"or max) or 'variance'; got scoring={scoring!r}, aggregation={aggregation!r} "
-                         f"on {device}: use backend='torch'")
+        return ("the numpy step scorer needs a CPU PEDM with scoring='sampling' (aggregation min, mean "
+                f"or max) or 'variance'; got scoring={scoring!r}, aggregation={aggregation!r} "
+                f"on {device}: use backend='torch'")
+    return None
+
+
+def _numpy_layers(p: StepTensors, shift_mean: bool) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray | None]:
+    """The ensemble's layers rewritten for :func:`numpy_step_scorer` (each rewrite exact or within rounding):
+
+    - the first layer takes ``[s, a, 1]``: its bias is its weight's last row, one [in + 1, B·H] matrix;
+    - every layer before a SiLU is halved, since silu(2y) = y + y·tanh(y) (``tanh`` is several times faster
+      than the logistic function on small arrays; halving is exact in binary floating point);
+    - with ``shift_mean``, the head's mean columns predict (s' − s) / σ_Δ: their bias gains μ_Δ / σ_Δ, so the
+      target needs no shift;
+    - the head's log-variance columns are negated, for the bound of :func:`gaussian_output` in closed form:
+      exp(lo + softplus(hi − softplus(hi − raw) − lo)) = e^lo + 1 / (e^−hi + e^−raw).
+
+    Returns the weights (the first one [in + 1, B·H], the others [B, in, out]), the biases of all but the first,
+    and ``(e^−hi, e^lo, cap)`` as [3, B, 1, D] (``cap`` = 30 − lo bounds −raw, so that e^−raw cannot overflow:
+    below lo − 30 the term is under e^−30 of e^lo), or ``None`` for deterministic members.
+    """
+    out_dim, members = p.out_dim, p.members
+    with torch.no_grad():
+        weights = [torch.cat([p.flat_weight, p.flat_bias[None]]) * 0.5] + [w * 0.5 for w, _ in p.rest[:-1]]
+        biases = [b * 0.5 for _, b in p.rest[:-1]]
+        weight, bias = p.rest[-1][0].clone(), p.rest[-1][1].clone()
+        if shift_mean:
+            bias[..., :out_dim] += p.delta_mean / p.delta_std
+        weight[..., out_dim:], bias[..., out_dim:] = -weight[..., out_dim:], -bias[..., out_dim:]
+        bounds = None if p.bounds is None else torch.stack(
+            [(-p.bounds[0]).exp(), p.bounds[1].exp(), 30.0 - p.bounds[1]]).expand(3, members, 1, out_dim)
+    as_array = lambda t: t.contiguous().numpy()  # noqa: E731
+    return ([as_array(w) for w in [*weights, weight]], [as_array(b) for b in [*biases, bias]],
+            None if bounds is None else as_array(bounds))
 
 
 def numpy_step_scorer(p: StepTensors, batch: torch.Size, scoring: str, aggregation: str):
-    """The ``"numpy"`` backend (see the module docstring), for a score :func:`check_numpy_backend` accepts."""
-    sampling = scoring == "sampling"
-    n, members, out_dim = batch.numel(), p.members, p.out_dim
+    """The ``"numpy"`` backend (see the module docstring), for a score :func:`numpy_backend_error` accepts: a
+    fixed sequence of numpy calls (about 30 with one hidden layer, 5 more per further layer), each writing into a
+    buffer allocated here, except the score's last two."""
+    n, members, out_dim, shape = batch.numel(), p.members, p.out_dim, tuple(batch)
     width = p.flat_bias.numel() // members
-    flat_weight_t, flat_weight, flat_bias = p.flat_weight.t().contiguous().numpy(), p.flat_weight.numpy(), p.flat_bias.numpy()
-    rest = [(w.numpy(), b.numpy()) for w, b in p.rest]
-    bounds = None if p.bounds is None else tuple(b.numpy() for b in p.bounds)
-    delta_mean, delta_std, bank = p.delta_mean.numpy(), p.delta_std.numpy(), p.bank.numpy()
-    reduce, shape = NUMPY_AGGREGATIONS.get(aggregation), tuple(batch)
-    from scipy.special import expit  # SciPy loads with the numpy backend only, once per scorer: import cost, issue 18
+    weights, biases, bounds = _numpy_layers(p, shift_mean=scoring == "sampling")
+    x = np.ones((n, weights[0].shape[0]), np.float32)  # [s, a, 1]
+    x_obs, x_act = x[:, :out_dim], x[:, out_dim:-1]
+    first = np.empty((n, members * width), np.float32)
+    hidden = [np.empty((members, n, w.shape[-1]), np.float32) for w in weights[1:]]
+    tanh = [np.empty_like(h) for h in [first, *hidden[:-1]]]
+    out = hidden[-1]
+    mean, neg_raw = out[..., :out_dim], out[..., out_dim:]
+    # [var, r·sqrt(var), r²] per member: one matmul with the bank [e², −2e, 1] / D gives all K particles' errors
+    terms = np.zeros((members, n, 3 * out_dim), np.float32)
+    var, scaled, squared = terms[..., :out_dim], terms[..., out_dim:2 * out_dim], terms[..., 2 * out_dim:]
+    bank = np.concatenate([p.bank.numpy(), np.ones((members, out_dim, p.bank.shape[-1]), np.float32)], 1)
+    bank /= np.float32(out_dim)
+    errors = np.empty((members, n, bank.shape[-1]), np.float32)
+    target, root = np.empty((n, out_dim), np.float32), np.empty((members, n, out_dim), np.float32)
+    ones, inv_std = np.ones_like(root), (1.0 / p.delta_std).numpy()
+    reduce, layers = NUMPY_AGGREGATIONS.get(aggregation), list(zip(weights[1:], biases, hidden, tanh[1:] + [None]))
 
-    def forward(observation, action):
-        """Members' (mean, var) [B, n, D] (the same layers as ``gaussian_output``)."""
-        if not batch:
-            hidden = (flat_weight_t @ np.concatenate([observation, action]) + flat_bias).reshape(members, 1, width)
-        else:
-            x = np.concatenate([observation, action], -1).reshape(n, -1)
-            hidden = (x @ flat_weight + flat_bias).reshape(n, members, width).transpose(1, 0, 2)
-        hidden *= expit(hidden)
-        for weight, bias in rest[:-1]:
-            hidden = np.matmul(hidden, weight)
-            hidden += bias
-            hidden *= expit(hidden)
-        out = np.matmul(hidden, rest[-1][0])
-        out += rest[-1][1]
-        if bounds is None:
-            return out, np.zeros_like(out)
-        max_logvar, min_logvar = bounds
-        logvar = max_logvar - np.logaddexp(0.0, max_logvar - out[..., out_dim:])
-        return out[..., :out_dim], np.exp(min_logvar + np.logaddexp(0.0, logvar - min_logvar))
+    def silu(y, t):  # of 2y (the layer is halved): y + y tanh(y)
+        np.tanh(y, out=t)
+        np.multiply(t, y, out=t)
+        np.add(y, t, out=y)
 
     def step(observation, action, next_observation, state=None):
-        obs, mean_var = observation.numpy(), forward(observation.numpy(), action.numpy())
-        mean, var = mean_var
-        if sampling:  # particle_errors + aggregate of scores.py
-            residual = ((next_observation.numpy() - obs - delta_mean) / delta_std).reshape(n, out_dim) - mean
-            errors = np.matmul(np.concatenate([var, residual * np.sqrt(var)], -1), bank)
-            errors += np.square(residual).sum(-1, keepdims=True)
-            errors /= out_dim
-            scores = reduce(np.maximum(errors, 0.0, out=errors), axis=(0, 2))
-        else:  # predictive_variance
+        obs = observation.numpy().reshape(n, out_dim)
+        x_obs[...] = obs
+        x_act[...] = action.detach().numpy().reshape(n, -1)
+        silu(np.dot(x, weights[0], out=first), tanh[0])
+        h = first.reshape(n, members, width).transpose(1, 0, 2)
+        for weight, bias, y, t in layers:
+            np.add(np.matmul(h, weight, out=y), bias, out=y)
+            if t is not None:
+                silu(y, t)
+            h = y
+        if bounds is not None:
+            np.minimum(neg_raw, bounds[2], out=neg_raw)
+            np.add(np.exp(neg_raw, out=neg_raw), bounds[0], out=neg_raw)
+            np.add(np.divide(ones, neg_raw, out=neg_raw), bounds[1], out=var)
+        if scoring == "variance":  # predictive_variance
             scores = (var.mean(0) + mean.var(0)).mean(-1)
-        return torch.from_numpy(np.asarray(scores, dtype=np.float32).reshape(shape)), state
+        else:  # particle_errors + aggregate of scores.py
+            np.multiply(np.subtract(next_observation.numpy().reshape(n, out_dim), obs, out=target), inv_std,
+                        out=target)
+            np.subtract(target, mean, out=squared)  # the residual r (squared last)
+            np.multiply(squared, np.sqrt(var, out=root), out=scaled)
+            np.multiply(squared, squared, out=squared)
+            np.matmul(terms, bank, out=errors)
+            if reduce is np.mean:  # errors are >= 0 by definition (rounding aside): clip, then average
+                scores = np.maximum(errors, 0.0, out=errors).mean(axis=(0, 2))
+            else:  # min and max commute with the clip: clip the [n] result only
+                scores = reduce(errors, axis=(0, 2))
+                np.maximum(scores, 0.0, out=scores)
+        return torch.from_numpy(scores.reshape(shape)), state
 
     return step

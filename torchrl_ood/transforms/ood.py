@@ -76,8 +76,9 @@ class OODTransform(Transform):
         error_key: name of the detector-failure entry (``None``: not written).
         attribution_key: name of the attribution entry, written only for detectors that support it.
         fail_safe: on a detector failure inside a rollout, flag the step instead of raising.
-        step_backend: the detector's per-step scorer: ``"torch"``, or ``"numpy"`` where the detector offers it
-            (PEDM on CPU: faster per step, see :mod:`torchrl_ood.detectors.pedm_step`).
+        step_backend: the detector's per-step scorer: ``None`` (default) the detector's default (PEDM: ``"numpy"``
+            where it computes the score, on CPU, otherwise ``"torch"``; see :mod:`torchrl_ood.detectors.pedm_step`),
+            or a backend by name: ``"torch"``, or ``"numpy"`` where the detector offers it.
 
     Example:
         >>> from torchrl.envs import GymEnv
@@ -95,7 +96,7 @@ class OODTransform(Transform):
 
     def __init__(self, detector: OODDetector, threshold: float | None = None, score_key: str = "ood_score",
                  flag_key: str = "ood_flag", error_key: str | None = "ood_error", fail_safe: bool = True,
-                 step_backend: str = "torch", attribution_key: str = "ood_attribution"):
+                 step_backend: str | None = None, attribution_key: str = "ood_attribution"):
         if not isinstance(detector, OODDetector):
             raise TypeError(f"detector must be an OODDetector (PEDM or a baseline), got {type(detector).__name__}")
         if not detector.is_fitted:
@@ -104,7 +105,8 @@ class OODTransform(Transform):
         if threshold is None:
             raise NotFittedError("the detector has no threshold: call detector.calibrate(validation, rule=...) "
                                  "or pass threshold=")
-        detector.step_scorer(torch.Size([]), step_backend)  # an unsupported backend fails here, not in a rollout
+        # an unsupported backend fails here, not in a rollout
+        detector.step_scorer(torch.Size([]), *(() if step_backend is None else (step_backend,)))
         keys = detector.keys
         self.attribution_key = attribution_key if detector.supports_attribution else None
         out_keys = [score_key, flag_key] + ([] if error_key is None else [error_key])
@@ -121,6 +123,8 @@ class OODTransform(Transform):
         self.errors: deque[str] = deque(maxlen=_KEPT_ERRORS)
         self.error_count = 0
         self._scorer: StepScorer | None = None  # built at reset (or at the first step without one)
+        self._lean = False  # the next step may take the lean path (a scorer, no failed sub-envs; set at reset)
+        self._batch, self._flag_shape, self._cpu = torch.Size(), (1,), True
         self._device = detector.device  # where the scorer wants its inputs (read at reset)
         self._state = None
         self._state_ready = False  # init_state succeeded since the last failure
@@ -160,26 +164,59 @@ class OODTransform(Transform):
             return torch.full((*batch, dim), 1.0 / dim)
 
     def _score_step(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor):
-        """(score [*batch, 1] float32, failure mask [*batch, 1]) of one step, on the observation's device."""
-        batch = obs.shape[:-1]
+        """(score [*batch, 1] float32, failure mask [*batch, 1]) of one step, on the observation's device.
+
+        The usual step (float32 inputs on the detector's device, finite, a valid score, every sub-env with a
+        state) costs two reductions with one host sync each, the scorer and the two outputs' allocations; every
+        other case takes :meth:`_checked_step`."""
+        lean = self._lean and obs.dtype is _F32 and action.dtype is _F32 and next_obs.dtype is _F32 \
+            and (obs.is_cpu if self._cpu else obs.device == self._device)
+        if lean and math.isfinite(torch.cat((obs, action, next_obs), -1).sum().item()):
+            try:
+                score, state = self._scorer(obs, action, next_obs, self._state)
+            except Exception as e:  # noqa: BLE001 - a monitor inside a rollout must not crash the rollout
+                return self._failed_step(e, obs)
+            if state is not self._state:  # (a module attribute: set only when it changes, e.g. not for None)
+                self._state = state
+            if type(score) is torch.Tensor and score.dtype is _F32 and score.shape == self._batch:
+                total = score.sum().item()  # NaN if any score is NaN (or -inf beside +inf), -inf if any is -inf
+                same_device = score.is_cpu if self._cpu else score.device == obs.device
+                if total == total and total != -math.inf and same_device:
+                    return score.unsqueeze(-1), torch.zeros(self._flag_shape, dtype=torch.bool, device=obs.device)
+            return self._validated(score, obs)
+        return self._checked_step(obs, action, next_obs)
+
+    def _checked_step(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor):
+        """:meth:`_score_step` for any inputs: cast, moved, non-finite ones scored by ``score_step`` (+inf)."""
         try:
             if self._scorer is None:
-                self._scorer, self._device = self.detector.step_scorer(batch, self.step_backend), self.detector.device
-            inputs = (obs, action, next_obs)
-            if obs.dtype is not _F32 or action.dtype is not _F32 or next_obs.dtype is not _F32 \
-                    or obs.device != self._device:
-                inputs = tuple(t.to(self._device, _F32) for t in inputs)
+                self._build_scorer(obs.shape[:-1])
+            inputs = tuple(t.to(self._device, _F32) for t in (obs, action, next_obs))
             if math.isfinite(torch.cat(inputs, -1).sum().item()):
                 score, state = self._scorer(*inputs, self._state)
             else:  # the checked path: +inf for the transitions with NaN/Inf in s, a or s'
                 score, state = self.detector.score_step(*inputs, self._state)
-            if state is not self._state:  # (a module attribute: set only when it changes, e.g. not for None)
+            if state is not self._state:
                 self._state = state
+        except Exception as e:  # noqa: BLE001 - see _score_step
+            return self._failed_step(e, obs)
+        return self._validated(score, obs)
+
+    def _failed_step(self, error: Exception, obs: torch.Tensor):
+        """Record ``error``: the step scores +inf and is marked failed."""
+        self._fail(error)
+        batch = obs.shape[:-1]
+        return (torch.full((*batch, 1), math.inf, device=obs.device),
+                torch.ones(*batch, 1, dtype=torch.bool, device=obs.device))
+
+    def _validated(self, score, obs: torch.Tensor):
+        """(score [*batch, 1], failure mask [*batch, 1]) of a scorer's output: the checks of :meth:`_checked` and
+        the sub-envs without a detector state."""
+        batch = obs.shape[:-1]
+        try:
             score, failed = self._checked(score, batch, obs.device)
-        except Exception as e:  # noqa: BLE001 - a monitor inside a rollout must not crash the rollout
-            self._fail(e)
-            return (torch.full((*batch, 1), math.inf, device=obs.device),
-                    torch.ones(*batch, 1, dtype=torch.bool, device=obs.device))
+        except Exception as e:  # noqa: BLE001 - see _score_step
+            return self._failed_step(e, obs)
         if self._failed is not None:
             self._fail(RuntimeError(f"no detector state for {int(self._failed.sum())} sub-env(s) since "
                                     f"{self.errors[-1] if self.errors else 'a failed reset'}"))
@@ -236,10 +273,17 @@ class OODTransform(Transform):
             tensordict_reset.set(key, value)
         return tensordict_reset
 
+    def _build_scorer(self, batch: torch.Size) -> None:
+        """The detector's step scorer for ``batch`` sub-envs, and what the lean step of :meth:`_score_step` needs."""
+        backend = () if self.step_backend is None else (self.step_backend,)
+        self._scorer, self._device = self.detector.step_scorer(batch, *backend), self.detector.device
+        self._batch, self._flag_shape, self._cpu = torch.Size(batch), (*batch, 1), self._device.type == "cpu"
+
     def _reset_detector(self, batch: torch.Size, mask: torch.Tensor | None) -> None:
         """Build the step scorer and (re)set the detector's state of the sub-envs in ``mask`` (all if None)."""
+        self._lean = False
         try:
-            self._scorer, self._device = self.detector.step_scorer(batch, self.step_backend), self.detector.device
+            self._build_scorer(batch)
             if mask is None or not self._state_ready:
                 self._state = self.detector.init_state(batch)
             else:
@@ -254,6 +298,7 @@ class OODTransform(Transform):
             self._failed = None if mask is None else self._failed & ~mask.cpu()
             if self._failed is not None and not self._failed.any():
                 self._failed = None
+        self._lean = self._failed is None
 
     # ----------------------------------------------------------------------------------------- offline
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
