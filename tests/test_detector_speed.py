@@ -17,7 +17,10 @@ def _row(configuration, sub_envs, added, ratio):
 
 
 def _online(added_1x16, added_paper, ratio_8):
-    rows = [_row("plain", 1, 0.0, 1.0), _row("plain", 8, 0.0, 1.0)]
+    rows = [_row("plain", 1, 0.0, 1.0), _row("plain", 8, 0.0, 1.0),
+            _row(f"{speed.MONITOR}, base 1x16", 1, added_1x16, 1.1),
+            _row(f"{speed.MONITOR}, base 5x4x200, K=200", 1, added_paper, 1.4),
+            _row(f"{speed.MONITOR}, base 5x4x200, K=200", 8, 0.1, ratio_8)]
     for backend in speed.BACKENDS:
         rows += [_row(f"PEDM 1x16 [{backend}]", 1, added_1x16, 1.1),
                  _row(f"PEDM 5x4x200, K=200 [{backend}]", 1, added_paper, 1.4),
@@ -28,11 +31,15 @@ def _online(added_1x16, added_paper, ratio_8):
 def test_aims_follow_the_printed_rule():
     """Catches: an aim called met below its target (59.9k against >= 60k was once presented as "at the line"),
     or the <= aims compared the wrong way."""
-    aims = {a["figure"]: a["met"] for a in speed._aims(SCORING, TRAINING, _online(0.06, 0.21, 1.10))}
+    aims = {a["figure"]: a["met"] for a in speed._aims(SCORING, TRAINING, _online(0.06, 0.21, 1.15))}
     assert aims["batched scoring transitions/s"] is False
     assert aims["batched scoring: share of the fp32 matmul rate"] and aims["ensemble training speed-up"]
     assert aims["PEDM 1x16 [torch]: added ms per step"] and not aims["PEDM 5x4x200, K=200 [torch]: added ms per step"]
-    assert aims["PEDM 5x4x200, K=200 [numpy], 8 sub-envs: ratio"]
+    assert aims[f"{speed.MONITOR}, base 5x4x200, K=200: added ms per step"]  # 0.21 against <= 0.25
+    assert aims[f"{speed.MONITOR}, base 1x16: added ms per step"]
+    assert aims["PEDM 5x4x200, K=200 [numpy], 8 sub-envs: ratio to the plain batched rollout"]  # 1.15 <= 1.15
+    over = {a["figure"]: a["met"] for a in speed._aims(SCORING, TRAINING, _online(0.061, 0.26, 1.16))}
+    assert not any(met for figure, met in over.items() if "added ms" in figure or "sub-envs" in figure)
 
 
 def test_render_shows_every_row_and_aim():
@@ -63,6 +70,8 @@ def test_online_rows_and_registered_detector_on_a_tiny_run():
     names = {(r["configuration"], r["sub-envs"]) for r in rows}
     assert ("minimal TorchRL transform (floor)", 1) in names and ("ResidualDetector", 1) in names
     assert {(f"PEDM 5x4x200, K=200 [{b}]", 2) for b in speed.BACKENDS} <= names
+    assert {(f"{speed.MONITOR}, base {size}", 1) for size in ("1x16", "5x4x200, K=200")} <= names
+    assert (f"{speed.MONITOR}, base 5x4x200, K=200", 2) in names
     assert all(r["ratio"] == 1.0 for r in rows if r["configuration"] == "plain")
     with pytest.raises(ValueError, match="unknown detector 'Nope'"):
         speed.fit_registered("Nope")

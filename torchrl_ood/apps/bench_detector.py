@@ -5,8 +5,9 @@ reference measured in the same run, each aim beside its target (met / NOT met), 
    share of this CPU's fp32 matmul rate, and against a naive scorer that draws fresh normals per transition;
 2. the online cost per step: ``env.rollout(1000)`` on HalfCheetah-v5 with the same policy (the shipped TD3 actor
    when there is one) plain, with a minimal TorchRL transform (the floor), with ``OODTransform`` of a 1 × 16 and of
-   the paper-size PEDM (each per-step backend), of every detector named in ``detectors``, and on a SerialEnv of 8
-   sub-envs; thread CPU time, which other processes on a shared machine disturb less than wall time;
+   the paper-size PEDM (each per-step backend), of ``fit_monitor``'s detector (ResidualDetector) on a 1 × 16 and
+   on the paper-size base, of every detector named in ``detectors``, and on a SerialEnv of 8 sub-envs (one
+   batched monitor against the plain batched rollout); thread CPU time, which other processes on a shared machine disturb less than wall time;
 3. ensemble training steps/s at batch 256 per member, batched ``[B, in, out]`` weights vs a Python loop over B
    separate MLPs, both with ``Adam(fused=True)``.
 
@@ -171,21 +172,35 @@ def _timed_rollouts(envs: dict, actor, steps: int, reps: int) -> dict[str, float
     return {name: statistics.median(t) for name, t in times.items()}
 
 
+PAPER, SMALL = "5x4x200, K=200", "1x16"
+MONITOR = "fit_monitor's detector (ResidualDetector)"
+
+
+def _monitor_detector(hidden) -> OODDetector:
+    """``fit_monitor``'s detector class on a PEDM base of ``hidden`` (random data, timing only), built through the
+    registry like any ``--detector``, so that the row measures whatever ResidualDetector is at run time."""
+    detector = OODDetector._registry["ResidualDetector"].fit(_random_transitions(), base=_random_detector(hidden=hidden))
+    detector.threshold_ = 1.0
+    return detector
+
+
 def bench_online(steps: int = 1000, reps: int = 5, sub_envs: int = 8, sub_env_steps: int = 250,
                  detectors: dict[str, OODDetector] | None = None) -> list[dict]:
     """Rows of the online table: ``env.rollout`` of HalfCheetah-v5 plain, with the floor transform, with
-    OODTransform of each model and backend (and of ``detectors``), and ``sub_envs`` sub-envs in a SerialEnv."""
+    OODTransform of PEDM (each size and backend), of fit_monitor's detector (each base size) and of
+    ``detectors``, and ``sub_envs`` sub-envs in a SerialEnv (one batched monitor) plain and monitored."""
     actor, _ = _actor()
-    models = {"PEDM 1x16": _random_detector(hidden=(16,)), "PEDM 5x4x200, K=200": _random_detector()}
-    for model in models.values():
+    pedm = {SMALL: _random_detector(hidden=(16,)), PAPER: _random_detector()}
+    for model in pedm.values():
         model.threshold_ = 1.0
+    monitors = {size: _monitor_detector(hidden) for size, hidden in ((SMALL, (16,)), (PAPER, HIDDEN))}
     single = {"plain": None, "minimal TorchRL transform (floor)": FloorTransform()}
-    for name, model in models.items():
-        for backend in BACKENDS:
-            single[f"{name} [{backend}]"] = OODTransform(model, step_backend=backend)
+    for size, model in pedm.items():
+        single |= {f"PEDM {size} [{backend}]": OODTransform(model, step_backend=backend) for backend in BACKENDS}
+    single |= {f"{MONITOR}, base {size}": OODTransform(m) for size, m in monitors.items()}
     single |= {name: OODTransform(detector) for name, detector in (detectors or {}).items()}
-    batched = {"plain": None, **{f"PEDM 5x4x200, K=200 [{b}]": OODTransform(models["PEDM 5x4x200, K=200"],
-                                                                            step_backend=b) for b in BACKENDS}}
+    batched = {"plain": None, **{f"PEDM {PAPER} [{b}]": OODTransform(pedm[PAPER], step_backend=b) for b in BACKENDS},
+               f"{MONITOR}, base {PAPER}": OODTransform(monitors[PAPER])}
     rows = []
     for n, cases, n_steps in ((1, single, steps), (sub_envs, batched, sub_env_steps)):
         def env(transform, n=n):
@@ -261,17 +276,16 @@ def _aims(scoring: dict, training: dict, online: list[dict]) -> list[dict]:
         return next(r for r in online if r["configuration"] == configuration and r["sub-envs"] == sub_envs)
 
     figures = [("batched scoring: share of the fp32 matmul rate", scoring["share of matmul rate"], ">=", 0.50,
-                "issue 19")]
-    for backend in BACKENDS:
-        figures += [
-            (f"PEDM 1x16 [{backend}]: added ms per step",
-             online_row(f"PEDM 1x16 [{backend}]", 1)["added ms per step"], "<=", 0.06, "issue 19"),
-            (f"PEDM 5x4x200, K=200 [{backend}]: added ms per step",
-             online_row(f"PEDM 5x4x200, K=200 [{backend}]", 1)["added ms per step"], "<=", 0.20, "issue 19"),
-            (f"PEDM 5x4x200, K=200 [{backend}]: ratio", online_row(f"PEDM 5x4x200, K=200 [{backend}]", 1)["ratio"],
-             "<=", 1.25, "issue 2"),
-            (f"PEDM 5x4x200, K=200 [{backend}], 8 sub-envs: ratio",
-             online_row(f"PEDM 5x4x200, K=200 [{backend}]", 8)["ratio"], "<=", 1.10, "issue 19")]
+                "issues 19, 28")]
+    for name, target in ((f"{MONITOR}, base {PAPER}", 0.25), (f"{MONITOR}, base {SMALL}", 0.06),
+                         *((f"PEDM {PAPER} [{b}]", 0.20) for b in BACKENDS), *((f"PEDM {SMALL} [{b}]", 0.06)
+                                                                              for b in BACKENDS)):
+        figures.append((f"{name}: added ms per step", online_row(name, 1)["added ms per step"], "<=", target,
+                        "issue 28"))
+    for name in (f"{MONITOR}, base {PAPER}", *(f"PEDM {PAPER} [{b}]" for b in BACKENDS)):
+        sub_envs = next(r["sub-envs"] for r in online if r["sub-envs"] > 1)
+        figures.append((f"{name}, {sub_envs} sub-envs: ratio to the plain batched rollout",
+                        online_row(name, sub_envs)["ratio"], "<=", 1.15, "issue 28"))
     figures += [("batched scoring transitions/s", scoring["scoring transitions/s"], ">=", 60_000, "issue 2"),
                 ("ensemble training speed-up", training["training speed-up"], ">=", 1.4, "issue 2")]
     return [{"figure": name, "value": value, "op": op, "target": target, "source": source,
@@ -306,7 +320,8 @@ def run(threads: int = 2, online_threads: int = 1, reps: int = 5, detectors=(), 
             "config": {"task": "HalfCheetah-v5", "policy": actor_name, "online steps": 1000, "sub-env steps": 250,
                        "repetitions": reps, "clock (online)": "thread CPU time", "clock (scoring, training)": "wall",
                        "scoring batch": 4096, "models": "PEDM 5 members, 4x200 or 1x16 hidden, K=200 particles, "
-                       "fitted 1 epoch on random HalfCheetah-sized data (timing only)", "detectors": list(detectors)},
+                       "fitted 1 epoch on random HalfCheetah-sized data (timing only); fit_monitor's detector "
+                       "(ResidualDetector) on each as its base", "detectors": list(detectors)},
             "seeds": {"environments": 0, "detector fit": 0, "noise bank": 1}, "provenance": provenance(),
             "policies": {"halfcheetah": policy_sha256("halfcheetah")} if actor_name == "shipped TD3 actor" else {},
             "renderer": "torchrl_ood.apps.bench_detector:render",
