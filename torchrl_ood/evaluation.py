@@ -80,11 +80,25 @@ def rollout_first_episodes(batched: EnvBase, policy, max_steps: int) -> list[Ten
 
 def collect_episodes(env: EnvBase, policy, episodes: int, max_steps: int | None = None) -> TensorDictBase:
     """``episodes`` consecutive episodes as one flat [N] TensorDict with ``("collector", "traj_ids")``."""
-    runs = []
-    for i in range(episodes):
-        ep = run_episode(env, policy, max_steps)
-        ep.set(("collector", "traj_ids"), torch.full(ep.batch_size, i, dtype=torch.long))
-        runs.append(ep)
+    return _flat_episodes([run_episode(env, policy, max_steps) for _ in range(episodes)])
+
+
+def collect_episodes_batched(task: str, seeds: list[int], policy, max_steps: int | None = None) -> TensorDictBase:
+    """One nominal episode of ``task`` per seed, stepped together (:func:`run_episodes_batched`), as one flat [N]
+    TensorDict with ``("collector", "traj_ids")`` like :func:`collect_episodes`.
+
+    Example:
+        >>> collect_episodes_batched("cartpole", [0, 1], None, 20)["collector", "traj_ids"].unique().tolist()
+        [0, 1]
+    """
+    runs = run_episodes_batched(make_env, [dict(task=task, seed=s) for s in seeds], policy,
+                                max_steps or get_task(task).horizon)
+    return _flat_episodes(runs)
+
+
+def _flat_episodes(runs: list[TensorDictBase]) -> TensorDictBase:
+    for i, episode in enumerate(runs):
+        episode.set(("collector", "traj_ids"), torch.full(episode.batch_size, i, dtype=torch.long))
     return torch.cat(runs)
 
 
@@ -104,6 +118,18 @@ def monitored_episodes(task: str, scenario: str | None, severity: str, detector:
                          auto_unwrap=False)
     horizon = get_task(task).horizon
     return [run_episode(env, policy, horizon) for _ in range(episodes)]
+
+
+def monitored_episodes_batched(task: str, scenario: str | None, severity: str, detector: OODDetector, policy,
+                               seeds: list[int]) -> list[TensorDictBase]:
+    """One episode of ``task`` under ``scenario`` per seed (each sub-env its own injection draw), stepped together
+    in a ``SerialEnv`` under one batched :class:`OODTransform` (see :func:`rollout_first_episodes`)."""
+    kwargs = [dict(task=task, scenario=scenario, severity=severity, seed=s) for s in seeds]
+    env = TransformedEnv(SerialEnv(len(seeds), make_env, create_env_kwargs=kwargs), OODTransform(detector),
+                         auto_unwrap=False)
+    runs = rollout_first_episodes(env, policy, get_task(task).horizon)
+    env.close()
+    return runs
 
 
 def detection_metrics(runs: list[TensorDictBase]) -> dict:

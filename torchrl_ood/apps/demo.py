@@ -6,6 +6,11 @@ others to calibrate and others held out, fits :func:`torchrl_ood.fit_monitor` at
 prints per scenario: the share of episodes detected (first alarm at or after the onset), the median delay, the
 held-out nominal false alarms, the share of perturbed episodes alarmed before the onset, then AUROC.
 
+Cost: the episodes of each part (train, calibration, held out; each scenario's) run as the sub-envs of one
+``SerialEnv`` (one policy call and, for the scenarios, one batched monitor per step); the monitor is the task's
+paper-size PEDM (its ``pedm_kwargs``) under ``fit_monitor``, trained for at most ``--max-epochs`` (default 30,
+with early stopping on held-out MSE). Each phase shows a progress bar and prints its wall time.
+
 Everything random is seeded from ``--seed``: the torch generator, the nominal env, PEDM's fit and noise bank, and
 each scenario's env (its injection steps and noise), so the same command on the same machine prints the same
 rows (timings aside). ``--record FILE`` also writes what was printed, with the command, machine, date, config,
@@ -18,6 +23,7 @@ Example:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import json
 import os
@@ -32,16 +38,18 @@ import gymnasium
 import tensordict
 import torch
 import torchrl
+from tqdm.auto import tqdm
 
 from torchrl_ood.detectors.episode_calibration import required_episodes
 from torchrl_ood.envs import SCENARIOS, TASKS, list_scenarios, make_env
-from torchrl_ood.evaluation import collect_episodes, detection_metrics, monitored_episodes
+from torchrl_ood.evaluation import collect_episodes_batched, detection_metrics, monitored_episodes_batched
 from torchrl_ood.metrics import wilson
 from torchrl_ood.monitor import MIN_STANDARDISATION_EPISODES, fit_monitor
 from torchrl_ood.provenance import provenance
 from torchrl_ood.trainers.loader import policy_sha256, resolve_policy, shipped_tasks
 
 DEFAULT_SCENARIOS = ("action_offset", "action_factor", "action_noise", "force", "body_mass")
+SCENARIO_SEED_STRIDE = 10_000  # sub-env j of scenario seed k runs with seed k * stride + j: no nominal seed reused
 
 
 def _policy_sha256(task: str, policy: str) -> dict[str, str]:
@@ -92,7 +100,7 @@ def render_record(data: dict) -> str:
 
 def run_demo(task: str = "halfcheetah", episodes: int = 20, test_episodes: int = 5, scenarios=DEFAULT_SCENARIOS,
              severity: str = "severe", false_alarm_rate: float = 0.05, policy: str = "shipped", seed: int = 0,
-             max_epochs: int = 60, out: str | None = None, record: str | None = None,
+             max_epochs: int = 30, out: str | None = None, record: str | None = None,
              command: str | None = None) -> list[dict]:
     """Run the demo and return one row of metrics per scenario (see the module docstring).
 
@@ -113,22 +121,31 @@ def run_demo(task: str = "halfcheetah", episodes: int = 20, test_episodes: int =
     started = time.perf_counter()
     n_calibration = max(episodes, required_episodes(false_alarm_rate) + MIN_STANDARDISATION_EPISODES)
     nominal_seeds = {"train": seed, "calibration": seed + 1000, "held_out": seed + 2000}
-    train, calibration, held_out = (collect_episodes(make_env(task, seed=nominal_seeds[part]), actor, n)
-                                    for part, n in (("train", episodes), ("calibration", n_calibration),
-                                                    ("held_out", episodes)))
+    with _phase("collect nominal episodes", say, total=3, unit="part") as bar:
+        nominal = {}
+        for part, n in (("train", episodes), ("calibration", n_calibration), ("held_out", episodes)):
+            first = nominal_seeds[part]
+            nominal[part] = collect_episodes_batched(task, list(range(first, first + n)), actor)
+            bar.update()
+    train, calibration, held_out = nominal["train"], nominal["calibration"], nominal["held_out"]
     say(f"{task}: {policy_name}; nominal episodes: {episodes} train, {n_calibration} calibrate, {episodes} held "
         f"out; return {train['next', 'reward'].sum().item() / episodes:.1f} per episode")
-    monitor = fit_monitor(train, calibration, false_alarm_rate, task=task, seed=seed, max_epochs=max_epochs)
-    false_alarms = monitor.false_alarm_rate(held_out)
+    with _phase("fit the monitor", say, total=None, unit="", disable=True):  # PEDM's own bar shows its epochs
+        monitor = fit_monitor(train, calibration, false_alarm_rate, task=task, seed=seed, max_epochs=max_epochs,
+                              progress=True)
+        false_alarms = monitor.false_alarm_rate(held_out)
     say(f"monitor fitted in {time.perf_counter() - started:.0f} s; budget {false_alarm_rate:.0%} of nominal "
         f"episodes; held-out nominal episodes alarmed: {share_with_interval(false_alarms, episodes)} of "
         f"{episodes} (in brackets, here and below: the 95 % Wilson interval of the share)")
     rows, scenario_seeds = [], {}
-    for i, scenario in enumerate(scenarios):
-        scenario_seeds[scenario] = seed + 1 + i
-        runs = monitored_episodes(task, scenario, severity, monitor, actor, test_episodes, seed=seed + 1 + i)
-        rows.append({"scenario": scenario, "severity": severity, "nominal_false_alarms": false_alarms,
-                     "held_out_episodes": episodes, "episodes": test_episodes, **detection_metrics(runs)})
+    with _phase("monitor perturbed episodes", say, total=len(scenarios), unit="scenario") as bar:
+        for i, scenario in enumerate(scenarios):
+            scenario_seeds[scenario] = seed + 1 + i
+            env_seeds = [SCENARIO_SEED_STRIDE * (seed + 1 + i) + j for j in range(test_episodes)]
+            runs = monitored_episodes_batched(task, scenario, severity, monitor, actor, env_seeds)
+            rows.append({"scenario": scenario, "severity": severity, "nominal_false_alarms": false_alarms,
+                         "held_out_episodes": episodes, "episodes": test_episodes, **detection_metrics(runs)})
+            bar.update()
     say(format_table(rows))
     say(f"total wall time {time.perf_counter() - started:.0f} s")
     config = dict(task=task, episodes=episodes, test_episodes=test_episodes, scenarios=list(scenarios),
@@ -155,6 +172,16 @@ def run_demo(task: str = "halfcheetah", episodes: int = 20, test_episodes: int =
         Path(record).parent.mkdir(parents=True, exist_ok=True)
         Path(record).write_text(json.dumps(data, indent=1) + "\n")
     return rows
+
+
+@contextlib.contextmanager
+def _phase(name: str, say, **bar):
+    """A tqdm bar for the phase ``name`` (``bar``: its options), then its wall time printed (a line with
+    "wall time", which the determinism test leaves out)."""
+    start = time.perf_counter()
+    with tqdm(desc=name, leave=False, **bar) as progress:
+        yield progress
+    say(f"wall time of '{name}': {time.perf_counter() - start:.0f} s")
 
 
 def share_with_interval(share: float, n: int) -> str:
@@ -233,7 +260,8 @@ def register_cli(subparsers) -> None:
     p.add_argument("--policy", default="shipped",
                    help="'shipped' (the task's TD3 actor), 'random' (uniform actions), or the path of a .safetensors "
                         "actor file written by 'torchrl-ood train-policy' (its best_actor.safetensors)")
-    p.add_argument("--max-epochs", type=_at_least(1), default=60, help="PEDM training epochs at most")
+    p.add_argument("--max-epochs", type=_at_least(1), default=30,
+                   help="PEDM training epochs at most (the task's paper network; 30 keeps the demo within minutes)")
     p.add_argument("--seed", type=int, default=0, help="seeds the envs, the injection draws and PEDM")
     p.add_argument("--threads", type=_at_least(1), default=1, help="torch threads (the recorded runs used 1)")
     p.add_argument("--out", default=None, help="write the config and rows as JSON here")
