@@ -31,9 +31,11 @@ residual cannot set a slow statistic's level):
   values on any dimension.
 
 **One false-alarm budget for all of them.** Each statistic is put on the scale of its own nominal *episode
-maxima*: a Gumbel law (the law of a maximum) fitted to its per-episode maxima on the standardisation episodes by
-its moments, and the statistic reported in that law's reduced
-units (x - location) / scale. A nominal episode's maximum then has about the same law for every statistic, so
+maxima*: a Gumbel law (the law of a maximum) fitted by its moments to the per-episode maxima of log(1 + x) on the
+standardisation episodes (the logarithm, because nominal residuals are heavy-tailed: the maximum of a heavy-tailed
+statistic is Gumbel on a log scale, and the moments — which the largest maxima drive — give a statistic whose
+nominal maxima spread widely a wide law, not a narrow one that an unlucky episode would exceed by many units), and
+the statistic reported in that law's reduced units (log(1 + x) - location) / scale. A nominal episode's maximum then has about the same law for every statistic, so
 the maximum over the K statistics spends about 1/K of the budget on each, whatever their tails; the final
 threshold on that maximum is the conformal order statistic of *other* nominal episodes' maxima
 (:class:`~torchrl_ood.detectors.episode_calibration.EpisodeCalibration`), which makes the per-episode false-alarm
@@ -469,9 +471,8 @@ def _shrunk_covariance(x: torch.Tensor, centred: bool = True) -> torch.Tensor:
 
 
 def _gumbel_fit(maxima: torch.Tensor) -> torch.Tensor:
-    """Location and scale [S, 2] of a Gumbel law fitted to episode maxima [E, S] by its moments (the mean and the
-    standard deviation, which the largest maxima drive: a statistic whose nominal maxima spread widely gets a
-    wide law, not a narrow one that an unlucky episode would exceed by many units)."""
+    """Location and scale [S, 2] of a Gumbel law fitted to episode maxima [E, S] by its moments (mean and standard
+    deviation; see the module docstring)."""
     maxima = maxima.double()
     scale = (maxima.std(0) * math.sqrt(6.0) / math.pi).clamp_min(_TINY)
     return torch.stack([maxima.mean(0) - _EULER * scale, scale], -1).float()
