@@ -287,8 +287,9 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
             if name in self.statistics:
                 out.append((state[..., i, 1:] / self.scalar_scale_[i]).square())
         if "mewma" in self.statistics:
-            e = r[..., 1:].movedim(-1, -2)  # [*b, A, D]
-            quad = (e.unsqueeze(-2) @ self.mewma_precision_ @ e.unsqueeze(-1)).squeeze(-1).squeeze(-1)
+            e = r[..., 1:]  # [*b, D, A]: one matrix product per weight (a GEMM over the batch, not a matvec a row)
+            quad = torch.stack([((e[..., a] @ p) * e[..., a]).sum(-1) for a, p in enumerate(self.mewma_precision_)],
+                               -1)
             out.append(quad.clamp_min(0.0) / d)
         return torch.cat(out, -1).log1p()
 

@@ -93,8 +93,8 @@ def numpy_residual_scorer(detector, n: int, batch: torch.Size):
         out = [(r[:, :, 0] ** 2).mean(-1, keepdims=True)] if use_step else []
         out += [(state[:, i, 1:] / scalar_scale[i]) ** 2 for i in scalar_rows]
         if use_mewma:
-            e = np.swapaxes(r[:, :, 1:], -1, -2)  # [n, A, D]
-            quad = (e[:, :, None, :] @ precision @ e[:, :, :, None])[..., 0, 0]
+            e = r[:, :, 1:]  # [n, D, A]
+            quad = np.stack([((e[:, :, a] @ p) * e[:, :, a]).sum(-1) for a, p in enumerate(precision)], -1)
             out.append(np.maximum(quad, 0.0) / d)
         return (np.log1p(np.concatenate(out, -1)) - location) / scale
 
