@@ -138,8 +138,8 @@ def test_fit_monitor_refuses_calibration_of_other_dims_than_its_base(pedm):
 # ----------------------------------------------------------------------------- checkpoint header vs tensors
 @pytest.mark.parametrize("edit, match", [
     (lambda meta: meta["params"].update(statistics=["step"]), "'gumbel' has shape"),
-    (lambda meta: meta["params"].update(smoothing=[0.2, 0.05]), "'scalar_scale' has shape"),
-    (lambda meta: meta["params"].update(statistics=["step", "motion", "action"]), r"shape \[5, 2\].*need \[3, 2\]"),
+    (lambda meta: meta["params"].update(smoothing=[0.2]), "'scalar_scale' has shape"),
+    (lambda meta: meta["params"].update(statistics=["step", "motion", "action"]), r"shape \[9, 2\].*need \[5, 2\]"),
     (lambda meta: meta.update(observation_dim=3), "differ from the monitor's 3"),
 ])
 def test_checkpoint_whose_header_disagrees_with_its_tensors_is_refused(monitor, tmp_path, edit, match):

@@ -84,7 +84,7 @@ def _cli(parser: argparse.ArgumentParser, args) -> int:
         return 0
     if args.out is None:
         parser.error("--out DIR is needed (or --write-split FILE)")
-    detectors = args.detectors or detector_names()
+    detectors = args.detectors or detector_names(stored=args.export_only)
     for name in detectors:
         get_panel_detector(name)
     config = panel_config(args.quick, args.envs, args.faults)
@@ -108,7 +108,7 @@ def register_cli(subparsers) -> None:
     p.add_argument("--quick", action="store_true", help="the quick size (2 envs, 1 policy, 3 faults, short episodes)")
     p.add_argument("--envs", nargs="+", help="only these panel envs")
     p.add_argument("--faults", nargs="+", help="only these faults")
-    p.add_argument("--detectors", nargs="+", help=f"only these detectors (registered: {', '.join(detector_names())})")
+    p.add_argument("--detectors", nargs="+", help=f"only these detectors (registered: {', '.join(detector_names(stored=True))})")
     p.add_argument("--half", choices=("all", "design", "report"), default="all", help="faults of this half only")
     p.add_argument("--workers", type=int, default=1, help="(env, policy) jobs in parallel processes")
     p.add_argument("--ray-address", help="run the jobs on this Ray cluster ('local' starts one)")

@@ -6,7 +6,9 @@ PEDM, its nominal training episodes, the calibration episodes and their standard
 (``score``, ``episode_maxima``, ``threshold_``). Add a variant with :func:`register_panel_detector` and run only it
 with ``torchrl-ood panel --detectors NAME``: it reuses the stored episodes and PEDMs.
 
-- ``monitor``: :func:`~torchrl_ood.monitor.fit_monitor` on the calibration episodes with the PEDM as base.
+- ``monitor``: :func:`~torchrl_ood.monitor.fit_monitor` on the calibration episodes with the PEDM as base;
+  ``monitor (1464233)`` is the previous ``fit_monitor`` (before the alarm redesign), whose stored results a run
+  keeps: it cannot be measured again.
 - ``PEDM per-step`` and ``PEDM + CUSUM``: as in ``docs/data/alarm/measure.py`` (a 1-step window, and CUSUM with
   per-step standardisation, over PEDM's log-scores).
 - ``KNN+``: the paper's KNN+ (1-NN distance of the z-scored transition (s, a, s') to the training transitions),
@@ -16,10 +18,12 @@ Example:
     >>> from torchrl_ood.benchmark.panel_detectors import detector_names, get_panel_detector
     >>> detector_names()
     ['monitor', 'PEDM per-step', 'PEDM + CUSUM', 'KNN+']
+    >>> detector_names(stored=True)[:2]
+    ['monitor', 'monitor (1464233)']
     >>> get_panel_detector("nope")
     Traceback (most recent call last):
     ...
-    ValueError: unknown panel detector 'nope'; registered: monitor, PEDM per-step, PEDM + CUSUM, KNN+
+    ValueError: unknown panel detector 'nope'; registered: monitor, monitor (1464233), PEDM per-step, PEDM + CUSUM, KNN+
 """
 from __future__ import annotations
 
@@ -48,6 +52,7 @@ class DetectorInputs(NamedTuple):
 
 Factory = Callable[[DetectorInputs], object]
 _REGISTRY: dict[str, Factory] = {}
+_STORED_ONLY: set[str] = set()
 
 
 def register_panel_detector(name: str, factory: Factory) -> str:
@@ -63,9 +68,10 @@ def get_panel_detector(name: str) -> Factory:
     return _REGISTRY[name]
 
 
-def detector_names() -> list[str]:
-    """Names of the registered panel detectors, in registration order."""
-    return list(_REGISTRY)
+def detector_names(stored: bool = False) -> list[str]:
+    """Names of the registered panel detectors that a run measures, in registration order; with ``stored``, also
+    those whose stored results a run keeps but cannot measure again (see :data:`PREVIOUS_MONITOR`)."""
+    return [name for name in _REGISTRY if stored or name not in _STORED_ONLY]
 
 
 def slug(name: str) -> str:
@@ -78,6 +84,20 @@ def _per_step(base, inputs: DetectorInputs, **options) -> SequentialDetector:
 
 
 register_panel_detector("monitor", lambda i: fit_monitor(None, i.calibration, i.rate, base=i.pedm, seed=i.seed))
+
+
+def _stored_only(name: str, version: str) -> Factory:
+    _STORED_ONLY.add(name)
+
+    def factory(inputs: DetectorInputs):
+        raise ValueError(f"panel detector {name!r} was measured by {version}; this version keeps its stored "
+                         "results but cannot measure it again")
+    return factory
+
+
+#: fit_monitor before the alarm redesign (main at 1464233: the max over dozens of EWMA statistics, each scaled by
+#: the median of its nominal episode maxima), kept as the baseline its stored results give.
+PREVIOUS_MONITOR = register_panel_detector("monitor (1464233)", _stored_only("monitor (1464233)", "main at 1464233"))
 register_panel_detector("PEDM per-step", lambda i: _per_step(i.pedm, i, statistic="window", window=1))
 register_panel_detector("PEDM + CUSUM", lambda i: _per_step(i.pedm, i, statistic="cusum", standardise="step"))
 register_panel_detector("KNN+", lambda i: _per_step(KNNDetector(features="transition").fit(i.train), i,

@@ -68,10 +68,10 @@ Example:
     ...     obs, act = torch.randn(n, 60, 2, generator=g), torch.randn(n, 60, 1, generator=g)
     ...     nxt = obs + gain * act + 0.05 * torch.randn(n, 60, 2, generator=g)
     ...     return TensorDict({"observation": obs, "action": act, "next": {"observation": nxt}}, [n, 60])
-    >>> pedm = PEDM.fit(episodes(8, 0), hidden=(32,), max_epochs=30, progress=False)
+    >>> pedm = PEDM.fit(episodes(8, 0), hidden=(32,), max_epochs=200, progress=False)
     >>> monitor = ResidualDetector(pedm).fit(episodes(10, 1)).calibrate(episodes(20, 2), target=0.05)
-    >>> monitor.statistic_names
-    ['step', 'magnitude@0.05', 'motion@0.05', 'action@0.05', 'mewma@0.05']
+    >>> len(monitor.statistic_names), monitor.statistic_names[:3]
+    (9, ['step', 'magnitude@0.2', 'magnitude@0.03'])
     >>> bool(monitor.predict(episodes(4, 3, gain=0.5)).any(-1).all())  # the actuator lost half its gain
     True
 """
@@ -91,7 +91,7 @@ from torchrl_ood.detectors.pedm import PEDM
 from torchrl_ood.detectors.wrapped import BaseWrapper, base_spec, resolve_base
 
 STATISTICS = ("step", "magnitude", "motion", "action", "mewma")
-SMOOTHING = (0.05,)
+SMOOTHING = (0.2, 0.03)
 _SCALARS = ("magnitude", "motion", "action")  # the per-step features before r (rows of the EWMA state)
 _R = len(_SCALARS)
 _CHUNK = 8192

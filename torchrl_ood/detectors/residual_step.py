@@ -43,7 +43,11 @@ def numpy_residual_scorer(detector, n: int, batch: torch.Size):
     ``OODTransform`` preconditions, see :meth:`~torchrl_ood.detectors.base.OODDetector.step_scorer`)."""
     b = detector.base
     params, bounds = detector._ensemble64()
-    layers = [(w.numpy(), bias.numpy()) for w, bias in params]
+    first = np.concatenate(list(params[0][0].numpy()), -1)  # [in, M * H]: every member's first layer, one product
+    first_bias = params[0][1].numpy().reshape(-1)
+    members, width = params[0][0].shape[0], params[0][0].shape[-1]
+    layers = [([*w.numpy()], [*bias.numpy()]) for w, bias in params[1:]]  # per member: float64 stacked matmuls
+    # do not reach BLAS in numpy (289 us for 5 x [2, 200] @ [200, 200] against 62 us for five dgemm calls)
     max_lv, min_lv = (t.numpy() for t in bounds) if bounds is not None else (None, None)
     d, action = b.observation_dim_, "action" in detector.statistics
     delta_mean, delta_std = b.delta_mean.double().numpy(), b.delta_std.double().numpy()
@@ -64,10 +68,13 @@ def numpy_residual_scorer(detector, n: int, batch: torch.Size):
     def residuals(obs: np.ndarray, act: np.ndarray, nxt: np.ndarray) -> np.ndarray:
         x = np.concatenate([obs, act], -1)
         h = np.concatenate([x, np.concatenate([obs, zero_action], -1)]) if action else x
-        for w, bias in layers[:-1]:
-            h = np.matmul(h, w) + bias  # [M, rows, width]
-            h = h / (1.0 + np.exp(-h))  # SiLU
-        out = np.matmul(h, layers[-1][0]) + layers[-1][1]
+        h = h @ first + first_bias
+        h = [g / (1.0 + np.exp(-g)) for g in h.reshape(len(h), members, width).transpose(1, 0, 2)]  # SiLU
+        for i, (w, bias) in enumerate(layers):
+            h = [g @ wm + bm for g, wm, bm in zip(h, w, bias)]
+            if i < len(layers) - 1:
+                h = [g / (1.0 + np.exp(-g)) for g in h]
+        out = np.stack(h)  # [M, rows, 2 D]
         mean = out[..., :d]
         if max_lv is None:
             var = np.zeros_like(mean[:, :n])

@@ -21,7 +21,7 @@ import torch  # noqa: E402
 
 from torchrl_ood.benchmark.panel import get_env, split  # noqa: E402
 from torchrl_ood.benchmark.panel_cells import PanelConfig, pair_job, result_rows  # noqa: E402
-from torchrl_ood.benchmark.panel_detectors import register_panel_detector  # noqa: E402
+from torchrl_ood.benchmark.panel_detectors import PREVIOUS_MONITOR, register_panel_detector  # noqa: E402
 from torchrl_ood.monitor import fit_monitor  # noqa: E402
 from torchrl_ood.provenance import provenance  # noqa: E402
 from torchrl_ood.trainers.loader import policy_sha256  # noqa: E402
@@ -37,6 +37,7 @@ CANDIDATES = {
     "v2 no motion 0.2+0.03": dict(statistics=("step", "magnitude", "action", "mewma"), smoothing=(0.2, 0.03)),
     "v2 no step 0.2+0.03": dict(statistics=("magnitude", "motion", "action", "mewma"), smoothing=(0.2, 0.03)),
 }
+DEFAULT = "v2 all 0.2+0.03"  # fit_monitor's default since the redesign: the statistics and smoothing it defaults to
 for name, options in CANDIDATES.items():
     register_panel_detector(name, lambda i, o=options: fit_monitor(None, i.calibration, i.rate, base=i.pedm,
                                                                    seed=i.seed, **o))
@@ -59,12 +60,17 @@ def main(out: str, half: str, envs: list[str], export: str | None = None) -> Non
                    or p.parent.name in envs)
     config = PanelConfig(envs=sorted({e for e, _ in pairs}), **stored)
     halves = split(config.envs, config.faults)
-    names = ["monitor", "PEDM per-step", "PEDM + CUSUM", "KNN+", *CANDIDATES]
+    names = [PREVIOUS_MONITOR, "PEDM per-step", "PEDM + CUSUM", "KNN+", *CANDIDATES]
     rows = []
     for env, policy in pairs:
         faults = [f for f in config.faults if halves[env, f] == half]
         pair_job(config.to_json(), out, env, policy, list(CANDIDATES), faults, verbose=True)
         rows += result_rows(out, env, policy, names)
+    cells = {}  # compare like with like: the pairs and cells that every detector has measured
+    for r in rows:
+        cells.setdefault((r["env"], r["policy"], r["cell"]), set()).add(r["detector"])
+    common = {k for k, found in cells.items() if found >= set(names)}
+    rows = [r for r in rows if (r["env"], r["policy"], r["cell"]) in common]
     summaries = []
     for name in names:
         s = {"detector": name, "options": {k: list(v) for k, v in CANDIDATES.get(name, {}).items()},
@@ -76,12 +82,12 @@ def main(out: str, half: str, envs: list[str], export: str | None = None) -> Non
     if export:
         data = {"command": "python docs/data/panel/variants.py " + " ".join([out, half, "--export", export, *envs]),
                 "machine": "2-core AMD EPYC, 1 torch thread", "date": datetime.date.today().isoformat(),
-                "config": {"half": half, **stored, "pairs": len(pairs)},
+                "config": {"half": half, **stored, "pairs": len({(e, p) for e, p, _ in common})},
                 "seeds": "the panel's (torchrl-ood panel): episode seeds crc32 of (env, policy, condition, index); "
                          "PEDM, split and detector seed 0",
                 "policies": {get_env(e).shipped: policy_sha256(get_env(e).shipped) for e, p in pairs if p == "shipped"},
                 "renderer": "torchrl_ood.apps.panel_report:render_design_choice", "provenance": provenance(),
-                "default": "v2 all", "rows": summaries}
+                "default": DEFAULT, "rows": summaries}
         Path(export).write_text(json.dumps(data, indent=1) + "\n")
 
 
