@@ -78,6 +78,7 @@ nav:
   - Home: index.md
   - Quickstart: quickstart.md
   - Tutorials:
+      - Monitor your policy with fit_monitor: monitor-with-fit-monitor.md
       - Monitor your own env: monitor-your-env.md
       - Monitor a dm-control task: monitor-dm-control.md
       - Perturbations: perturbations.md
