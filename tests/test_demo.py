@@ -47,3 +47,21 @@ def test_record_names_the_shipped_policy_by_its_hash(tmp_path):
              record=str(tmp_path / "r.json"))
     data = json.loads((tmp_path / "r.json").read_text())
     assert list(data["policies"]) == ["cartpole"] and not outdated_policies(data)
+
+
+def test_a_record_from_an_earlier_demo_says_so_and_a_current_one_does_not():
+    """The quickstart's block explains which demo made it. Mutation caught (checked): ``render_record`` without the
+    header comparison (the note on every block, or on none: the page then explains columns the demo no longer
+    prints without a word)."""
+    from torchrl_ood.apps.demo import format_table
+
+    row = dict(scenario="force", episodes=5, detected_share=0.8, median_delay=3.0, nominal_false_alarms=0.05,
+               held_out_episodes=20, false_alarm_episodes=0.0, auroc=0.9, ap=0.8, **{"return": 100.0})
+    record = dict(command="torchrl-ood demo", date="d", machine="m", versions={"torch": "2"}, policies={},
+                  output=["fitted", *format_table([row]).splitlines()])
+    block = render_record(record)
+    assert "earlier version" not in block and "| episodes | perturbed episodes of the row" in block
+    old = dict(record, output=["scenario | AUROC | AP | flags before", "--- | --- | --- | ---", "force | 0.5 | 0.5 | 0%"])
+    block = render_record(old)
+    assert block.startswith("This record comes from an earlier version of the demo")
+    assert format_table([]).splitlines()[0] in block and "| flags before |" in block

@@ -65,6 +65,7 @@ def machine_description() -> str:
 
 #: what each column of the demo's table means, for the columns a recorded run printed (this demo's and earlier ones)
 COLUMN_MEANINGS = {
+    "episodes": "perturbed episodes of the row: the shares `detected` and `alarmed before onset` rest on them",
     "detected": "share of perturbed episodes whose first alarm comes at or after the onset",
     "median delay": "steps from the onset to the first alarm, over detected episodes (`nan`: none detected)",
     "held-out false alarms": "share of the held-out nominal episodes with any alarm (the budget is "
@@ -79,13 +80,27 @@ COLUMN_MEANINGS = {
 
 
 def render_record(data: dict) -> str:
-    """The docs block of a ``--record`` file: where and when it ran, what it printed, and what its columns mean."""
+    """The docs block of a ``--record`` file: where and when it ran, what it printed, and what its columns mean.
+
+    A record whose table has other columns than :func:`format_table` prints now comes from an earlier demo; the
+    block then says so, and names the command that refreshes it.
+
+    Example:
+        >>> record = dict(command="torchrl-ood demo", date="d", machine="m", versions={"torch": "2"}, policies={},
+        ...               output=["scenario | AUROC", "--- | ---", "force | 0.5"])
+        >>> print(render_record(record).splitlines()[0])
+        This record comes from an earlier version of the demo, which printed the columns `scenario | AUROC`; ...
+    """
     policies = "; ".join(f"policy `{name}` SHA-256 `{sha[:12]}…`" for name, sha in data["policies"].items())
     header = next((line for line in data["output"] if line.startswith("scenario |")), "")
     columns = [c.strip() for c in header.split("|")[1:] if c.strip() in COLUMN_MEANINGS]
     glossary = ["", "", "The columns of this recorded output:", "", "| column | meaning |", "|---|---|",
                 *(f"| {c} | {COLUMN_MEANINGS[c]} |" for c in columns)] if columns else []
-    return (f"What `{data['command']}` printed on {data['date']} ({data['machine']}; torch "
+    current = format_table([]).splitlines()[0]
+    outdated = (f"This record comes from an earlier version of the demo, which printed the columns `{header}`; "
+                f"the demo prints `{current}` now. Rerun its command with `--record` and `torchrl-ood docs-pages` "
+                "to refresh it.\n\n") if header and header != current else ""
+    return (f"{outdated}What `{data['command']}` printed on {data['date']} ({data['machine']}; torch "
             f"{data['versions']['torch']}; {policies or 'random actions'}):\n\n```text\n"
             + "\n".join(data["output"]) + "\n```" + "\n".join(glossary))
 
