@@ -62,11 +62,14 @@ def damping_target(model: mujoco.MjModel) -> np.ndarray:
 
 def push_target(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[str, np.ndarray]:
     """``(body, 6-vector force)`` of the push fault: 0.25 × the total weight along the world axis and body with the
-    largest centre-of-mass Jacobian row norm (the direction the joints move a body most) in the current state."""
+    largest centre-of-mass Jacobian row norm (the direction the joints move a body most) in the current state, among
+    the named bodies (:class:`ExternalForce` names its body; Ant-v5's leg bodies have no name)."""
     mujoco.mj_forward(model, data)
     jacp = np.zeros((3, model.nv))
     best = (-1.0, 1, 0)
     for body in range(1, model.nbody):
+        if not mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, body):
+            continue
         mujoco.mj_jacBodyCom(model, data, jacp, None, body)
         norms = np.linalg.norm(jacp, axis=1)
         axis = int(norms.argmax())
