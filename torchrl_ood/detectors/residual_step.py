@@ -30,96 +30,110 @@ import torch
 
 from torchrl_ood.detectors.residual import _R, _SCALARS, _TINY, MAX_INPUT_Z
 
-__all__ = ["numpy_residual_scorer"]
+__all__ = ["NumpyResidualStep", "numpy_residual_scorer"]
 
 
 def _softplus(x: np.ndarray) -> np.ndarray:
     return np.logaddexp(0.0, x)
 
 
-def numpy_residual_scorer(detector, n: int, batch: torch.Size):
+def numpy_residual_scorer(detector, n: int, batch: torch.Size) -> NumpyResidualStep:
     """``step(observation, action, next_observation, state) -> (score [*batch], state [*batch, F, 1 + A])`` of a
     fitted CPU :class:`~torchrl_ood.detectors.residual.ResidualDetector`, for finite float32 inputs (the
     ``OODTransform`` preconditions, see :meth:`~torchrl_ood.detectors.base.OODDetector.step_scorer`)."""
-    b = detector.base
-    params, bounds = detector._ensemble64()
-    first = np.concatenate(list(params[0][0].numpy()), -1)  # [in, M * H]: every member's first layer, one product
-    first_bias = params[0][1].numpy().reshape(-1)
-    members, width = params[0][0].shape[0], params[0][0].shape[-1]
-    layers = [([*w.numpy()], [*bias.numpy()]) for w, bias in params[1:]]  # per member: float64 stacked matmuls
-    # do not reach BLAS in numpy (289 us for 5 x [2, 200] @ [200, 200] against 62 us for five dgemm calls)
-    max_lv, min_lv = (t.numpy() for t in bounds) if bounds is not None else (None, None)
-    d, action = b.observation_dim_, "action" in detector.statistics
-    delta_mean, delta_std = b.delta_mean.double().numpy(), b.delta_std.double().numpy()
-    motion_offset = delta_mean / delta_std
-    in_mean, in_std = b.input_mean.double().numpy(), b.input_std.double().numpy()
-    mu = detector.residual_mean_.double().numpy()
-    inv_l_t = np.ascontiguousarray(torch.linalg.inv(detector.residual_cholesky_.double()).numpy().T)
-    weights = np.array([1.0, *detector.smoothing], dtype=np.float32)
-    keep, smoothed = (1.0 - weights).astype(np.float32), weights < 1.0
-    clip = detector.clip
-    scalar_mean, scalar_scale = detector.scalar_mean_.double().numpy(), detector.scalar_scale_.numpy()
-    precision = detector.mewma_precision_.numpy()
-    location, scale = (t.numpy() for t in detector.gumbel_.unbind(-1))
-    scalar_rows = [i for i, name in enumerate(_SCALARS) if name in detector.statistics]
-    use_step, use_mewma = "step" in detector.statistics, "mewma" in detector.statistics
-    zero_action = np.zeros((n, b.action_dim_))
+    return NumpyResidualStep(detector, n, batch)
 
-    def residuals(obs: np.ndarray, act: np.ndarray, nxt: np.ndarray) -> np.ndarray:
-        x = np.concatenate([obs, act], -1)
-        h = np.concatenate([x, np.concatenate([obs, zero_action], -1)]) if action else x
-        h = h @ first + first_bias
-        h = [g / (1.0 + np.exp(-g)) for g in h.reshape(len(h), members, width).transpose(1, 0, 2)]  # SiLU
-        for i, (w, bias) in enumerate(layers):
+
+class NumpyResidualStep:
+    """The prepared numpy arrays of one detector and the step that uses them (see the module docstring).
+
+    Example:
+        >>> from torchrl_ood.detectors.residual_step import NumpyResidualStep
+        >>> callable(NumpyResidualStep.__call__)
+        True
+    """
+
+    def __init__(self, detector, n: int, batch: torch.Size):
+        b = detector.base
+        params, bounds = detector._ensemble64()
+        self.n, self.batch, self.d, self.action = n, batch, b.observation_dim_, "action" in detector.statistics
+        # every member's first layer as one [in, M * H] product; the further layers one dgemm per member: float64
+        # stacked matmuls do not reach BLAS in numpy (289 us for 5 x [2, 200] @ [200, 200], 62 us as five calls)
+        self.first = np.concatenate(list(params[0][0].numpy()), -1)
+        self.first_bias = params[0][1].numpy().reshape(-1)
+        self.members, self.width = params[0][0].shape[0], params[0][0].shape[-1]
+        self.layers = [([*w.numpy()], [*bias.numpy()]) for w, bias in params[1:]]
+        self.bounds = None if bounds is None else tuple(t.numpy() for t in bounds)
+        self.delta_mean, self.delta_std = b.delta_mean.double().numpy(), b.delta_std.double().numpy()
+        self.in_mean, self.in_std = b.input_mean.double().numpy(), b.input_std.double().numpy()
+        self.mu = detector.residual_mean_.double().numpy()
+        self.inv_l_t = np.ascontiguousarray(torch.linalg.inv(detector.residual_cholesky_.double()).numpy().T)
+        self.weights = np.array([1.0, *detector.smoothing], dtype=np.float32)
+        self.keep, self.smoothed, self.clip = (1.0 - self.weights).astype(np.float32), self.weights < 1.0, detector.clip
+        self.scalar_mean = detector.scalar_mean_.double().numpy()
+        self.scalar_scale, self.precision = detector.scalar_scale_.numpy(), detector.mewma_precision_.numpy()
+        self.location, self.scale = (t.numpy() for t in detector.gumbel_.unbind(-1))
+        self.scalar_rows = [i for i, name in enumerate(_SCALARS) if name in detector.statistics]
+        self.use_step, self.use_mewma = "step" in detector.statistics, "mewma" in detector.statistics
+        self.zero_action = np.zeros((n, b.action_dim_))
+
+    def _forward(self, obs: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Members' mean [M, rows, D] and the variance of the first n rows [M, n, D] at (s, a) (and (s, 0))."""
+        h = np.concatenate([x, np.concatenate([obs, self.zero_action], -1)]) if self.action else x
+        h = h @ self.first + self.first_bias
+        h = [g / (1.0 + np.exp(-g)) for g in h.reshape(len(h), self.members, self.width).transpose(1, 0, 2)]
+        for i, (w, bias) in enumerate(self.layers):
             h = [g @ wm + bm for g, wm, bm in zip(h, w, bias)]
-            if i < len(layers) - 1:
-                h = [g / (1.0 + np.exp(-g)) for g in h]
-        out = np.stack(h)  # [M, rows, 2 D]
-        mean = out[..., :d]
-        if max_lv is None:
-            var = np.zeros_like(mean[:, :n])
-        else:
-            logvar = max_lv - _softplus(max_lv - out[..., d:])
-            var = np.exp(min_lv + _softplus(logvar - min_lv))[:, :n]
+            if i < len(self.layers) - 1:
+                h = [g / (1.0 + np.exp(-g)) for g in h]  # SiLU
+        out = np.stack(h)
+        mean, d, n = out[..., :self.d], self.d, self.n
+        if self.bounds is None:
+            return mean, np.zeros_like(mean[:, :n])
+        max_lv, min_lv = self.bounds
+        logvar = max_lv - _softplus(max_lv - out[..., d:])
+        return mean, np.exp(min_lv + _softplus(logvar - min_lv))[:, :n]
+
+    def _features(self, obs: np.ndarray, act: np.ndarray, nxt: np.ndarray) -> np.ndarray:
+        """The per-step features [n, 3 + D] (float32), +inf on rows the model cannot judge."""
+        n, x = self.n, np.concatenate([obs, act], -1)
+        mean, var = self._forward(obs, x)
         m = mean[:, :n].mean(0)
         sd = np.maximum(np.sqrt(var.mean(0) + mean[:, :n].var(0)), _TINY)
-        w = ((nxt - obs - delta_mean) / delta_std - m) / sd
-        effect = (m - mean[:, n:].mean(0)) / sd if action else np.zeros_like(w)
-        r = (w - mu) @ inv_l_t
-        u = np.stack([(m + motion_offset) / sd, effect], -2) @ inv_l_t  # [n, 2, D]
+        w = ((nxt - obs - self.delta_mean) / self.delta_std - m) / sd
+        effect = (m - mean[:, n:].mean(0)) / sd if self.action else np.zeros_like(w)
+        r = (w - self.mu) @ self.inv_l_t
+        u = np.stack([(m + self.delta_mean / self.delta_std) / sd, effect], -2) @ self.inv_l_t  # [n, 2, D]
         projections = (r[:, None, :] * u).sum(-1) / np.maximum(np.sqrt((u * u).sum(-1)), _TINY)
-        scalars = np.concatenate([(r * r).mean(-1, keepdims=True), projections], -1) - scalar_mean
+        scalars = np.concatenate([(r * r).mean(-1, keepdims=True), projections], -1) - self.scalar_mean
         z = np.concatenate([scalars, r], -1).astype(np.float32)
-        far = (np.abs((x - in_mean) / in_std) > MAX_INPUT_Z).any(-1)
-        bad = far | ~np.isfinite(z).all(-1) | ~np.isfinite(m).all(-1) | ~np.isfinite(sd).all(-1)
-        z[bad] = np.inf
+        far = (np.abs((x - self.in_mean) / self.in_std) > MAX_INPUT_Z).any(-1)
+        z[far | ~np.isfinite(z).all(-1) | ~np.isfinite(m).all(-1) | ~np.isfinite(sd).all(-1)] = np.inf
         return z
 
-    def statistics(state: np.ndarray) -> np.ndarray:
+    def _statistics(self, state: np.ndarray) -> np.ndarray:
         r = state[:, _R:, :]
-        out = [(r[:, :, 0] ** 2).mean(-1, keepdims=True)] if use_step else []
-        out += [(state[:, i, 1:] / scalar_scale[i]) ** 2 for i in scalar_rows]
-        if use_mewma:
+        out = [(r[:, :, 0] ** 2).mean(-1, keepdims=True)] if self.use_step else []
+        out += [(state[:, i, 1:] / self.scalar_scale[i]) ** 2 for i in self.scalar_rows]
+        if self.use_mewma:
             e = r[:, :, 1:]  # [n, D, A]
-            quad = np.stack([((e[:, :, a] @ p) * e[:, :, a]).sum(-1) for a, p in enumerate(precision)], -1)
-            out.append(np.maximum(quad, 0.0) / d)
-        return (np.log1p(np.concatenate(out, -1)) - location) / scale
+            quad = np.stack([((e[:, :, a] @ p) * e[:, :, a]).sum(-1) for a, p in enumerate(self.precision)], -1)
+            out.append(np.maximum(quad, 0.0) / self.d)
+        return (np.log1p(np.concatenate(out, -1)) - self.location) / self.scale
 
-    def step(observation, action_, next_observation, state=None):
+    def __call__(self, observation, action, next_observation, state=None):
+        n, width = self.n, (_R + self.d, len(self.weights))
         obs = observation.reshape(n, -1).numpy().astype(np.float64)
-        z = residuals(obs, action_.reshape(n, -1).numpy().astype(np.float64),
-                      next_observation.reshape(n, -1).numpy().astype(np.float64))
-        prev = np.zeros((n, _R + d, len(weights)), np.float32) if state is None else \
-            state.reshape(n, _R + d, len(weights)).numpy()
+        z = self._features(obs, action.reshape(n, -1).numpy().astype(np.float64),
+                           next_observation.reshape(n, -1).numpy().astype(np.float64))
+        prev = np.zeros((n, *width), np.float32) if state is None else state.reshape(n, *width).numpy()
         bad = ~np.isfinite(z).all(-1) | np.isinf(prev).reshape(n, -1).any(-1)
-        zz = np.repeat(z[:, :, None], len(weights), -1)
-        if clip is not None:
-            zz = np.where(smoothed, np.clip(zz, -clip, clip), zz)
-        new = keep * prev + weights * zz
+        steps = np.repeat(z[:, :, None], len(self.weights), -1)
+        if self.clip is not None:  # the smoothed statistics see bounded steps; column 0 the raw value
+            steps = np.where(self.smoothed, np.clip(steps, -self.clip, self.clip), steps)
+        new = self.keep * prev + self.weights * steps
         new[bad] = np.inf
-        stats = statistics(new)
+        stats = self._statistics(new)
         stats[bad] = np.inf
         score = torch.from_numpy(stats.max(-1).astype(np.float32))
-        return score.reshape(batch), torch.from_numpy(new).reshape(*batch, _R + d, len(weights))
-
-    return step
+        return score.reshape(self.batch), torch.from_numpy(new).reshape(*self.batch, *width)
