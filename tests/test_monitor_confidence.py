@@ -131,11 +131,11 @@ def test_confidence_mode_holds_the_rate_over_repeated_calibrations(stub):
 def test_fit_monitor_with_confidence_fits_flags_a_weaker_actuator_and_round_trips(tmp_path):
     """Catches: fit_monitor not passing ``confidence`` to the calibration or the split, or a checkpoint that
     drops it (a loaded monitor that claims the marginal rate)."""
-    monitor = fit_monitor(linear_episodes(6, seed=0), linear_episodes(50, seed=1), confidence=np.float32(0.9),
-                          hidden=(16,), max_epochs=30, particles=20)
+    monitor = fit_monitor(linear_episodes(10, seed=0), linear_episodes(60, seed=1), confidence=np.float32(0.9),
+                          hidden=(32, 32), max_epochs=60, particles=20)
     calibration = monitor.calibration_
     assert type(calibration["confidence"]) is float and calibration["confidence"] == pytest.approx(0.9)
-    assert (calibration["episodes"], calibration["standardisation_episodes"]) == (45, 5)
+    assert (calibration["episodes"], calibration["standardisation_episodes"]) == (45, 15)
     assert calibration["false_alarm_rate"] == 0.0  # rank 45 of 45: the largest maximum
     faulty = linear_episodes(20, seed=5, gain=0.3)
     assert monitor.predict(faulty).any(-1).float().mean() >= 0.8

@@ -88,21 +88,16 @@ from torchrl_ood.detectors.base import NotFittedError, OODDetector, sub_env_inde
 from torchrl_ood.detectors.ensemble import gaussian_output
 from torchrl_ood.detectors.episode_calibration import EpisodeCalibration
 from torchrl_ood.detectors.pedm import PEDM
+from torchrl_ood.detectors.residual_step import _R, _SCALARS, _TINY, MAX_INPUT_Z, numpy_residual_scorer
 from torchrl_ood.detectors.wrapped import BaseWrapper, base_spec, resolve_base
 
 STATISTICS = ("step", "magnitude", "motion", "action", "mewma")
 SMOOTHING = (0.2, 0.03)
-_SCALARS = ("magnitude", "motion", "action")  # the per-step features before r (rows of the EWMA state)
-_R = len(_SCALARS)
 _CHUNK = 8192
-_TINY = 1e-6
 #: Covariance shrinkage towards its diagonal (and a floor of this share of the mean variance): a state dimension
 #: that never moves in nominal data (a constant sensor) has zero residual variance, which no inverse survives.
 SHRINKAGE = 1e-3
 _EULER = 0.5772156649015329  # the mean of a standard Gumbel law
-#: An input (s or a) farther than this many training standard deviations from the training mean scores +inf:
-#: the model cannot judge it (no sensor or actuator reading is nominal a million standard deviations out).
-MAX_INPUT_Z = 1e6
 
 
 class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
@@ -399,7 +394,6 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
             raise ValueError(f"ResidualDetector's step scorers are 'torch' (any device) and 'numpy' (CPU), got "
                              f"backend={backend!r} on {self.device}")
         if backend == "numpy":
-            from torchrl_ood.detectors.residual_step import numpy_residual_scorer  # it reads this module's constants
             return numpy_residual_scorer(self, torch.Size(batch_shape).numel(), torch.Size(batch_shape))
         batch = torch.Size(batch_shape)
         n = batch.numel()

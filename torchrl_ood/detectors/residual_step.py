@@ -28,9 +28,14 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from torchrl_ood.detectors.residual import _R, _SCALARS, _TINY, MAX_INPUT_Z
+__all__ = ["MAX_INPUT_Z", "NumpyResidualStep", "numpy_residual_scorer"]
 
-__all__ = ["NumpyResidualStep", "numpy_residual_scorer"]
+_SCALARS = ("magnitude", "motion", "action")  # the per-step features before r (rows of the EWMA state)
+_R = len(_SCALARS)
+_TINY = 1e-6
+#: An input (s or a) farther than this many training standard deviations from the training mean scores +inf:
+#: the model cannot judge it (no sensor or actuator reading is nominal a million standard deviations out).
+MAX_INPUT_Z = 1e6
 
 
 def _softplus(x: np.ndarray) -> np.ndarray:
