@@ -28,7 +28,7 @@ from torchrl_ood.trainers.loader import policy_sha256  # noqa: E402
 
 torch.set_num_threads(1)
 CANDIDATES = {
-    "v2 all": dict(),
+    "v2 all 0.05": dict(smoothing=(0.05,)),
     "v2 all 0.1": dict(smoothing=(0.1,)),
     "v2 all 0.2+0.03": dict(smoothing=(0.2, 0.03)),
     "v2 all 0.3+0.05": dict(smoothing=(0.3, 0.05)),
