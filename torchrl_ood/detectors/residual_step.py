@@ -81,6 +81,15 @@ class NumpyResidualStep:
         self.scalar_rows = [i for i, name in enumerate(_SCALARS) if name in detector.statistics]
         self.use_step, self.use_mewma = "step" in detector.statistics, "mewma" in detector.statistics
         self.zero_action = np.zeros((n, b.action_dim_))
+        self.detector, self.attribution = detector, detector.supports_attribution
+        if self.attribution:  # the statistics and state columns that state_attribution chooses between
+            names = detector.statistic_names
+            pairs = ([(0, names.index("step"))] if self.use_step else []) + (
+                [(1 + a, names.index(f"mewma@{w:g}")) for a, w in enumerate(detector.smoothing)] if self.use_mewma
+                else [])
+            self.attribution_columns, self.attribution_stats = (np.array(x) for x in zip(*pairs))
+            chol = detector.residual_cholesky_.float()
+            self.chol_t, self.dim_scale = chol.T.contiguous().numpy(), chol.square().sum(-1).sqrt().numpy()
 
     def _forward(self, obs: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Members' mean [M, rows, D] and the variance of the first n rows [M, n, D] at (s, a) (and (s, 0))."""
@@ -141,4 +150,18 @@ class NumpyResidualStep:
         stats = self._statistics(new)
         stats[bad] = np.inf
         score = torch.from_numpy(stats.max(-1).astype(np.float32))
-        return score.reshape(self.batch), torch.from_numpy(new).reshape(*self.batch, *width)
+        state = torch.from_numpy(new).reshape(*self.batch, *width)
+        if self.attribution:
+            self.detector._last_attribution = state, self._attribute(new, stats, bad)
+        return score.reshape(self.batch), state
+
+    def _attribute(self, state: np.ndarray, stats: np.ndarray, bad: np.ndarray) -> torch.Tensor:
+        """:meth:`ResidualDetector.state_attribution` of the state just computed, from its statistics."""
+        n, d = self.n, self.d
+        best = np.nan_to_num(stats[:, self.attribution_stats], nan=0.0, posinf=0.0).argmax(-1)
+        r = state[np.arange(n)[:, None], np.arange(_R, _R + d)[None, :], self.attribution_columns[best][:, None]]
+        per_dim = ((r @ self.chol_t) / self.dim_scale) ** 2
+        per_dim[bad | ~np.isfinite(per_dim).all(-1)] = 1.0
+        total = per_dim.sum(-1, keepdims=True)
+        shares = np.where(total > 0, per_dim / np.maximum(total, 1e-30), np.float32(1.0 / d)).astype(np.float32)
+        return torch.from_numpy(shares).reshape(*self.batch, d)
