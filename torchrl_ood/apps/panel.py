@@ -4,7 +4,10 @@ Runs one job per (env, policy) through the benchmark's job runner (in-process, `
 ``--ray-address``), resumable under ``--out`` (see :mod:`torchrl_ood.benchmark.panel_cells`); ``--half design``
 measures the design half's faults only (tune on those), ``--half report`` the others. ``--export FILE`` writes
 the rows with the split, config, seeds, policy records and provenance as a docs data file (``docs/data/panel.json``
-feeds ``docs/panel.md`` through ``torchrl-ood docs-pages``). ``--write-split FILE`` writes the split alone.
+feeds ``docs/panel.md`` through ``torchrl-ood docs-pages``), with the visibility oracle's rows where stored.
+``--visibility N`` runs the visibility oracle (N episodes per fault, :mod:`~torchrl_ood.benchmark.panel_visibility`)
+on the stored pairs instead of the detectors, cached under ``OUT/visibility``. ``--write-split FILE`` writes the
+split alone.
 
 Sizes: the default (full) is 20 train / 40 calibration / 20 held-out nominal episodes and 10 per fault, of at most
 200 steps, 3 random policies per env plus the shipped one, PEDM (64, 64) × 5 members, 100 epochs; ``--quick`` is 2
@@ -13,6 +16,7 @@ envs, 1 policy, 3 faults, 30-step episodes and a tiny PEDM (about a minute).
 Example:
     $ torchrl-ood panel --quick --out /tmp/panel-quick
     $ torchrl-ood panel --out /work/runs/panel --half design
+    $ torchrl-ood panel --out /work/runs/panel --visibility 3
     $ torchrl-ood panel --out /work/runs/panel --export docs/data/panel.json
 """
 from __future__ import annotations
@@ -29,6 +33,7 @@ from torchrl_ood.benchmark.panel import ENVS, split, split_record
 from torchrl_ood.benchmark.panel_cells import PanelConfig, check_run_dir, pair_job, result_rows
 from torchrl_ood.benchmark.panel_detectors import detector_names, get_panel_detector
 from torchrl_ood.benchmark.panel_policies import policy_names, policy_record
+from torchrl_ood.benchmark.panel_visibility import RULE, VISIBLE, pair_visibility, visibility_rows
 from torchrl_ood.benchmark.runner import run_jobs
 from torchrl_ood.provenance import provenance
 
@@ -56,10 +61,18 @@ def jobs(config: PanelConfig, out: str, detectors: list[str], half: str) -> list
     return result
 
 
+def visibility_jobs(config: PanelConfig, out: str, episodes: int) -> list[tuple]:
+    """One visibility job per (env, policy), on the config's faults."""
+    return [(config.to_json(), out, env, p, config.faults, episodes, True)
+            for env in config.envs for p in policy_names(env, config.random_policies)]
+
+
 def export(config: PanelConfig, out: str, detectors: list[str], command: str) -> dict:
-    """The docs data file of the run under ``out``: rows, split, config, seeds, policies and provenance."""
+    """The docs data file of the run under ``out``: rows, split, config, seeds, policies and provenance, and the
+    visibility rows (with their rule) where any are stored."""
     pairs = [(e, p) for e in config.envs for p in policy_names(e, config.random_policies)]
     records = {f"{e}/{p}": policy_record(e, p) for e, p in pairs}
+    visibility = [row for e, p in pairs for row in visibility_rows(out, e, p)]
     return {
         "command": command,
         "machine": "2-core shared CPU, 1 torch thread per job (see provenance)",
@@ -74,6 +87,7 @@ def export(config: PanelConfig, out: str, detectors: list[str], command: str) ->
         "detectors": detectors,
         "split": split_record(),
         "rows": [row for e, p in pairs for row in result_rows(out, e, p, detectors)],
+        **({"visibility": visibility, "visibility_rule": RULE, "visibility_threshold": VISIBLE} if visibility else {}),
     }
 
 
@@ -89,7 +103,10 @@ def _cli(parser: argparse.ArgumentParser, args) -> int:
         get_panel_detector(name)
     config = panel_config(args.quick, args.envs, args.faults)
     check_run_dir(Path(args.out), config)
-    if not args.export_only:
+    if args.visibility and not args.export_only:
+        run_jobs(pair_visibility, visibility_jobs(config, args.out, args.visibility), workers=args.workers,
+                 ray_address=args.ray_address, desc="panel visibility", progress=False)
+    elif not args.export_only:
         run_jobs(pair_job, jobs(config, args.out, detectors, args.half), workers=args.workers,
                  ray_address=args.ray_address, desc="panel (env, policy)", progress=False)
     if args.export:
@@ -112,6 +129,8 @@ def register_cli(subparsers) -> None:
     p.add_argument("--half", choices=("all", "design", "report"), default="all", help="faults of this half only")
     p.add_argument("--workers", type=int, default=1, help="(env, policy) jobs in parallel processes")
     p.add_argument("--ray-address", help="run the jobs on this Ray cluster ('local' starts one)")
+    p.add_argument("--visibility", type=int, metavar="N",
+                   help="run the visibility oracle on N episodes per fault of the stored pairs (not the detectors)")
     p.add_argument("--export", help="write the docs data file (rows, split, config, provenance) here")
     p.add_argument("--export-only", action="store_true", help="with --export: write what is stored, run nothing")
     p.add_argument("--write-split", help="write the split (seed, rule, halves) to this file and exit")

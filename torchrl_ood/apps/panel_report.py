@@ -5,15 +5,21 @@ Rows are per (env, policy, detector, cell): ``cell="nominal"`` rows hold the hel
 ``episodes``, ``detected``, ``median_delay``, ``pre_onset`` and ``auroc``. The page shows the report half as one
 table (a cell: detected share · median delay · AUROC per detector) with a per-env summary (mean detected share
 over the env's report cells, held-out false alarms pooled over its policies with their interval), then the design
-half, labelled.
+half, labelled. Where the data holds ``visibility`` rows (per env, policy and fault: the oracle's ``visibility``
+share and median ``scaled_effect``), the tables get a visibility column and the summary the mean detected share
+over the visible cells (visibility ≥ the data's ``visibility_threshold``) per detector.
 
 Example:
     >>> key = dict(env="e", policy="random-0", detector="d")
     >>> rows = [dict(key, cell="nominal", false_alarms=1, episodes=20, ci=[0.0013, 0.2487]),
     ...         dict(key, cell="push", half="report", episodes=10, detected=0.8, median_delay=3.0, auroc=0.91)]
-    >>> page = render({"rows": rows, "detectors": ["d"], "split": {"seed": 26, "rule": "r"}, "config": {}})
-    >>> [line for line in page.splitlines() if line.startswith("| e |")]
+    >>> data = {"rows": rows, "detectors": ["d"], "split": {"seed": 26, "rule": "r"}, "config": {}}
+    >>> [line for line in render(data).splitlines() if line.startswith("| e |")]
     ['| e | random-0 | push | 80 % · 3 · 0.91 |', '| e | 80 % | 1/20 (0–25 %) |']
+    >>> data["visibility"] = [dict(env="e", policy="random-0", cell="push", visibility=0.9, scaled_effect=4.2)]
+    >>> data["visibility_threshold"] = 0.5
+    >>> [line for line in render(data).splitlines() if line.startswith("| e |")]
+    ['| e | random-0 | push | 90 % (4.2) | 80 % · 3 · 0.91 |', '| e | 1/1 | 80 % | 80 % | 1/20 (0–25 %) |']
 """
 from __future__ import annotations
 
@@ -30,29 +36,59 @@ def _cell(row: dict | None) -> str:
     return f"{100 * row['detected']:.0f} % · {delay} · {auroc}"
 
 
-def _fault_table(rows: list[dict], detectors: list[str], half: str) -> list[str]:
+def _visibility(row: dict | None) -> str:
+    if row is None:
+        return "–"
+    if row.get("visibility") is None:
+        return "no episode reached the onset"
+    return f"{100 * row['visibility']:.0f} % ({row['scaled_effect']:.1f})"
+
+
+def _fault_table(rows: list[dict], detectors: list[str], half: str, visibility: dict | None) -> list[str]:
     index = {(r["env"], r["policy"], r["cell"], r["detector"]): r for r in rows if r.get("half") == half}
     cells = sorted({k[:3] for k in index})
-    out = ["| env | policy | fault | " + " | ".join(detectors) + " |", "|---|---|---|" + "---|" * len(detectors)]
-    out += [f"| {e} | {p} | {f} | " + " | ".join(_cell(index.get((e, p, f, d))) for d in detectors) + " |"
-            for e, p, f in cells]
+    vis_head, vis_rule = ("visibility | ", "---|") if visibility is not None else ("", "")
+    out = [f"| env | policy | fault | {vis_head}" + " | ".join(detectors) + " |",
+           f"|---|---|---|{vis_rule}" + "---|" * len(detectors)]
+    for e, p, f in cells:
+        vis = f"{_visibility(visibility.get((e, p, f)))} | " if visibility is not None else ""
+        out.append(f"| {e} | {p} | {f} | {vis}" + " | ".join(_cell(index.get((e, p, f, d))) for d in detectors)
+                   + " |")
     return out
 
 
-def _summary(rows: list[dict], detectors: list[str], half: str) -> list[str]:
+def _is_visible(visibility: dict, row: dict) -> bool:
+    vis = visibility.get((row["env"], row["policy"], row["cell"]))
+    return vis is not None and vis.get("visibility") is not None and vis["visibility"] >= vis["threshold"]
+
+
+def _mean(values: list[float]) -> str:
+    return f"{100 * sum(values) / len(values):.0f} %" if values else "–"
+
+
+def _summary(rows: list[dict], detectors: list[str], half: str, visibility: dict | None) -> list[str]:
     envs = sorted({r["env"] for r in rows if r.get("half") == half})
-    out = ["| env | " + " | ".join(f"{d}: mean detected | {d}: held-out false alarms" for d in detectors) + " |",
-           "|---|" + "---|---|" * len(detectors)]
+    visible_head = "visible cells | " if visibility is not None else ""
+    head = [f"{d}: mean detected | " + (f"{d}: mean detected, visible | " if visibility is not None else "")
+            + f"{d}: held-out false alarms" for d in detectors]
+    out = [f"| env | {visible_head}" + " | ".join(head) + " |",
+           "|---|" + ("---|" if visibility is not None else "") + ("---|" * (3 if visibility else 2)) * len(detectors)]
     for env in envs:
         parts = []
         for d in detectors:
-            faults = [r["detected"] for r in rows if r["env"] == env and r["detector"] == d and r.get("half") == half
-                      and r.get("episodes")]
+            cells = [r for r in rows if r["env"] == env and r["detector"] == d and r.get("half") == half
+                     and r.get("episodes")]
             nominal = [r for r in rows if r["env"] == env and r["detector"] == d and r["cell"] == "nominal"]
             k, n = sum(r["false_alarms"] for r in nominal), sum(r["episodes"] for r in nominal)
             low, high = clopper_pearson(k, n) if n else (0.0, 0.0)
-            parts.append(f"{100 * sum(faults) / len(faults):.0f} %" if faults else "–")
+            parts.append(_mean([r["detected"] for r in cells]))
+            if visibility is not None:
+                parts.append(_mean([r["detected"] for r in cells if _is_visible(visibility, r)]))
             parts.append(f"{k}/{n} ({100 * low:.0f}–{100 * high:.0f} %)" if n else "–")
+        if visibility is not None:
+            measured = [r for r in rows if r["env"] == env and r["detector"] == detectors[0]
+                        and r.get("half") == half and r.get("episodes")]
+            parts.insert(0, f"{sum(_is_visible(visibility, r) for r in measured)}/{len(measured)}")
         out.append(f"| {env} | " + " | ".join(parts) + " |")
     return out
 
@@ -61,14 +97,26 @@ def render(data: dict) -> str:
     """The panel's generated block: report half (table + per-env summary), then the design half, labelled."""
     rows, detectors = data["rows"], list(data["detectors"])
     c, s = data["config"], data["split"]
+    visible = data.get("visibility_threshold")
+    visibility = ({(v["env"], v["policy"], v["cell"]): {**v, "threshold": visible} for v in data["visibility"]}
+                  if data.get("visibility") else None)
     head = [f"Per-episode false-alarm budget {100 * c.get('rate', 0.05):g} % for every detector; a cell reads "
             "detected share (first alarm at or after the onset) · median delay (steps, over detected episodes) · "
             "pooled AUROC. Split seed {seed}: {rule}.".format(**s), ""]
-    body = ["### Report half", "", *_fault_table(rows, detectors, "report"), "",
-            "Per env (report half): mean detected share over its fault cells; held-out nominal false alarms pooled "
-            "over its policies (Clopper-Pearson 95 % interval).", "", *_summary(rows, detectors, "report"), "",
+    if visibility is not None:
+        head += [f"Visibility (the oracle: {data.get('visibility_rule', 'see panel_visibility')}): the share of "
+                 "post-onset steps the fault changes the next state by more than the nominal PEDM residual spread "
+                 "(median over episodes), with the median scaled effect in brackets. A cell below "
+                 f"{100 * visible:.0f} % is mostly invisible from transitions.", ""]
+    tables = {half: (_fault_table(rows, detectors, half, visibility), _summary(rows, detectors, half, visibility))
+              for half in ("report", "design")}
+    visible_note = (f" and over its visible cells (visibility ≥ {100 * visible:.0f} %; 'visible cells' counts "
+                    "them)" if visibility is not None else "")
+    body = ["### Report half", "", *tables["report"][0], "",
+            f"Per env (report half): mean detected share over its fault cells{visible_note}; held-out nominal false "
+            "alarms pooled over its policies (Clopper-Pearson 95 % interval).", "", *tables["report"][1], "",
             "### Design half (used to tune methods; not evidence of generalisation)", "",
-            *_fault_table(rows, detectors, "design"), "", *_summary(rows, detectors, "design")]
+            *tables["design"][0], "", *tables["design"][1]]
     return "\n".join(head + body)
 
 
