@@ -14,6 +14,7 @@ from torchrl_ood.benchmark.panel_detectors import get_panel_detector
 from torchrl_ood.benchmark.panel_faults import damping_target, make_panel_env, perturbed_env
 from torchrl_ood.benchmark.panel_policies import make_policy
 from torchrl_ood.cli import main
+from torchrl_ood.oracle import oracle_rollout
 from torchrl_ood.transforms.perturbations import mujoco_physics
 
 SPLIT = Path(__file__).resolve().parents[1] / "docs" / "data" / "panel" / "split.json"
@@ -99,5 +100,38 @@ def test_quick_panel_end_to_end_resumes_and_exports(tmp_path, capsys):
     assert all({"half", "episodes", "detected", "median_delay", "auroc"} <= set(r) for r in faults)
     assert all(r["half"] == split()[r["env"], r["cell"]] for r in faults)
     assert all({"false_alarms", "episodes", "ci"} <= set(r) for r in nominal)
+    assert "visibility" not in data  # no oracle run yet: the export works without it
     page = render(data)
     assert "### Report half" in page and "| reacher | shipped |" in page
+    assert main(["panel", "--quick", "--out", str(out), "--visibility", "1", "--export", str(export)]) == 0
+    visibility = json.loads(export.read_text())["visibility"]
+    assert len(visibility) == 4 * 3 and all(v["pre_onset_max"] == 0 for v in visibility)
+    assert all(v["visibility"] > 0 for v in visibility if v["cell"] == "push" and v["reached_onset"])
+    assert "| visibility |" in render(json.loads(export.read_text()))
+
+
+def test_panel_push_is_invisible_before_its_onset_and_visible_after():
+    """Catches: an oracle whose nominal copy keeps the push (effect 0 after the onset) or leaks it before."""
+    env = make_panel_env("reacher")
+    perturbed = perturbed_env(env, "push", seed=3, obs_std=[1.0] * 10, onset=6)
+    perturbed.set_seed(3)
+    with torch.no_grad():
+        run = oracle_rollout(perturbed, make_policy("reacher", "random-1", env)[0], 20)
+    size = run.effect.abs().amax(-1)
+    assert size[:6].max() == 0 and (size[6:] > 1e-6).all(), size
+    assert run.visibility(torch.full((10,), 1e-3)) == 1.0
+
+
+@pytest.mark.parametrize("fault, corruption", [("sensor_offset", lambda true: 2.0),
+                                               ("sensor_dead", lambda true: -true)])
+def test_panel_sensor_fault_effect_is_the_corruption(fault, corruption):
+    """Catches: a sensor fault whose counterfactual is the corrupted reading (effect 0) or spills onto other dims."""
+    env = make_panel_env("halfcheetah", horizon=30)
+    perturbed = perturbed_env(env, fault, seed=5, obs_std=[1.0] * 17, onset=4)
+    dim = perturbed.transform.dims[0]
+    with torch.no_grad():
+        run = oracle_rollout(perturbed, make_policy("halfcheetah", "random-0", env)[0], 12)
+    expected = corruption(run.counterfactual[4:, dim].double())
+    assert torch.allclose(run.effect[4:, dim], torch.as_tensor(expected, dtype=torch.float64).expand(8), atol=1e-5)
+    others = [d for d in range(17) if d != dim]
+    assert run.effect[:4].abs().max() == 0 and run.effect[:, others].abs().max() == 0
