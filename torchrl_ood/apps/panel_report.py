@@ -17,7 +17,7 @@ Example:
     >>> [line for line in render(data).splitlines() if line.startswith("| e |")]
     ['| e | random-0 | push | 80 % · 3 · 0.91 |', '| e | 80 % | 1/20 (0–25 %) |']
     >>> data["visibility"] = [dict(env="e", policy="random-0", cell="push", visibility=0.9, scaled_effect=4.2)]
-    >>> data["visibility_threshold"] = 0.5
+    >>> data.update(visibility_threshold=0.5, visibility_rule="visible at 0.5 or more")
     >>> [line for line in render(data).splitlines() if line.startswith("| e |")]
     ['| e | random-0 | push | 90 % (4.2) | 80 % · 3 · 0.91 |', '| e | 1/1 | 80 % | 80 % | 1/20 (0–25 %) |']
 """
@@ -104,10 +104,10 @@ def render(data: dict) -> str:
             "detected share (first alarm at or after the onset) · median delay (steps, over detected episodes) · "
             "pooled AUROC. Split seed {seed}: {rule}.".format(**s), ""]
     if visibility is not None:
-        head += [f"Visibility (the oracle: {data.get('visibility_rule', 'see panel_visibility')}): the share of "
-                 "post-onset steps the fault changes the next state by more than the nominal PEDM residual spread "
-                 "(median over episodes), with the median scaled effect in brackets. A cell below "
-                 f"{100 * visible:.0f} % is mostly invisible from transitions.", ""]
+        head += ["A visibility cell reads the share of post-onset steps at which the fault changes the next state by "
+                 "more than the nominal PEDM residual spread (the visibility oracle; median over episodes), with the "
+                 f"median scaled effect in brackets; {data['visibility_rule']}. A cell below {100 * visible:.0f} % "
+                 "is mostly invisible from single transitions.", ""]
     tables = {half: (_fault_table(rows, detectors, half, visibility), _summary(rows, detectors, half, visibility))
               for half in ("report", "design")}
     visible_note = (f" and over its visible cells (visibility ≥ {100 * visible:.0f} %; 'visible cells' counts "
