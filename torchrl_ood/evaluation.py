@@ -80,7 +80,7 @@ def rollout_first_episodes(batched: EnvBase, policy, max_steps: int) -> list[Ten
 
 def collect_episodes(env: EnvBase, policy, episodes: int, max_steps: int | None = None) -> TensorDictBase:
     """``episodes`` consecutive episodes as one flat [N] TensorDict with ``("collector", "traj_ids")``."""
-    return _flat_episodes([run_episode(env, policy, max_steps) for _ in range(episodes)])
+    return flat_episodes([run_episode(env, policy, max_steps) for _ in range(episodes)])
 
 
 def collect_episodes_batched(task: str, seeds: list[int], policy, max_steps: int | None = None) -> TensorDictBase:
@@ -93,10 +93,18 @@ def collect_episodes_batched(task: str, seeds: list[int], policy, max_steps: int
     """
     runs = run_episodes_batched(make_env, [dict(task=task, seed=s) for s in seeds], policy,
                                 max_steps or get_task(task).horizon)
-    return _flat_episodes(runs)
+    return flat_episodes(runs)
 
 
-def _flat_episodes(runs: list[TensorDictBase]) -> TensorDictBase:
+def flat_episodes(runs: list[TensorDictBase]) -> TensorDictBase:
+    """Episodes [T_i] as one flat [N] TensorDict, episode ``i`` marked by ``("collector", "traj_ids") == i``.
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> runs = [TensorDict({"x": torch.zeros(t)}, [t]) for t in (2, 3)]
+        >>> flat_episodes(runs)["collector", "traj_ids"].tolist()
+        [0, 0, 1, 1, 1]
+    """
     for i, episode in enumerate(runs):
         episode.set(("collector", "traj_ids"), torch.full(episode.batch_size, i, dtype=torch.long))
     return torch.cat(runs)

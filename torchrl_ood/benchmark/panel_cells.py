@@ -39,7 +39,7 @@ from torchrl_ood.benchmark.panel_detectors import DetectorInputs, get_panel_dete
 from torchrl_ood.benchmark.panel_faults import make_panel_env, perturbed_env
 from torchrl_ood.benchmark.panel_policies import make_policy
 from torchrl_ood.detectors.pedm import PEDM
-from torchrl_ood.evaluation import cell_row, false_alarm_row
+from torchrl_ood.evaluation import cell_row, false_alarm_row, flat_episodes
 from torchrl_ood.monitor import split_calibration
 
 NOMINAL = ("nominal-train", "nominal-cal", "nominal-test")
@@ -116,12 +116,6 @@ def _rollouts(make, seeds: list[int], policy, steps: int) -> list[TensorDictBase
     return runs
 
 
-def _flat(runs: list[TensorDictBase]) -> TensorDictBase | None:
-    for i, run in enumerate(runs):
-        run.set(("collector", "traj_ids"), torch.full(run.batch_size, i, dtype=torch.long))
-    return torch.cat(runs) if runs else None
-
-
 class _Pair:
     """One (env, policy): its directories, nominal env and policy."""
 
@@ -154,7 +148,12 @@ class _Pair:
         runs = _rollouts(make, seeds, self._policy, self.steps)
         kept = [r for r in runs if obs_std is None or bool(r["next", "ood_label"].any())]
         path.parent.mkdir(parents=True, exist_ok=True)
-        torch.save({"data": _flat(kept), "seeds": seeds, "ended_before_onset": len(runs) - len(kept)}, path)
+        torch.save({"data": flat_episodes(kept) if kept else None, "seeds": seeds,
+                    "ended_before_onset": len(runs) - len(kept)}, path)
+
+    def observation_std(self) -> list[float]:
+        """Each observation dimension's nominal std on the training episodes: the unit of the sensor faults."""
+        return self.load("nominal-train")["data"]["observation"].std(0).clamp_min(1e-3).tolist()
 
     def pedm(self, train: TensorDictBase) -> PEDM:
         if self.model.exists():
@@ -186,7 +185,7 @@ def pair_job(config_json: str, out: str, env: str, policy: str, detectors: list[
     for condition, count in zip(NOMINAL, (config.train, config.calibration, config.held_out)):
         pair.collect(condition, count)
     train = pair.load("nominal-train")["data"]
-    obs_std = train["observation"].std(0).clamp_min(1e-3).tolist()
+    obs_std = pair.observation_std()
     for fault in faults:
         pair.collect(fault, config.per_fault, obs_std)
     collected = time.time()

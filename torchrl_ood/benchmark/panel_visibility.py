@@ -94,7 +94,7 @@ def pair_visibility(config_json: str, out: str, env: str, policy: str, faults: l
     if not pair.model.exists():
         raise ValueError(f"no PEDM at {pair.model}: run `torchrl-ood panel --out {out}` for this pair first")
     spread = residual_spread(PEDM.load(pair.model), pair.load("nominal-test")["data"])
-    obs_std = pair.load("nominal-train")["data"]["observation"].std(0).clamp_min(1e-3).tolist()
+    obs_std = pair.observation_std()
     copy = nominal_copy(pair.nominal_env())
     for fault in missing:
         started = time.time()

@@ -70,6 +70,7 @@ class NumpyResidualStep:
         self.layers = [([*w.numpy()], [*bias.numpy()]) for w, bias in params[1:]]
         self.bounds = None if bounds is None else tuple(t.numpy() for t in bounds)
         self.delta_mean, self.delta_std = b.delta_mean.double().numpy(), b.delta_std.double().numpy()
+        self.motion_offset = self.delta_mean / self.delta_std  # predicted motion = m + this (normalised units)
         self.in_mean, self.in_std = b.input_mean.double().numpy(), b.input_std.double().numpy()
         self.mu = detector.residual_mean_.double().numpy()
         self.inv_l_t = np.ascontiguousarray(torch.linalg.inv(detector.residual_cholesky_.double()).numpy().T)
@@ -88,6 +89,7 @@ class NumpyResidualStep:
                 [(1 + a, names.index(f"mewma@{w:g}")) for a, w in enumerate(detector.smoothing)] if self.use_mewma
                 else [])
             self.attribution_columns, self.attribution_stats = (np.array(x) for x in zip(*pairs))
+            self.rows, self.residual_rows = np.arange(n)[:, None], np.arange(_R, _R + self.d)[None, :]
             chol = detector.residual_cholesky_.float()
             self.chol_t, self.dim_scale = chol.T.contiguous().numpy(), chol.square().sum(-1).sqrt().numpy()
 
@@ -117,7 +119,7 @@ class NumpyResidualStep:
         w = ((nxt - obs - self.delta_mean) / self.delta_std - m) / sd
         effect = (m - mean[:, n:].mean(0)) / sd if self.action else np.zeros_like(w)
         r = (w - self.mu) @ self.inv_l_t
-        u = np.stack([(m + self.delta_mean / self.delta_std) / sd, effect], -2) @ self.inv_l_t  # [n, 2, D]
+        u = np.stack([(m + self.motion_offset) / sd, effect], -2) @ self.inv_l_t  # [n, 2, D]
         projections = (r[:, None, :] * u).sum(-1) / np.maximum(np.sqrt((u * u).sum(-1)), _TINY)
         scalars = np.concatenate([(r * r).mean(-1, keepdims=True), projections], -1) - self.scalar_mean
         z = np.concatenate([scalars, r], -1).astype(np.float32)
@@ -157,9 +159,9 @@ class NumpyResidualStep:
 
     def _attribute(self, state: np.ndarray, stats: np.ndarray, bad: np.ndarray) -> torch.Tensor:
         """:meth:`ResidualDetector.state_attribution` of the state just computed, from its statistics."""
-        n, d = self.n, self.d
+        d = self.d
         best = np.nan_to_num(stats[:, self.attribution_stats], nan=0.0, posinf=0.0).argmax(-1)
-        r = state[np.arange(n)[:, None], np.arange(_R, _R + d)[None, :], self.attribution_columns[best][:, None]]
+        r = state[self.rows, self.residual_rows, self.attribution_columns[best][:, None]]
         per_dim = ((r @ self.chol_t) / self.dim_scale) ** 2
         per_dim[bad | ~np.isfinite(per_dim).all(-1)] = 1.0
         total = per_dim.sum(-1, keepdims=True)
