@@ -77,7 +77,7 @@ def test_full_protocol_cell_is_recollected(record):
     recorded = data["episodes"][condition].get("steps")
     if recorded is not None:
         assert abs(sum(steps) - sum(recorded)) <= TOLERANCES["count"] * sum(recorded)
-    committed_return = next(r["return"] for r in data["rows"] if r["condition"] == condition)
+    committed_return = next(r["return"] for r in data["rows"] if r["condition"] == condition and "return" in r)
     ours = episodes["next", "reward"].sum().item() / len(steps)
     assert abs(ours - committed_return) <= TOLERANCES["return"] * max(1.0, abs(committed_return))
 

@@ -61,11 +61,13 @@ def _cli(args) -> int:
         config = BenchmarkConfig(tasks=tasks, scenarios=args.scenarios, severities=args.severities,
                                  detectors=args.detectors, episodes=args.episodes,
                                  nominal_episodes=args.nominal_episodes, magnitudes=args.magnitudes,
-                                 policy=args.policy, seed=args.seed, pedm=pedm, params=json.loads(args.detector_params))
+                                 policy=args.policy, seed=args.seed, pedm=pedm, params=json.loads(args.detector_params),
+                                 calibration_episodes=args.calibration_episodes,
+                                 false_alarm_rate=args.false_alarm_rate)
     started = time.perf_counter()
     summary = run_benchmark(config, args.out, args.workers, args.ray_address, progress=not args.no_progress)
     tables = summary["tables"]
-    for stem in ("table2_severe", "alarms"):
+    for stem in ("table2_severe", "alarms", "calibrated_alarms"):
         if stem in tables:
             print(tables[stem].markdown() + "\n")
     print(f"{summary['cells_computed']} cells computed in {time.perf_counter() - started:.0f} s "
@@ -84,6 +86,11 @@ def register_cli(subparsers) -> None:
                    help="registry names (torchrl_ood.benchmark.registry)")
     p.add_argument("--episodes", type=int, default=10, help="perturbed episodes per scenario (paper: 100)")
     p.add_argument("--nominal-episodes", type=int, default=20, help="nominal episodes to fit on (paper: 50)")
+    p.add_argument("--calibration-episodes", type=int, default=0,
+                   help="nominal episodes the calibrated alarms (monitor, 'PEDM per-step', 'PEDM + CUSUM') "
+                        "standardise and calibrate on, apart from the fit and test episodes (40 for a 5 %% budget)")
+    p.add_argument("--false-alarm-rate", type=float, default=0.05,
+                   help="the calibrated alarms' per-episode false-alarm budget")
     p.add_argument("--magnitudes", nargs="*", type=float, default=[],
                    help="force magnitudes (x the severe force) for Fig. 4, e.g. 0 0.1 0.25 0.5 1 1.5")
     p.add_argument("--policy", default="shipped", help="'shipped', 'random' or a policy file")

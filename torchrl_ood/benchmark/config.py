@@ -66,6 +66,10 @@ class BenchmarkConfig:
         k: factor of the ``k_max`` threshold rule (paper: 1.5).
         collect_batch: episodes stepped together as sub-envs of one ``SerialEnv`` while collecting (their seeds
             and injection steps do not depend on it; with a random policy the drawn actions do).
+        calibration_episodes: nominal episodes apart from the fit and test episodes (``"nominal-cal"``) that the
+            calibrated alarms (``monitor``, ``PEDM per-step``, ``PEDM + CUSUM``) standardise and set their
+            threshold on; 0 (default): none collected, and no alarm column can run.
+        false_alarm_rate: the per-episode false-alarm budget the calibrated alarms are calibrated to.
 
     Example:
         >>> from torchrl_ood.benchmark import BenchmarkConfig
@@ -88,6 +92,8 @@ class BenchmarkConfig:
     params: dict = field(default_factory=dict)
     k: float = 1.5
     collect_batch: int = 10
+    calibration_episodes: int = 0
+    false_alarm_rate: float = 0.05
 
     def __post_init__(self):
         for name in self.tasks:
@@ -96,6 +102,10 @@ class BenchmarkConfig:
             raise ValueError(f"collect_batch must be >= 1, got {self.collect_batch}")
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        if self.calibration_episodes < 0:
+            raise ValueError(f"calibration_episodes must be >= 0, got {self.calibration_episodes}")
+        if not 0.0 < self.false_alarm_rate < 1.0:
+            raise ValueError(f"false_alarm_rate must be in (0, 1), got {self.false_alarm_rate}")
         if self.validation_episodes() >= self.nominal_episodes:
             raise ValueError(f"need more than {self.validation_episodes()} nominal episodes to hold some out, "
                              f"got {self.nominal_episodes}")
@@ -113,7 +123,8 @@ class BenchmarkConfig:
         return cells
 
     def episode_seed(self, task: str, condition: str, index: int) -> int:
-        """Env seed of episode ``index`` of ``condition`` (``"nominal-fit"``, ``"nominal"`` or a cell key)."""
+        """Env seed of episode ``index`` of ``condition`` (``"nominal-fit"``, ``"nominal-cal"``, ``"nominal"`` or a
+        cell key)."""
         return zlib.crc32(f"{self.seed}/{task}/{condition}/{index}".encode()) % (2**31)
 
     def to_json(self) -> str:

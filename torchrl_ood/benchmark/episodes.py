@@ -1,7 +1,9 @@
 """Collect the protocol's episodes once and store them, so every detector is scored on the same transitions.
 
-Per task: ``nominal_episodes`` nominal episodes to fit on (``"nominal-fit"``), ``episodes`` fully nominal test
-episodes (``"nominal"``: false alarms, nominal return) and ``episodes`` episodes of every scenario cell, each
+Per task: ``nominal_episodes`` nominal episodes to fit on (``"nominal-fit"``), ``calibration_episodes`` nominal
+episodes the calibrated alarms standardise and set their threshold on (``"nominal-cal"``, when asked for),
+``episodes`` fully nominal test episodes (``"nominal"``: false alarms, nominal return) and ``episodes`` episodes
+of every scenario cell, each
 with its own env seed (:meth:`BenchmarkConfig.episode_seed`) and, in perturbed cells, the suite's random
 injection step in ``[2, horizon)`` drawn from that seed. Episodes run with the monitored policy alone; detectors
 score the stored transitions afterwards.
@@ -31,18 +33,31 @@ from torchrl_ood.evaluation import run_episodes_batched
 from torchrl_ood.trainers.loader import policy_sha256, resolve_policy
 from torchrl_ood.transforms.perturbations import InjectionSchedule
 
-NOMINAL_FIT, NOMINAL_TEST = "nominal-fit", "nominal"
+NOMINAL_FIT, NOMINAL_CAL, NOMINAL_TEST = "nominal-fit", "nominal-cal", "nominal"
+_COUNTS = {NOMINAL_FIT: "nominal_episodes", NOMINAL_CAL: "calibration_episodes"}
 _KEEP = ("observation", "action", ("next", "observation"), ("next", "reward"), ("next", "done"),
          ("next", "ood_label"), ("collector", "traj_ids"))
 
 
 def conditions(config: BenchmarkConfig, task: str) -> list[str]:
     """Every condition of ``task`` whose episodes the run needs, nominal ones first."""
-    return [NOMINAL_FIT, NOMINAL_TEST] + [cell.key for cell in config.scenario_cells(task)]
+    calibration = [NOMINAL_CAL] if config.calibration_episodes else []
+    return [NOMINAL_FIT, *calibration, NOMINAL_TEST] + [cell.key for cell in config.scenario_cells(task)]
+
+
+def condition_episodes(config: BenchmarkConfig, condition: str) -> int:
+    """How many episodes ``condition`` has in a run of ``config``.
+
+    Example:
+        >>> config = BenchmarkConfig(tasks=["cartpole"], episodes=100, nominal_episodes=50, calibration_episodes=40)
+        >>> [condition_episodes(config, c) for c in ("nominal-fit", "nominal-cal", "nominal", "force-severe")]
+        [50, 40, 100, 100]
+    """
+    return getattr(config, _COUNTS[condition]) if condition in _COUNTS else config.episodes
 
 
 def _env_for(config: BenchmarkConfig, task: str, condition: str, seed: int):
-    if condition in (NOMINAL_FIT, NOMINAL_TEST):
+    if condition in (NOMINAL_FIT, NOMINAL_CAL, NOMINAL_TEST):
         return make_env(task, seed=seed)
     cell = {c.key: c for c in config.scenario_cells(task)}[condition]
     injection = None
@@ -58,7 +73,7 @@ def collect_episodes_for(config: BenchmarkConfig, task: str, condition: str, pol
     each with its own seed and injection schedule. Nominal episodes get an all-False ``("next", "ood_label")``, so
     every stored batch has the same keys.
     """
-    count = config.nominal_episodes if condition == NOMINAL_FIT else config.episodes
+    count = condition_episodes(config, condition)
     horizon = get_task(task).horizon
     seeds = [config.episode_seed(task, condition, index) for index in range(count)]
     runs = []

@@ -1,6 +1,7 @@
 """Benchmark results as committed data: a run's cells compacted into ``docs/data/benchmark/TASK.json``.
 
-One file per task holds the run's config and its SHA-256, the policy's SHA-256, the env seeds, the SHA-256 and the
+One file per task holds the run's config (that of its last invocation, with ``detectors`` every detector that has
+cells) and its SHA-256, the policy's SHA-256, the env seeds, the SHA-256 and the
 step count of the stored episodes of every condition, one row per (condition, detector) with every metric of the
 tables (the ROC curve thinned to ``ROC_KEEP`` points), ``runs``: each invocation's wall time per phase, load
 averages, machine and versions (``timing.jsonl`` of the run directory), and their ``provenance``. Stored episodes stay out of git: the hashes let a test recollect a cell from
@@ -89,8 +90,11 @@ def export_task(store: RunStore, task: str) -> dict:
     cells = [c for c in store.cells() if c["task"] == task]
     if not cells:
         raise ValueError(f"{store.root} has no finished cells of task {task!r}")
-    config = cells[0]["config"]
-    conditions = sorted({c["condition"] for c in cells} | {"nominal-fit"})
+    names = {c["detector"] for c in cells}
+    config = {**(store.read_json("config.json") or cells[-1]["config"]),
+              "detectors": list(dict.fromkeys(d for c in cells for d in c["config"]["detectors"] if d in names))}
+    alarms = any(c.get("kind") == "alarm" for c in cells)
+    conditions = sorted({c["condition"] for c in cells} | {"nominal-fit"} | ({"nominal-cal"} if alarms else set()))
     episodes = {}
     for condition in conditions:
         data, seeds = store.read_episodes(task, condition)

@@ -5,6 +5,12 @@
   fit), calibrates the thresholds on the held-out nominal episodes, and scores every stored condition offline,
   writing one result cell per (condition, detector). Cells already in the store are skipped; a job whose cells all
   exist fits nothing. Sequence detectors (``detector.sequential``) score each episode on its own, in time order.
+  A calibrated alarm (``spec.calibrated``: ``monitor``, ``PEDM per-step``, ``PEDM + CUSUM``) is built from the
+  fitted PEDM and the ``"nominal-cal"`` episodes, split into standardisation / threshold halves by
+  :func:`~torchrl_ood.monitor.split_calibration`; its cells (``"kind": "alarm"``) hold the alarm measurement at
+  ``config.false_alarm_rate`` per episode: the held-out false alarms of the ``"nominal"`` episodes
+  (:func:`~torchrl_ood.evaluation.false_alarm_row`) and per perturbed cell the detected share, median delay,
+  pre-onset alarms and AUROC (:func:`~torchrl_ood.evaluation.cell_row`).
 
 Jobs take the config as JSON, so they pickle cheaply to pool workers and Ray tasks, and save it in every cell.
 
@@ -32,12 +38,15 @@ from tensordict import TensorDictBase
 
 from torchrl_ood.benchmark.cell_metrics import nominal_cell_metrics, perturbed_cell_metrics
 from torchrl_ood.benchmark.config import BenchmarkConfig
-from torchrl_ood.benchmark.episodes import NOMINAL_FIT, NOMINAL_TEST, collect_condition
+from torchrl_ood.benchmark.episodes import NOMINAL_CAL, NOMINAL_FIT, NOMINAL_TEST, collect_condition
+from torchrl_ood.benchmark.export import episode_lengths
+from torchrl_ood.benchmark.panel_detectors import DetectorInputs
 from torchrl_ood.benchmark.registry import DetectorSpec, get_detector_spec
 from torchrl_ood.benchmark.store import RunStore
 from torchrl_ood.data import read_transitions
 from torchrl_ood.detectors.base import OODDetector
-from torchrl_ood.evaluation import split_episodes
+from torchrl_ood.evaluation import cell_row, false_alarm_row, split_episodes
+from torchrl_ood.monitor import split_calibration
 from torchrl_ood.thresholds import compute_threshold
 
 FIG1_CONDITIONS = ("force-severe", "action_factor-severe")
@@ -107,6 +116,26 @@ def _fig1_artifact(store: RunStore, task: str, detector: OODDetector, conditions
     })
 
 
+def _calibrated(config: BenchmarkConfig, store: RunStore, task: str, spec: DetectorSpec, fitted: OODDetector,
+                train: TensorDictBase) -> tuple[OODDetector, dict]:
+    """The calibrated alarm of ``spec`` on the stored ``"nominal-cal"`` episodes, and its cells' header fields."""
+    if not config.calibration_episodes or not store.has_episodes(task, NOMINAL_CAL):
+        raise ValueError(f"{spec.name} is a calibrated alarm: it needs nominal calibration episodes "
+                         "(calibration_episodes, --calibration-episodes; 40 for a 5 % budget)")
+    calibration, _ = store.read_episodes(task, NOMINAL_CAL)
+    stored = len(episode_lengths(calibration))
+    if stored != config.calibration_episodes:
+        raise ValueError(f"{store.root} holds {stored} nominal-cal episodes of {task}, the config asks for "
+                         f"{config.calibration_episodes}; use the stored count or another --out")
+    started = time.perf_counter()
+    rate = config.false_alarm_rate
+    inputs = DetectorInputs(fitted, train, calibration, *split_calibration(calibration, rate, seed=config.seed),
+                            rate, config.seed)
+    detector = spec.calibrated(inputs)
+    return detector, {"kind": "alarm", "false_alarm_rate": rate, "calibration": detector.calibration_,
+                      "calibrate_s": time.perf_counter() - started}
+
+
 def _describe(config: BenchmarkConfig, task: str, condition: str) -> dict:
     cell = {c.key: c for c in config.scenario_cells(task)}.get(condition)
     if cell is None:
@@ -138,20 +167,27 @@ def fit_score_job(config_json: str, root: str, task: str, fit_key: str) -> dict:
     for spec in specs:
         if not todo[spec.name]:
             continue
-        scorer = spec.scorer(fitted)
-        thresholds = _thresholds(config, scorer.score(validation))
-        header = {"task": task, "detector": spec.name, "fit_key": fit_key, "params": scorer.get_params(),
-                  "fit_s": fit_s, "thresholds": thresholds, "config": json.loads(config_json)}
+        header = {"task": task, "detector": spec.name, "fit_key": fit_key, "fit_s": fit_s,
+                  "config": json.loads(config_json)}
+        if spec.calibrated is not None:
+            scorer, alarm = _calibrated(config, store, task, spec, fitted, train)
+            header.update(params=scorer.get_params(), **alarm)
+        else:
+            scorer = spec.scorer(fitted)
+            thresholds = _thresholds(config, scorer.score(validation))
+            header.update(params=scorer.get_params(), thresholds=thresholds)
         for condition in todo[spec.name]:
             data, seeds = store.read_episodes(task, condition)
             started = time.perf_counter()
-            scores = _split_scores(scorer, data)
-            score_s = time.perf_counter() - started
-            if condition == NOMINAL_TEST:
-                result = nominal_cell_metrics(scores, _returns(data), thresholds)
+            if spec.calibrated is not None:
+                result = (false_alarm_row if condition == NOMINAL_TEST else cell_row)(scorer, data)
+            elif condition == NOMINAL_TEST:
+                result = nominal_cell_metrics(_split_scores(scorer, data), _returns(data), thresholds)
             else:
                 labels = _per_episode(data, ("next", "ood_label"))
-                result = perturbed_cell_metrics(scores, labels, _returns(data), thresholds, nominal_return)
+                result = perturbed_cell_metrics(_split_scores(scorer, data), labels, _returns(data), thresholds,
+                                                nominal_return)
+            score_s = time.perf_counter() - started
             store.write_cell(task, spec.name, condition,
                              {**header, **_describe(config, task, condition), "seeds": seeds, "score_s": score_s,
                               "policy_sha256": store.read_json(f"episodes/{task}/{condition}.policy.json")["sha256"],

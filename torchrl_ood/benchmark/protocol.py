@@ -31,6 +31,8 @@ from torchrl_ood.benchmark.registry import get_detector_spec
 from torchrl_ood.benchmark.runner import run_jobs
 from torchrl_ood.benchmark.store import RunStore
 from torchrl_ood.benchmark.tables import all_tables
+from torchrl_ood.detectors.episode_calibration import required_episodes
+from torchrl_ood.monitor import MIN_STANDARDISATION_EPISODES
 from torchrl_ood.provenance import provenance
 
 #: config fields the stored episodes, fits and thresholds depend on: a rerun in the same directory must keep them
@@ -79,10 +81,23 @@ def write_reports(root: str | Path) -> dict:
     return {"tables": tables, "plots": plots}
 
 
+def check_calibration(config: BenchmarkConfig) -> None:
+    """Raise ``ValueError``, before anything runs, if a calibrated alarm is asked for without enough
+    ``calibration_episodes`` for the config's per-episode false-alarm rate."""
+    alarms = [name for name in config.detectors if get_detector_spec(name).calibrated is not None]
+    needed = required_episodes(config.false_alarm_rate) + MIN_STANDARDISATION_EPISODES
+    if alarms and config.calibration_episodes < needed:
+        raise ValueError(f"the calibrated alarms {', '.join(alarms)} need at least {needed} nominal calibration "
+                         f"episodes at a "
+                         f"false-alarm rate of {config.false_alarm_rate:g} per episode "
+                         f"(--calibration-episodes), got {config.calibration_episodes}")
+
+
 def run_benchmark(config: BenchmarkConfig, out: str | Path, workers: int = 1, ray_address: str | None = None,
                   progress: bool = True) -> dict:
     """Run (or resume) the benchmark into ``out``; returns cells computed, wall times and the report paths."""
     fit_keys = list(dict.fromkeys(get_detector_spec(name).fit_key for name in config.detectors))  # names checked
+    check_calibration(config)
     store = RunStore(out)
     check_compatible(store, config)
     check_policies(store, config)

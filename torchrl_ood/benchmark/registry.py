@@ -5,6 +5,11 @@ Variants that differ only in how a fitted model turns predictions into a score (
 own ``score_params`` set on a copy. Any detector with the :class:`~torchrl_ood.detectors.base.OODDetector`
 contract joins with :func:`register_detector`; the baselines' ``BASELINES`` dict is picked up when present.
 
+The calibrated alarms ``monitor``, ``PEDM per-step`` and ``PEDM + CUSUM`` (``calibrated`` entries) share PEDM's fit
+and are built from it and the run's ``"nominal-cal"`` episodes exactly as the generalisation panel builds them
+(:mod:`torchrl_ood.benchmark.panel_detectors`); their cells hold the alarm measurement at the run's per-episode
+budget instead of the paper's metrics (see :mod:`torchrl_ood.benchmark.jobs`).
+
 Example:
     >>> from torchrl_ood.benchmark.registry import get_detector_spec
     >>> spec = get_detector_spec("PEDM-pdf")
@@ -18,6 +23,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 from torchrl_ood.benchmark.config import BenchmarkConfig
+from torchrl_ood.benchmark.panel_detectors import DetectorInputs, get_panel_detector
 from torchrl_ood.detectors import BASELINES
 from torchrl_ood.detectors.base import OODDetector
 from torchrl_ood.detectors.pedm import PEDM
@@ -37,6 +43,8 @@ class DetectorSpec:
             config's overrides (``config.pedm`` for PEDM, ``config.params[name]`` for any entry).
         fit_key: entries with the same key share one fitted model per task.
         score_params: attributes set on a copy of the fitted model before scoring.
+        calibrated: for a calibrated alarm, ``calibrated(inputs)`` turns the fitted model and the calibration
+            episodes (:class:`~torchrl_ood.benchmark.panel_detectors.DetectorInputs`) into the detector scored.
 
     Example:
         >>> DetectorSpec("MINE", lambda task, config: PEDM(seed=config.seed)).fit_key
@@ -47,6 +55,7 @@ class DetectorSpec:
     factory: Factory
     fit_key: str = ""
     score_params: dict = field(default_factory=dict)
+    calibrated: Callable[[DetectorInputs], OODDetector] | None = None
 
     def __post_init__(self):
         if not self.fit_key:
@@ -103,6 +112,15 @@ def _register_pedm() -> None:
     register_detector("PEDM-ensdet", _pedm_factory("PEDM-ensdet", probabilistic=False))
 
 
+#: the calibrated alarms: benchmark columns that need ``calibration_episodes`` (see the module docstring)
+ALARMS = ("monitor", "PEDM per-step", "PEDM + CUSUM")
+
+
+def _register_alarms() -> None:
+    for name in ALARMS:
+        _REGISTRY[name] = DetectorSpec(name, _pedm_factory("PEDM"), "PEDM", calibrated=get_panel_detector(name))
+
+
 def _baseline_factory(name: str, make) -> Factory:
     def build(task: str, config: BenchmarkConfig) -> OODDetector:
         seeded = {"seed": config.seed} if "seed" in make().get_params() else {}
@@ -131,4 +149,5 @@ def registered_detectors() -> list[str]:
 
 
 _register_pedm()
+_register_alarms()
 _register_baselines()

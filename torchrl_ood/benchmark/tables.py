@@ -1,5 +1,7 @@
 """Tables shaped like the paper's (1, 2: AUROC per severity; 3: sensor noise; 4: scoring; 5: F1 per threshold
-rule; 7: per disturbance), with the paper's values beside ours, plus an alarm table; CSV and Markdown.
+rule; 7: per disturbance), with the paper's values beside ours, plus an alarm table; CSV and Markdown. Cells of
+the calibrated alarms (``"kind": "alarm"``) have their own table (:func:`calibrated_alarm_table`); the paper's
+tables leave them out.
 
 Averages are means over the run's scenarios (the paper averages its five disturbances, action offset included);
 ``—`` marks a value the paper (or the run) does not have.
@@ -23,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from torchrl_ood.benchmark import paper
+from torchrl_ood.benchmark.registry import ALARMS
 from torchrl_ood.envs.scenarios import SEMANTIC_SCENARIOS, SENSOR_SCENARIOS
 
 SCORING_ROWS = (("PEDM-var", "PEDM-var"), ("PEDM-pdf", "PEDM-pdf"), ("PEDM-cdf", "PEDM-cdf"), ("PEDM", "PEDM-samp."))
@@ -181,6 +184,43 @@ def alarm_table(cells: list[dict], rule: str = "max") -> Table:
     return Table(f"Alarms at the '{rule}' threshold (severe scenarios averaged; delay in steps)", header, rows)
 
 
+def _alarm_entry(cell: dict | None) -> str:
+    if cell is None:
+        return "—"
+    if "false_alarms" in cell:
+        low, high = cell["ci"]
+        return f"{cell['false_alarms']}/{cell['episodes']} ({100 * low:.0f}–{100 * high:.0f} %)"
+    if cell["detected"] is None:
+        return "—"
+    delay = "—" if cell["median_delay"] is None else f"{cell['median_delay']:.0f}"
+    return f"{100 * cell['detected']:.0f} % · {delay} · {cell['auroc']:.2f}"
+
+
+def calibrated_alarm_table(cells: list[dict]) -> Table:
+    """The calibrated alarms per (task, scenario, severity): detected share · median delay · AUROC, and the
+    held-out nominal false alarms (with their 95 % interval) in each task's ``nominal`` row.
+
+    Example:
+        >>> cells = [dict(kind="alarm", task="t", detector="monitor", scenario="force", severity="severe",
+        ...               detected=0.95, median_delay=3.0, pre_onset=0.0, auroc=0.99, episodes=20),
+        ...          dict(kind="alarm", task="t", detector="monitor", scenario="nominal", severity=None,
+        ...               false_alarms=2, episodes=40, ci=[0.006, 0.169])]
+        >>> calibrated_alarm_table(cells).rows
+        [['t', 'nominal', '—', '2/40 (1–17 %)'], ['t', 'force', 'severe', '95 % · 3 · 0.99']]
+    """
+    alarms = [c for c in cells if c.get("kind") == "alarm" and c.get("magnitude") is None]  # Fig. 4's sweep apart
+    found = {c["detector"] for c in alarms}
+    detectors = [d for d in ALARMS if d in found] + sorted(found - set(ALARMS))
+    order = {name: i for i, name in enumerate(("nominal",) + SEMANTIC_SCENARIOS + SENSOR_SCENARIOS)}
+    index = {(c["task"], c["scenario"], c["severity"], c["detector"]): c for c in alarms}
+    keys = sorted({k[:3] for k in index}, key=lambda k: (k[0], k[1] != "nominal", k[2] or "", order.get(k[1], 99)))
+    rows = [[t, s, v or "—"] + [_alarm_entry(index.get((t, s, v, d))) for d in detectors] for t, s, v in keys]
+    rate = alarms[0]["false_alarm_rate"] if alarms and "false_alarm_rate" in alarms[0] else None
+    budget = "" if rate is None else f" at {100 * rate:g} % per episode"
+    return Table(f"Calibrated alarms{budget}: detected share · median delay (steps) · AUROC; nominal rows: "
+                 "held-out episodes with a false alarm", ["task", "scenario", "severity", *detectors], rows)
+
+
 def disturbance_table(cells: list[dict]) -> Table:
     """Table 7 shape: every (task, scenario, severity, detector) with AUROC / AP / FPR95, the paper's beside."""
     header = ["task", "scenario", "severity", "magnitude", "detector", "AUROC", "AUROC (paper)", "AP", "AP (paper)",
@@ -203,7 +243,8 @@ def disturbance_table(cells: list[dict]) -> Table:
 
 def all_tables(cells: list[dict]) -> dict[str, Table]:
     """Every table the run's cells support, by file stem."""
-    tables = {}
+    tables, alarms = {}, [c for c in cells if c.get("kind") == "alarm"]
+    cells = [c for c in cells if c.get("kind") != "alarm"]
     for severity, stem in (("minor", "table1_minor"), ("severe", "table2_severe")):
         if _select(cells, severity=severity, scenarios=SEMANTIC_SCENARIOS):
             tables[stem] = auroc_table(cells, severity)
@@ -214,4 +255,6 @@ def all_tables(cells: list[dict]) -> dict[str, Table]:
         tables["table5_f1"] = f1_table(cells)
     tables["alarms"] = alarm_table(cells)
     tables["table7_per_disturbance"] = disturbance_table(cells)
+    if alarms:
+        tables["calibrated_alarms"] = calibrated_alarm_table(alarms)
     return tables
