@@ -82,6 +82,39 @@ def test_added_detector_reuses_the_shared_fit(tiny_run):
     assert summary["cells_computed"] == 4 and model.stat().st_mtime_ns == stamp
 
 
+ALARMS = ["monitor", "PEDM per-step", "PEDM + CUSUM"]
+
+
+def test_calibrated_alarms_are_refused_before_anything_runs_without_calibration_episodes(tmp_path):
+    """Catches: a missing check_calibration, which lets a run collect every episode before the job fails."""
+    with pytest.raises(ValueError, match="need at least 9 nominal calibration episodes"):
+        run_benchmark(tiny(detectors=ALARMS, calibration_episodes=8, false_alarm_rate=0.2), tmp_path, progress=False)
+    assert not any(tmp_path.iterdir())
+
+
+def test_calibrated_alarms_join_a_stored_run_on_its_fit_with_their_own_table(tiny_run, tmp_path):
+    """Catches: alarm cells mixed into the paper's tables (all_tables' filter), an alarm refitting PEDM, a nominal
+    cell without its held-out false alarms, and stored calibration episodes of another count used silently."""
+    out = tmp_path / "copy"
+    shutil.copytree(tiny_run[0], out)
+    model = RunStore(out).model_path("dm-cartpole", "PEDM")
+    stamp = model.stat().st_mtime_ns
+    config = tiny(detectors=ALARMS, calibration_episodes=9, false_alarm_rate=0.2)
+    summary = run_benchmark(config, out, progress=False)
+    assert summary["cells_computed"] == 3 * 4 and model.stat().st_mtime_ns == stamp
+    cells = [c for c in RunStore(out).cells() if c["detector"] in ALARMS]
+    assert {c["kind"] for c in cells} == {"alarm"} and all(c["false_alarm_rate"] == 0.2 for c in cells)
+    nominal = [c for c in cells if c["condition"] == "nominal"]
+    assert all(c["episodes"] == 2 and 0 <= c["false_alarms"] <= 2 for c in nominal)
+    assert all(0 <= c["detected"] + c["pre_onset"] <= 1 for c in cells if c["condition"] != "nominal")
+    tables = summary["tables"]
+    assert tables["calibrated_alarms"].header == ["task", "scenario", "severity", *ALARMS]
+    assert all(row[0] not in ALARMS for row in tables["table2_severe"].rows)
+    with pytest.raises(ValueError, match="holds 9 nominal-cal episodes"):
+        shutil.rmtree(out / "cells" / "dm-cartpole" / "monitor")
+        run_benchmark(tiny(detectors=ALARMS, calibration_episodes=10, false_alarm_rate=0.2), out, progress=False)
+
+
 def test_changed_protocol_is_refused(tiny_run):
     with pytest.raises(ValueError, match="episodes"):
         run_benchmark(tiny(episodes=3), tiny_run[0], progress=False)
