@@ -3,6 +3,7 @@
 Example:
     $ torchrl-ood benchmark --tasks cartpole --episodes 10 --nominal-episodes 20 --workers 2 --out runs/bench
     $ torchrl-ood benchmark --config runs/bench/config.json --out runs/bench-again   # reproduce a run
+    $ torchrl-ood benchmark --out runs/bench --visibility 5                            # the oracle per cell
     $ torchrl-ood benchmark --out runs/bench --export docs/data                        # commit its results
 """
 from __future__ import annotations
@@ -17,6 +18,8 @@ import torch
 from torchrl_ood.benchmark.config import DEFAULT_DETECTORS, BenchmarkConfig
 from torchrl_ood.benchmark.export import export_run
 from torchrl_ood.benchmark.protocol import run_benchmark, write_reports
+from torchrl_ood.benchmark.store import RunStore
+from torchrl_ood.benchmark.visibility import run_visibility
 from torchrl_ood.envs.scenarios import SEMANTIC_SCENARIOS, SENSOR_SCENARIOS, SEVERITIES
 from torchrl_ood.trainers import shipped_tasks
 
@@ -44,6 +47,12 @@ def _cli(args) -> int:
     if args.export:
         for path in export_run(args.out, args.export):
             print(f"wrote {path}")
+        return 0
+    if args.visibility:
+        tasks = args.tasks or RunStore(args.out).read_json("config.json")["tasks"]
+        for task in tasks:
+            record = run_visibility(args.out, task, args.visibility, verbose=not args.no_progress)
+            print(f"{task}: visibility of {len(record['conditions'])} conditions in {args.out}/visibility/{task}.json")
         return 0
     if args.report_only:
         reports = write_reports(args.out)
@@ -108,6 +117,9 @@ def register_cli(subparsers) -> None:
     p.add_argument("--out", default="runs/benchmark")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--report-only", action="store_true", help="rebuild tables and plots from --out and exit")
+    p.add_argument("--visibility", metavar="EPISODES", type=int, default=0,
+                   help="run the visibility oracle on the first EPISODES episodes of every scenario cell of --out "
+                        "(--tasks, default the run's) and exit; --export then adds it to the records")
     p.add_argument("--export", metavar="DATA_DIR", default=None,
                    help="write the finished cells of --out as DATA_DIR/benchmark/TASK.json (committed result data) "
                         "and exit")

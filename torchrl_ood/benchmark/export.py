@@ -3,7 +3,8 @@
 One file per task holds the run's config (that of its last invocation, with ``detectors`` every detector that has
 cells) and its SHA-256, the policy's SHA-256, the env seeds, the SHA-256 and the
 step count of the stored episodes of every condition, one row per (condition, detector) with every metric of the
-tables (the ROC curve thinned to ``ROC_KEEP`` points), ``runs``: each invocation's wall time per phase, load
+tables (the ROC curve thinned to ``ROC_KEEP`` points) and, where the run has them, the visibility oracle's rows
+(:mod:`torchrl_ood.benchmark.visibility`), ``runs``: each invocation's wall time per phase, load
 averages, machine and versions (``timing.jsonl`` of the run directory), and their ``provenance``. Stored episodes stay out of git: the hashes let a test recollect a cell from
 its seeds and check it (``tests/test_benchmark_data.py``). The results pages render from these files
 (:mod:`torchrl_ood.benchmark.report`).
@@ -23,6 +24,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from torchrl_ood.benchmark.store import RunStore
+from torchrl_ood.benchmark.visibility import visibility_rows
 
 ROC_KEEP = 21
 _DROP = ("config", "seeds", "policy_sha256", "params", "fit_key")
@@ -105,7 +107,7 @@ def export_task(store: RunStore, task: str) -> dict:
         "config_sha256": hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest(),
         "policy_sha256": cells[0]["policy_sha256"],
         "episodes": episodes,
-        "rows": [compact_row(c) for c in cells],
+        "rows": [compact_row(c) for c in cells] + visibility_rows(store, task),
         "runs": store.runs(),
         "provenance": run_provenance(store.runs()),
     }

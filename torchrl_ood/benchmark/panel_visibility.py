@@ -47,7 +47,7 @@ UNIT = "the (env, policy)'s PEDM residual std per observation dimension on its h
 RULE = (f"a cell is visible when its visibility (median over its first N episodes of the share of post-onset steps "
         f"whose effect, max over dimensions of |effect_d| / sigma_d, exceeds 1) is at least {VISIBLE}")
 
-__all__ = ["EPISODES", "VISIBLE", "RULE", "pair_visibility", "visibility_rows"]
+__all__ = ["EPISODES", "VISIBLE", "RULE", "pair_visibility", "visibility_rows", "visibility_summary"]
 
 
 def _finite(value: float) -> float | None:
@@ -64,6 +64,11 @@ def _cell(pair: _Pair, fault: str, seeds: list[int], obs_std: list[float], sprea
         with torch.no_grad():
             runs.append(oracle_rollout(perturbed, policy, pair.steps, nominal=copy))
         perturbed.reset()  # restores the nominal model before the next episode's fault binds to it
+    return visibility_summary(runs, spread, seeds)
+
+
+def visibility_summary(runs: list, spread: torch.Tensor, seeds: list[int]) -> dict:
+    """A cell's stored oracle record from its episodes' :class:`~torchrl_ood.oracle.OracleRollout` and seeds."""
     summary = scenario_visibility(runs, spread, REDUCE)
     return {"visibility": _finite(summary["visibility"]), "scaled_effect": _finite(summary["scaled_effect"]),
             "pre_onset_max": _finite(summary["pre_onset_max"]), "seeds": seeds,

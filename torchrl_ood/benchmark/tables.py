@@ -1,7 +1,7 @@
 """Tables shaped like the paper's (1, 2: AUROC per severity; 3: sensor noise; 4: scoring; 5: F1 per threshold
 rule; 7: per disturbance), with the paper's values beside ours, plus an alarm table; CSV and Markdown. Cells of
-the calibrated alarms (``"kind": "alarm"``) have their own table (:func:`calibrated_alarm_table`); the paper's
-tables leave them out.
+the calibrated alarms (``"kind": "alarm"``) have their own table (:func:`calibrated_alarm_table`), with the
+visibility oracle's rows (``"kind": "visibility"``) beside them; the paper's tables leave both out.
 
 Averages are means over the run's scenarios (the paper averages its five disturbances, action offset included);
 ``—`` marks a value the paper (or the run) does not have.
@@ -198,7 +198,9 @@ def _alarm_entry(cell: dict | None) -> str:
 
 def calibrated_alarm_table(cells: list[dict]) -> Table:
     """The calibrated alarms per (task, scenario, severity): detected share · median delay · AUROC, and the
-    held-out nominal false alarms (with their 95 % interval) in each task's ``nominal`` row.
+    held-out nominal false alarms (with their 95 % interval) in each task's ``nominal`` row; where the cells hold
+    the visibility oracle's rows, a first column with the cell's visibility (median share of post-onset steps the
+    fault changes by more than the model's nominal residual spread) and its median scaled effect.
 
     Example:
         >>> cells = [dict(kind="alarm", task="t", detector="monitor", scenario="force", severity="severe",
@@ -207,18 +209,34 @@ def calibrated_alarm_table(cells: list[dict]) -> Table:
         ...               false_alarms=2, episodes=40, ci=[0.006, 0.169])]
         >>> calibrated_alarm_table(cells).rows
         [['t', 'nominal', '—', '2/40 (1–17 %)'], ['t', 'force', 'severe', '95 % · 3 · 0.99']]
+        >>> oracle = dict(kind="visibility", task="t", scenario="force", severity="severe", visibility=0.8,
+        ...               scaled_effect=2.34)
+        >>> calibrated_alarm_table(cells + [oracle]).rows[1]
+        ['t', 'force', 'severe', '80 % · 2.3', '95 % · 3 · 0.99']
     """
     alarms = [c for c in cells if c.get("kind") == "alarm" and c.get("magnitude") is None]  # Fig. 4's sweep apart
+    oracle = {(c["task"], c["scenario"], c["severity"]): c for c in cells if c.get("kind") == "visibility"}
     found = {c["detector"] for c in alarms}
     detectors = [d for d in ALARMS if d in found] + sorted(found - set(ALARMS))
     order = {name: i for i, name in enumerate(("nominal",) + SEMANTIC_SCENARIOS + SENSOR_SCENARIOS)}
     index = {(c["task"], c["scenario"], c["severity"], c["detector"]): c for c in alarms}
     keys = sorted({k[:3] for k in index}, key=lambda k: (k[0], k[1] != "nominal", k[2] or "", order.get(k[1], 99)))
-    rows = [[t, s, v or "—"] + [_alarm_entry(index.get((t, s, v, d))) for d in detectors] for t, s, v in keys]
+    seen = [_visibility_entry(oracle.get(k), k[1]) for k in keys] if oracle else []
+    rows = [[t, s, v or "—", *seen[i:i + 1]] + [_alarm_entry(index.get((t, s, v, d))) for d in detectors]
+            for i, (t, s, v) in enumerate(keys)]
     rate = alarms[0]["false_alarm_rate"] if alarms and "false_alarm_rate" in alarms[0] else None
     budget = "" if rate is None else f" at {100 * rate:g} % per episode"
+    header = ["task", "scenario", "severity", *(["visibility · effect"] if oracle else []), *detectors]
     return Table(f"Calibrated alarms{budget}: detected share · median delay (steps) · AUROC; nominal rows: "
-                 "held-out episodes with a false alarm", ["task", "scenario", "severity", *detectors], rows)
+                 "held-out episodes with a false alarm", header, rows)
+
+
+def _visibility_entry(row: dict | None, scenario: str) -> str:
+    if scenario == "nominal":
+        return ""
+    if row is None or row["visibility"] is None:
+        return "—"
+    return f"{100 * row['visibility']:.0f} % · {row['scaled_effect']:.1f}"
 
 
 def disturbance_table(cells: list[dict]) -> Table:
@@ -243,8 +261,8 @@ def disturbance_table(cells: list[dict]) -> Table:
 
 def all_tables(cells: list[dict]) -> dict[str, Table]:
     """Every table the run's cells support, by file stem."""
-    tables, alarms = {}, [c for c in cells if c.get("kind") == "alarm"]
-    cells = [c for c in cells if c.get("kind") != "alarm"]
+    tables, alarms = {}, [c for c in cells if c.get("kind") in ("alarm", "visibility")]
+    cells = [c for c in cells if "kind" not in c]
     for severity, stem in (("minor", "table1_minor"), ("severe", "table2_severe")):
         if _select(cells, severity=severity, scenarios=SEMANTIC_SCENARIOS):
             tables[stem] = auroc_table(cells, severity)
@@ -255,6 +273,6 @@ def all_tables(cells: list[dict]) -> dict[str, Table]:
         tables["table5_f1"] = f1_table(cells)
     tables["alarms"] = alarm_table(cells)
     tables["table7_per_disturbance"] = disturbance_table(cells)
-    if alarms:
+    if any(c["kind"] == "alarm" for c in alarms):
         tables["calibrated_alarms"] = calibrated_alarm_table(alarms)
     return tables
