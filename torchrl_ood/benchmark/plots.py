@@ -92,8 +92,10 @@ def magnitude_figure(cells: list[dict], task: str, path) -> Path:
 
 
 def all_plots(cells: list[dict], artifacts: dict[str, dict], out_dir) -> list[Path]:
-    """Every figure the run supports, written to ``out_dir`` as ``figN-TASK.png``."""
+    """Every figure the run supports, written to ``out_dir`` as ``figN-TASK.png`` (the paper's detectors: cells of
+    the calibrated alarms left out)."""
     out_dir = Path(out_dir)
+    cells = [c for c in cells if "kind" not in c]
     paths = [particle_figure(a, out_dir / f"fig1-{a['task']}.png") for a in artifacts.values()]
     for task in dict.fromkeys(c["task"] for c in cells):
         own = [c for c in cells if c["task"] == task]
