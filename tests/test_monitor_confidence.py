@@ -138,9 +138,10 @@ def test_fit_monitor_with_confidence_fits_flags_a_weaker_actuator_and_round_trip
     assert (calibration["episodes"], calibration["standardisation_episodes"]) == (45, 15)
     assert calibration["false_alarm_rate"] == 0.0  # rank 45 of 45: the largest maximum
     faulty = linear_episodes(20, seed=5, gain=0.3)
-    # the largest of 45 nominal maxima is a strict threshold: 45 % of these weak-actuator episodes flagged (80 % with
-    # the 5 statistics of one EWMA weight 0.05, whose maximum spreads less); a threshold lost in the file is 0 %
-    assert monitor.predict(faulty).any(-1).float().mean() >= 0.3
+    # the largest of 45 nominal maxima is a strict threshold: 25 % of these weak-actuator episodes flagged (45 % before
+    # the laws of the maxima were cross-fitted on 2 x 7-8 of the 15 standardisation episodes); a threshold lost in
+    # the file is 0 %
+    assert monitor.predict(faulty).any(-1).float().mean() >= 0.2
     monitor.save(tmp_path / "monitor.safetensors")
     loaded = OODDetector.load(tmp_path / "monitor.safetensors")
     assert (loaded.threshold_, loaded.calibration_) == (monitor.threshold_, monitor.calibration_)

@@ -126,18 +126,20 @@ def render_design_choice(data: dict) -> str:
 
     Example:
         >>> row = dict(detector="v2 all", options={}, cells=2, mean_detected=0.75, below_half=1, median_delay=2.0,
-        ...            false_alarms=[1, 40])
+        ...            false_alarms=[1, 40], worst_pair=["pusher/random-0", 1, 20])
         >>> render_design_choice({"rows": [row], "default": "v2 all", "config": {"pairs": 3}}).splitlines()[2]
-        '| **v2 all** (the default) | – | 2 | 75 % | 1 | 2 | 1/40 (0–13 %) |'
+        '| **v2 all** (the default) | – | 2 | 75 % | 1 | 2 | 1/40 (0–13 %) | 1/20 (pusher/random-0) |'
     """
-    lines = ["| detector | options | cells | mean detected | cells below 50 % | median delay | held-out false alarms |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| detector | options | cells | mean detected | cells below 50 % | median delay | held-out false alarms "
+             "| worst pair |", "|---|---|---|---|---|---|---|---|"]
     for row in data["rows"]:
         name = f"**{row['detector']}** (the default)" if row["detector"] == data["default"] else row["detector"]
         options = ", ".join(f"{k}={'+'.join(str(x) for x in v)}" for k, v in row["options"].items()) or "–"
         k, n = row["false_alarms"]
         lo, hi = clopper_pearson(k, n)
         delay = "–" if row["median_delay"] is None else f"{row['median_delay']:g}"
+        pair, worst, episodes = row["worst_pair"]
         lines.append(f"| {name} | {options} | {row['cells']} | {100 * row['mean_detected']:.0f} % | "
-                     f"{row['below_half']} | {delay} | {k}/{n} ({100 * lo:.0f}–{100 * hi:.0f} %) |")
+                     f"{row['below_half']} | {delay} | {k}/{n} ({100 * lo:.0f}–{100 * hi:.0f} %) | "
+                     f"{worst}/{episodes} ({pair}) |")
     return "\n".join(lines) + f"\n\n{data['config']['pairs']} (env, policy) pairs of the design half."

@@ -32,7 +32,12 @@ residual cannot set a slow statistic's level):
 
 **One false-alarm budget for all of them.** Each statistic is put on the scale of its own nominal *episode
 maxima*: a Gumbel law (the law of a maximum) fitted by its moments to the per-episode maxima of log(1 + x) on the
-standardisation episodes (the logarithm, because nominal residuals are heavy-tailed: the maximum of a heavy-tailed
+standardisation episodes, **cross-fitted**: the episodes are split in two halves, each half's maxima are taken
+under the whitening, spreads and MEWMA precisions estimated on the other half, and the law is fitted to both
+halves' maxima (then everything else is estimated on all the episodes). In-sample maxima are too small for the
+statistics with many estimated parameters — the slow MEWMA's precision, a D x D matrix from strongly
+autocorrelated rows, fits its own episodes — so an in-sample law put them at the top of every new episode's
+maximum and let one heavy-tailed statistic take the threshold (the logarithm, because nominal residuals are heavy-tailed: the maximum of a heavy-tailed
 statistic is Gumbel on a log scale, and the moments — which the largest maxima drive — give a statistic whose
 nominal maxima spread widely a wide law, not a narrow one that an unlucky episode would exceed by many units), and
 the statistic reported in that law's reduced units (log(1 + x) - location) / scale. A nominal episode's maximum then has about the same law for every statistic, so
@@ -331,26 +336,43 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
         data, finite = self._finite_inputs(data)
         if finite is not None:
             raise ValueError(f"{int((~finite).sum())} nominal transitions hold NaN/Inf: standardise on finite data")
+        episode, step = episode_steps(data.episode)
+        if int(episode.max()) < 1:
+            raise ValueError("need at least 2 nominal episodes to standardise the residuals: the laws of the "
+                             "statistics' episode maxima are fitted on episodes the whitening was not estimated on")
         with torch.no_grad():
             parts = [self._residuals(data.select(slice(i, i + _CHUNK))) for i in range(0, len(data), _CHUNK)]
         w, directions = (torch.cat(p) for p in zip(*parts))
         if not torch.isfinite(w).all():
             raise ValueError("the base PEDM cannot judge some nominal transitions (non-finite prediction, or an "
                              f"input more than {MAX_INPUT_Z:g} training standard deviations out)")
+        maxima = []
+        for fold in (0, 1):  # cross-fitting: each half's maxima under the statistics estimated on the other half
+            inside = episode % 2 == fold
+            self._standardise(w[inside], directions[inside], *episode_steps(episode[inside]))
+            maxima.append(self._episode_statistic_maxima(w[~inside], directions[~inside],
+                                                         *episode_steps(episode[~inside])))
+        self._standardise(w, directions, episode, step)
+        self.gumbel_ = _gumbel_fit(torch.cat(maxima))
+
+    def _standardise(self, w: torch.Tensor, directions: torch.Tensor, episode: torch.Tensor,
+                     step: torch.Tensor) -> None:
+        """Whitening, the scalars' means and EWMA spreads, and the MEWMA precisions, estimated on nominal rows."""
         self.residual_mean_ = w.mean(0)
         self.residual_cholesky_ = torch.linalg.cholesky(_shrunk_covariance(w))
-        episode, step = episode_steps(data.episode)
         self.scalar_mean_ = None
         self.scalar_mean_ = self._whiten(w, directions)[:, :_R].double().mean(0)
-        states = self._run(self._whiten(w, directions).cpu(), episode, step)
-        smoothed = states[..., 1:].double()  # [N, F, A]
+        smoothed = self._run(self._whiten(w, directions).cpu(), episode, step)[..., 1:].double()  # [N, F, A]
         self.scalar_scale_ = smoothed[:, :_R].square().mean(0).sqrt().clamp_min(_TINY).float()
         self.mewma_precision_ = torch.stack([torch.linalg.inv(_shrunk_covariance(smoothed[:, _R:, a], centred=False))
                                              for a in range(len(self.smoothing))]).float()
-        stats = self._raw_statistics(states)
-        maxima = torch.full((int(episode.max()) + 1, stats.shape[1]), -math.inf).scatter_reduce_(
+
+    def _episode_statistic_maxima(self, w: torch.Tensor, directions: torch.Tensor, episode: torch.Tensor,
+                                  step: torch.Tensor) -> torch.Tensor:
+        """Each episode's maximum of every raw statistic [E, S] under the current standardisation."""
+        stats = self._raw_statistics(self._run(self._whiten(w, directions).cpu(), episode, step))
+        return torch.full((int(episode.max()) + 1, stats.shape[1]), -math.inf).scatter_reduce_(
             0, episode.unsqueeze(-1).expand_as(stats), stats, "amax")
-        self.gumbel_ = _gumbel_fit(maxima)
 
     # ----------------------------------------------------------------------------------------- scoring
     def _safe_score(self, data: Transitions) -> torch.Tensor:

@@ -8,6 +8,11 @@ for the faults of HALF (``design``: the only half candidates are chosen on), and
 detector: mean detected share over the (env, policy, fault) cells, the cells below 0.5, the median delay and the
 held-out false alarms. ``--export FILE`` writes the summaries as a docs data file (docs/data/alarm-design.json,
 rendered into docs/design.md by ``torchrl-ood docs-pages``). The chosen configuration is ``fit_monitor``'s default.
+
+The ``v2`` rows were measured at main d8ff838, before the laws of the episode maxima were cross-fitted (their
+stored results are reused; in a fresh RUN_DIR they would be measured with cross-fitted laws); ``v3 crossfit`` is
+the v2 default with cross-fitted laws, the default since. ``worst_pair`` is the largest share of held-out nominal
+episodes with a false alarm of any one (env, policy): what the cross-fitting was chosen on.
 """
 import datetime
 import json
@@ -36,8 +41,9 @@ CANDIDATES = {
     "v2 no mewma 0.2+0.03": dict(statistics=("step", "magnitude", "motion", "action"), smoothing=(0.2, 0.03)),
     "v2 no motion 0.2+0.03": dict(statistics=("step", "magnitude", "action", "mewma"), smoothing=(0.2, 0.03)),
     "v2 no step 0.2+0.03": dict(statistics=("magnitude", "motion", "action", "mewma"), smoothing=(0.2, 0.03)),
+    "v3 crossfit 0.2+0.03": dict(smoothing=(0.2, 0.03)),
 }
-DEFAULT = "v2 all 0.2+0.03"  # fit_monitor's default since the redesign: the statistics and smoothing it defaults to
+DEFAULT = "v3 crossfit 0.2+0.03"  # fit_monitor's default: the statistics and smoothing it defaults to
 for name, options in CANDIDATES.items():
     register_panel_detector(name, lambda i, o=options: fit_monitor(None, i.calibration, i.rate, base=i.pedm,
                                                                    seed=i.seed, **o))
@@ -49,9 +55,11 @@ def summary(rows: list[dict], half: str) -> dict:
     detected = [r["detected"] for r in faults]
     delays = [r["median_delay"] for r in faults if r["median_delay"] is not None]
     alarms = sum(r["false_alarms"] for r in nominal), sum(r["episodes"] for r in nominal)
+    worst = max(nominal, key=lambda r: r["false_alarms"] / r["episodes"])
     return {"cells": len(detected), "mean_detected": sum(detected) / max(len(detected), 1),
             "below_half": sum(d < 0.5 for d in detected), "median_delay": median(delays) if delays else None,
-            "false_alarms": alarms}
+            "false_alarms": alarms,
+            "worst_pair": [f"{worst['env']}/{worst['policy']}", worst["false_alarms"], worst["episodes"]]}
 
 
 def main(out: str, half: str, envs: list[str], export: str | None = None) -> None:
