@@ -118,6 +118,12 @@ def test_split_keeps_standardisation_and_threshold_episodes_apart():
     assert std.numel() + thr.numel() == data.numel()
 
 
+def test_standardising_on_one_episode_raises_a_clear_error(linear_pedm):
+    """Catches: cross-fitting on a single episode (an empty half), which failed deep inside torch."""
+    with pytest.raises(ValueError, match="at least 2 nominal episodes"):
+        ResidualDetector(linear_pedm).fit(linear_episodes(1, seed=3))
+
+
 def test_too_few_calibration_episodes_raise_a_clear_error(linear_pedm):
     with pytest.raises(ValueError, match="needs at least 24 nominal calibration episodes"):
         fit_monitor(None, linear_episodes(23, seed=1), base=linear_pedm)

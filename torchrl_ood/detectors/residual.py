@@ -32,15 +32,12 @@ residual cannot set a slow statistic's level):
 
 **One false-alarm budget for all of them.** Each statistic is put on the scale of its own nominal *episode
 maxima*: a Gumbel law (the law of a maximum) fitted by its moments to the per-episode maxima of log(1 + x) on the
-standardisation episodes, **cross-fitted**: the episodes are split in two halves, each half's maxima are taken
-under the whitening, spreads and MEWMA precisions estimated on the other half, and the law is fitted to both
-halves' maxima (then everything else is estimated on all the episodes). In-sample maxima are too small for the
-statistics with many estimated parameters — the slow MEWMA's precision, a D x D matrix from strongly
-autocorrelated rows, fits its own episodes — so an in-sample law put them at the top of every new episode's
-maximum and let one heavy-tailed statistic take the threshold (the logarithm, because nominal residuals are heavy-tailed: the maximum of a heavy-tailed
-statistic is Gumbel on a log scale, and the moments — which the largest maxima drive — give a statistic whose
-nominal maxima spread widely a wide law, not a narrow one that an unlucky episode would exceed by many units), and
-the statistic reported in that law's reduced units (log(1 + x) - location) / scale. A nominal episode's maximum then has about the same law for every statistic, so
+standardisation episodes, cross-fitted (each half's maxima under the standardisation estimated on the other half:
+in-sample maxima of the slow MEWMA are too small, see docs/design.md). The logarithm, because nominal residuals
+are heavy-tailed: the maximum of a heavy-tailed statistic is Gumbel on a log scale, and the moments — which the
+largest maxima drive — give a statistic whose nominal maxima spread widely a wide law, not a narrow one that an
+unlucky episode would exceed by many units. Each statistic is reported in its law's reduced units
+(log(1 + x) - location) / scale, so a nominal episode's maximum has about the same law for every statistic and
 the maximum over the K statistics spends about 1/K of the budget on each, whatever their tails; the final
 threshold on that maximum is the conformal order statistic of *other* nominal episodes' maxima
 (:class:`~torchrl_ood.detectors.episode_calibration.EpisodeCalibration`), which makes the per-episode false-alarm
@@ -331,15 +328,13 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
                              f"/ {self.base.action_dim_}, these transitions have {self.observation_dim_} / "
                              f"{self.action_dim_}")
         data = train if validation is None else _concat(train, validation)
-        if len(data) < 2:
-            raise ValueError("need at least 2 nominal transitions to standardise the residuals")
+        if data.episode.unique().numel() < 2:
+            raise ValueError("need at least 2 nominal episodes to standardise the residuals: the laws of the "
+                             "statistics' episode maxima are fitted on episodes the whitening was not estimated on")
         data, finite = self._finite_inputs(data)
         if finite is not None:
             raise ValueError(f"{int((~finite).sum())} nominal transitions hold NaN/Inf: standardise on finite data")
         episode, step = episode_steps(data.episode)
-        if int(episode.max()) < 1:
-            raise ValueError("need at least 2 nominal episodes to standardise the residuals: the laws of the "
-                             "statistics' episode maxima are fitted on episodes the whitening was not estimated on")
         with torch.no_grad():
             parts = [self._residuals(data.select(slice(i, i + _CHUNK))) for i in range(0, len(data), _CHUNK)]
         w, directions = (torch.cat(p) for p in zip(*parts))
