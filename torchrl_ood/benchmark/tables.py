@@ -236,7 +236,8 @@ def _visibility_entry(row: dict | None, scenario: str) -> str:
         return ""
     if row is None or row["visibility"] is None:
         return "—"
-    return f"{100 * row['visibility']:.0f} % · {row['scaled_effect']:.1f}"
+    effect = f"{row['scaled_effect']:.1f}" if row["scaled_effect"] < 100 else f"{row['scaled_effect']:.0f}"
+    return f"{100 * row['visibility']:.0f} % · {effect}"
 
 
 def disturbance_table(cells: list[dict]) -> Table:
