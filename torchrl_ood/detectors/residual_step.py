@@ -1,14 +1,29 @@
 """The ResidualDetector's single-step scorer in numpy (``ResidualDetector.step_scorer(batch, backend="numpy")``).
 
-One env step scores one transition per sub-env. The arithmetic is the batched score's (:mod:`.residual`): the
-ensemble's forward pass in float64 at (s, a) and (s, 0), the model-whitened residual, its empirical whitening, the
-projections, one EWMA update and the statistics in Gumbel units. In torch each of those ~60 small operations costs
-a few microseconds of dispatch; here every fitted tensor is converted once, when the scorer is built (the
-triangular solve becomes a product with the precomputed inverse of L), and a step is a fixed sequence of numpy
-operations on arrays of a few dozen numbers, with no host sync but the final conversion of the score.
+One env step scores one transition per sub-env. The arithmetic is the batched score's (:mod:`.residual`); what
+costs at this size is the number of calls, so every array is prepared once, when the scorer is built, and a step
+is a fixed sequence of about 60 numpy calls (5 more per further hidden layer), most into preallocated buffers:
 
-Equal to :meth:`ResidualDetector.score` within ``SCORE_TOLERANCE`` (the float64 part rounds in another order;
-the EWMA state and the statistics are float32 in both, in the same order of operations).
+- **forward**: the rows (s, a) and (s, 0) in one pass through all members, in float64 (the residuals cancel, see
+  ``ResidualDetector._ensemble64``): the first layer of every member as one [in + 1, M·H] product with its bias
+  as the last row; the layers before a SiLU halved, since silu(2y) = y + y·tanh(y); the head's mean predicting
+  (s' − s) / σ_Δ (the motion offset folded into its bias) and its log-variance bound in closed form,
+  exp(lo + softplus(hi − softplus(hi − raw) − lo)) = e^lo + 1 / (e^−hi + e^−raw);
+- **features**: the model-whitened residual, predicted motion and predicted action effect as the three rows of
+  one [3, D] block per sub-env, whitened by one product with L^-T; their Gram matrix gives |r|², both
+  projections and both direction norms at once;
+- **statistics**: one EWMA update of the float32 state (the batched path's operations in the same order, so the
+  state is the same), then every statistic as a squared norm of one product of the flat state with a factor
+  matrix (|r|²/D, (x / spread)², E^T S^-1 E / D = |C^T E|² / D with S^-1 = C C^T), summed per statistic by a
+  0/1 matrix; the same product also gives each candidate's attribution (L E per dimension over its nominal
+  spread), so attribution costs a selection and a normalisation.
+
+A step the model cannot judge (an input beyond :data:`MAX_INPUT_Z`, a non-finite prediction, a latched state) is
+found by three reductions and then handled row by row, as in the batched path.
+
+Equal to :meth:`ResidualDetector.score` within ``SCORE_TOLERANCE``: the float64 part rounds in another order; the
+EWMA state is float32 in both, in the same order of operations; the statistics are evaluated in float64 here and
+in float32 there.
 
 Example:
     >>> import torch
@@ -25,6 +40,8 @@ Example:
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
@@ -36,10 +53,7 @@ _TINY = 1e-6
 #: An input (s or a) farther than this many training standard deviations from the training mean scores +inf:
 #: the model cannot judge it (no sensor or actuator reading is nominal a million standard deviations out).
 MAX_INPUT_Z = 1e6
-
-
-def _softplus(x: np.ndarray) -> np.ndarray:
-    return np.logaddexp(0.0, x)
+_EXP_CAP = 40.0  # -raw is capped at 40 - lo: beyond it 1 / e^-raw is below float64 rounding of e^lo
 
 
 def numpy_residual_scorer(detector, n: int, batch: torch.Size) -> NumpyResidualStep:
@@ -49,8 +63,15 @@ def numpy_residual_scorer(detector, n: int, batch: torch.Size) -> NumpyResidualS
     return NumpyResidualStep(detector, n, batch)
 
 
+def _silu_of_double(y: np.ndarray, t: np.ndarray) -> None:
+    """silu(2y) = y + y·tanh(y), in place in ``y`` (``t``: a buffer of its shape)."""
+    np.tanh(y, out=t)
+    np.multiply(t, y, out=t)
+    np.add(y, t, out=y)
+
+
 class NumpyResidualStep:
-    """The prepared numpy arrays of one detector and the step that uses them (see the module docstring).
+    """The prepared arrays and buffers of one detector and the step that uses them (see the module docstring).
 
     Example:
         >>> from torchrl_ood.detectors.residual_step import NumpyResidualStep
@@ -59,111 +80,230 @@ class NumpyResidualStep:
     """
 
     def __init__(self, detector, n: int, batch: torch.Size):
+        self.detector, self.n, self.batch = detector, n, batch
+        self._prepare_forward(detector, n)
+        self._prepare_features(detector, n)
+        self._prepare_statistics(detector, n)
+
+    # ----------------------------------------------------------------------------------------- preparation
+    def _prepare_forward(self, detector, n: int) -> None:
         b = detector.base
-        params, bounds = detector._ensemble64()
-        self.n, self.batch, self.d, self.action = n, batch, b.observation_dim_, "action" in detector.statistics
-        # every member's first layer as one [in, M * H] product; the further layers one dgemm per member: float64
-        # stacked matmuls do not reach BLAS in numpy (289 us for 5 x [2, 200] @ [200, 200], 62 us as five calls)
-        self.first = np.concatenate(list(params[0][0].numpy()), -1)
-        self.first_bias = params[0][1].numpy().reshape(-1)
-        self.members, self.width = params[0][0].shape[0], params[0][0].shape[-1]
-        self.layers = [([*w.numpy()], [*bias.numpy()]) for w, bias in params[1:]]
-        self.bounds = None if bounds is None else tuple(t.numpy() for t in bounds)
-        self.delta_mean, self.delta_std = b.delta_mean.double().numpy(), b.delta_std.double().numpy()
-        self.motion_offset = self.delta_mean / self.delta_std  # predicted motion = m + this (normalised units)
-        self.in_mean, self.in_std = b.input_mean.double().numpy(), b.input_std.double().numpy()
+        (params, bounds), d = detector._ensemble64(), b.observation_dim_
+        self.d, self.action = d, "action" in detector.statistics
+        rows = 2 * n if self.action else n  # (s, a), then (s, 0)
+        weight, bias = params[0]
+        members, width = weight.shape[0], weight.shape[-1]
+        first = torch.cat([weight, bias], 1).permute(1, 0, 2).reshape(-1, members * width)  # [in + 1, M·H]
+        head_w, head_b = (t.clone() for t in params[-1])
+        head_b[..., :d] += (b.delta_mean / b.delta_std).double()
+        if bounds is not None:  # negated log-variance columns: e^-raw directly
+            head_w[..., d:], head_b[..., d:] = -head_w[..., d:], -head_b[..., d:]
+            hi, lo = bounds
+            self.var_terms = (np.exp(-hi.numpy()), np.exp(lo.numpy()), np.minimum(_EXP_CAP - lo.numpy(), 700.0))
+        self.bounded = bounds is not None
+        self.first = (0.5 * first).numpy()
+        self.x = np.zeros((rows, first.shape[0]))  # [s, a, 1] rows, then [s, 0, 1]
+        self.x[:, -1] = 1.0
+        self.x_obs, self.x_act, self.x_in = self.x[:n, :d], self.x[:n, d:-1], self.x[:n, :-1]
+        self.x_rest_obs = self.x[n:, :d]
+        self.h0, self.t0 = np.empty((rows, members * width)), np.empty((rows, members * width))
+        layers, h = [], self.h0.reshape(rows, members, width).transpose(1, 0, 2)
+        for i, (w, bias) in enumerate([*params[1:-1], (head_w, head_b)]):
+            hidden = i < len(params) - 2
+            scale = 0.5 if hidden else 1.0
+            y = np.empty((members, rows, w.shape[-1]))
+            layers.append((h, (scale * w).numpy(), (scale * bias).numpy(), y, np.empty_like(y) if hidden else None))
+            h = y
+        self.layers, self.out, self.members = layers, h, members
+        self.mean, self.member_var = h[..., :d], h[:, :n, d:]  # [M, rows, D], [M, n, D]
+        self.mixture = np.empty((rows, d))  # the members' mean at every row
+        self.dev, self.var = np.empty((members, n, d)), np.empty((n, d))
+
+    def _prepare_features(self, detector, n: int) -> None:
+        b, d = detector.base, self.d
+        self.inv_std = 1.0 / b.delta_std.double().numpy()
         self.mu = detector.residual_mean_.double().numpy()
         self.inv_l_t = np.ascontiguousarray(torch.linalg.inv(detector.residual_cholesky_.double()).numpy().T)
-        self.weights = np.array([1.0, *detector.smoothing], dtype=np.float32)
-        self.keep, self.smoothed, self.clip = (1.0 - self.weights).astype(np.float32), self.weights < 1.0, detector.clip
+        self.blocks = np.zeros((n, 3, d))  # per sub-env: w − mu, motion, action effect (all over sqrt(v))
+        self.whitened = np.empty((n, 3, d))
+        self.gram = np.empty((n, 3, 3))
+        self.norms = np.full((n, 3), float(d))  # column 0 stays D: |r|² / D; then the direction norms
+        self.quotients = np.empty((n, 3))
         self.scalar_mean = detector.scalar_mean_.double().numpy()
-        self.scalar_scale, self.precision = detector.scalar_scale_.numpy(), detector.mewma_precision_.numpy()
-        self.location, self.scale = (t.numpy() for t in detector.gumbel_.unbind(-1))
-        self.scalar_rows = [i for i, name in enumerate(_SCALARS) if name in detector.statistics]
-        self.use_step, self.use_mewma = "step" in detector.statistics, "mewma" in detector.statistics
-        self.zero_action = np.zeros((n, b.action_dim_))
-        self.detector, self.attribution = detector, detector.supports_attribution
-        if self.attribution:  # the statistics and state columns that state_attribution chooses between
-            names = detector.statistic_names
-            pairs = ([(0, names.index("step"))] if self.use_step else []) + (
-                [(1 + a, names.index(f"mewma@{w:g}")) for a, w in enumerate(detector.smoothing)] if self.use_mewma
-                else [])
-            self.attribution_columns, self.attribution_stats = (np.array(x) for x in zip(*pairs))
-            self.rows, self.residual_rows = np.arange(n)[:, None], np.arange(_R, _R + self.d)[None, :]
-            chol = detector.residual_cholesky_.float()
-            self.chol_t, self.dim_scale = chol.T.contiguous().numpy(), chol.square().sum(-1).sqrt().numpy()
+        self.features = np.empty((n, _R + d), np.float32)
+        in_mean, in_std = b.input_mean.double().numpy(), b.input_std.double().numpy()
+        self.in_mean, self.in_limit = in_mean, MAX_INPUT_Z * in_std
+        # no input is that far when every |x_i| stays below this (checked with one reduction per step)
+        self.safe_abs = float(np.min(self.in_limit - np.abs(in_mean)))
+        self.abs_in = np.empty((n, in_mean.shape[-1]))
 
-    def _forward(self, obs: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Members' mean [M, rows, D] and the variance of the first n rows [M, n, D] at (s, a) (and (s, 0))."""
-        h = np.concatenate([x, np.concatenate([obs, self.zero_action], -1)]) if self.action else x
-        h = h @ self.first + self.first_bias
-        h = [g / (1.0 + np.exp(-g)) for g in h.reshape(len(h), self.members, self.width).transpose(1, 0, 2)]
-        for i, (w, bias) in enumerate(self.layers):
-            h = [g @ wm + bm for g, wm, bm in zip(h, w, bias)]
-            if i < len(self.layers) - 1:
-                h = [g / (1.0 + np.exp(-g)) for g in h]  # SiLU
-        out = np.stack(h)
-        mean, d, n = out[..., :self.d], self.d, self.n
-        if self.bounds is None:
-            return mean, np.zeros_like(mean[:, :n])
-        max_lv, min_lv = self.bounds
-        logvar = max_lv - _softplus(max_lv - out[..., d:])
-        return mean, np.exp(min_lv + _softplus(logvar - min_lv))[:, :n]
+    def _prepare_statistics(self, detector, n: int) -> None:
+        d, a = self.d, len(detector.smoothing)
+        f, c = _R + d, 1 + a
+        weights = np.array([1.0, *detector.smoothing], dtype=np.float32)
+        self.weights, self.keep, self.clip = weights, (1.0 - weights).astype(np.float32), detector.clip
+        self.steps = np.empty((n, f, c), np.float32)
+        self.steps_raw, self.steps_smoothed = self.steps[..., 0], self.steps[..., 1:]
+        self.features_column = self.features[..., None]
+        # factor columns: statistic j = |state · factor_j|², summed over its columns by the 0/1 matrix `sums`
+        index = np.arange(f * c).reshape(f, c)  # the flat state's index of (feature, column)
+        factors, owners = [], []
+        names = detector.statistic_names
 
-    def _features(self, obs: np.ndarray, act: np.ndarray, nxt: np.ndarray) -> np.ndarray:
-        """The per-step features [n, 3 + D] (float32), +inf on rows the model cannot judge."""
-        n, x = self.n, np.concatenate([obs, act], -1)
-        mean, var = self._forward(obs, x)
-        m = mean[:, :n].mean(0)
-        sd = np.maximum(np.sqrt(var.mean(0) + mean[:, :n].var(0)), _TINY)
-        w = ((nxt - obs - self.delta_mean) / self.delta_std - m) / sd
-        effect = (m - mean[:, n:].mean(0)) / sd if self.action else np.zeros_like(w)
-        r = (w - self.mu) @ self.inv_l_t
-        u = np.stack([(m + self.motion_offset) / sd, effect], -2) @ self.inv_l_t  # [n, 2, D]
-        projections = (r[:, None, :] * u).sum(-1) / np.maximum(np.sqrt((u * u).sum(-1)), _TINY)
-        scalars = np.concatenate([(r * r).mean(-1, keepdims=True), projections], -1) - self.scalar_mean
-        z = np.concatenate([scalars, r], -1).astype(np.float32)
-        far = (np.abs((x - self.in_mean) / self.in_std) > MAX_INPUT_Z).any(-1)
-        z[far | ~np.isfinite(z).all(-1) | ~np.isfinite(m).all(-1) | ~np.isfinite(sd).all(-1)] = np.inf
-        return z
+        def add(rows: np.ndarray, matrix: np.ndarray, owner: int | None):
+            block = np.zeros((f * c, matrix.shape[-1]))
+            block[rows] = matrix
+            factors.append(block)
+            owners.extend([owner] * matrix.shape[-1])
 
-    def _statistics(self, state: np.ndarray) -> np.ndarray:
-        r = state[:, _R:, :]
-        out = [(r[:, :, 0] ** 2).mean(-1, keepdims=True)] if self.use_step else []
-        out += [(state[:, i, 1:] / self.scalar_scale[i]) ** 2 for i in self.scalar_rows]
-        if self.use_mewma:
-            e = r[:, :, 1:]  # [n, D, A]
-            quad = np.stack([((e[:, :, a] @ p) * e[:, :, a]).sum(-1) for a, p in enumerate(self.precision)], -1)
-            out.append(np.maximum(quad, 0.0) / self.d)
-        return (np.log1p(np.concatenate(out, -1)) - self.location) / self.scale
+        if "step" in detector.statistics:
+            add(index[_R:, 0], np.eye(d) / math.sqrt(d), names.index("step"))
+        scale = detector.scalar_scale_.double().numpy()
+        for i, name in enumerate(_SCALARS):
+            if name in detector.statistics:
+                for k, w in enumerate(detector.smoothing):
+                    add(index[i, 1 + k], np.array([[1.0 / scale[i, k]]]), names.index(f"{name}@{w:g}"))
+        if "mewma" in detector.statistics:
+            for k, (w, p) in enumerate(zip(detector.smoothing, detector.mewma_precision_.double())):
+                # E^T P E = |C^T E|² with P = C C^T (its symmetric part; clamped, as the batched quad is)
+                values, vectors = torch.linalg.eigh((p + p.T) / 2)
+                root = (vectors * values.clamp_min(0.0).sqrt()).numpy()
+                add(index[_R:, 1 + k], root / math.sqrt(d), names.index(f"mewma@{w:g}"))
+        statistic_columns = len(owners)
+        self.attribution = detector.supports_attribution
+        if self.attribution:  # each candidate residual E as L E per dimension over its nominal spread
+            chol = detector.residual_cholesky_.double()
+            per_dim = (chol / chol.square().sum(-1, keepdim=True).sqrt()).T.numpy()  # [D(in), D(out)]
+            candidates = ([(0, "step")] if "step" in detector.statistics else []) + (
+                [(1 + k, f"mewma@{w:g}") for k, w in enumerate(detector.smoothing)]
+                if "mewma" in detector.statistics else [])
+            for column, _ in candidates:
+                add(index[_R:, column], per_dim, None)
+            self.candidate_stats = np.array([names.index(name) for _, name in candidates])
+            self.rows = np.arange(n)
+        self.factor = np.concatenate(factors, -1)
+        self.sums = np.zeros((statistic_columns, len(names)))
+        self.sums[np.arange(statistic_columns), owners[:statistic_columns]] = 1.0
+        self.projected = np.empty((n, self.factor.shape[-1]))
+        self.squares = self.projected[:, :statistic_columns]
+        self.candidates = self.projected[:, statistic_columns:].reshape(n, -1, d)
+        self.raw = np.empty((n, len(names)))
+        self.location, self.scale = (t.double().numpy() for t in detector.gumbel_.unbind(-1))
+        self.width = (f, c)
+
+    # ----------------------------------------------------------------------------------------- the step
+    def _forward(self) -> None:
+        """The members' outputs of the rows in ``x``, then the mixture mean [rows, D] and the total predictive
+        standard deviation [n, D] (``self.var``) of the (s, a) rows."""
+        np.dot(self.x, self.first, out=self.h0)
+        _silu_of_double(self.h0, self.t0)
+        for h, w, bias, y, t in self.layers:
+            np.matmul(h, w, out=y)
+            np.add(y, bias, out=y)
+            if t is not None:
+                _silu_of_double(y, t)
+        n, scale = self.n, 1.0 / self.members
+        np.multiply(np.add.reduce(self.mean, 0, out=self.mixture), scale, out=self.mixture)
+        dev = np.subtract(self.mean[:, :n], self.mixture[:n], out=self.dev)
+        np.multiply(dev, dev, out=dev)
+        if self.bounded:  # member variance e^lo + 1 / (e^-hi + e^-raw), in place of -raw
+            neg_hi, e_lo, cap = self.var_terms
+            v = self.member_var
+            np.exp(np.minimum(v, cap, out=v), out=v)
+            np.reciprocal(np.add(v, neg_hi, out=v), out=v)
+            np.add(dev, np.add(v, e_lo, out=v), out=dev)
+        var = np.multiply(np.add.reduce(dev, 0, out=self.var), scale, out=self.var)
+        np.maximum(np.sqrt(var, out=var), _TINY, out=var)
+
+    def _features(self, obs: np.ndarray, act: np.ndarray, nxt: np.ndarray) -> tuple[np.ndarray, bool]:
+        """The per-step features [n, 3 + D] (float32, a buffer) and whether every row can be judged so far (no
+        input too far out, a finite predictive spread; a non-finite mean shows as a non-finite feature)."""
+        self.x_obs[...] = obs
+        self.x_act[...] = act
+        if self.action:
+            self.x_rest_obs[...] = self.x_obs
+        self._forward()
+        n, blocks, sd = self.n, self.blocks, self.var
+        m = self.mixture[:n]
+        w = blocks[:, 0]
+        np.subtract(np.multiply(np.subtract(nxt, self.x_obs, out=w), self.inv_std, out=w), m, out=w)
+        blocks[:, 1] = m  # the predicted motion (s' − s) / σ_Δ
+        if self.action:
+            np.subtract(m, self.mixture[n:], out=blocks[:, 2])
+        np.divide(blocks, sd[:, None], out=blocks)
+        np.subtract(w, self.mu, out=w)
+        r = np.matmul(blocks, self.inv_l_t, out=self.whitened)  # [r, u_motion, u_effect]
+        gram = np.matmul(r, r.transpose(0, 2, 1), out=self.gram)
+        norms = self.norms[:, 1:]
+        np.maximum(np.sqrt(gram.reshape(n, 9)[:, 4::4], out=norms), _TINY, out=norms)
+        z = self.features
+        np.subtract(np.divide(gram[:, 0], self.norms, out=self.quotients), self.scalar_mean, out=z[:, :_R])
+        z[:, _R:] = r[:, 0]
+        np.abs(self.x_in, out=self.abs_in)
+        judged = np.maximum.reduce(self.abs_in, None) <= self.safe_abs and math.isfinite(np.add.reduce(sd, None))
+        if not judged:  # row by row, as the batched path
+            far = (np.abs(self.x_in - self.in_mean) > self.in_limit).any(-1)
+            z[far | ~np.isfinite(sd).all(-1)] = np.inf
+        return z, judged
 
     def __call__(self, observation, action, next_observation, state=None):
-        n, width = self.n, (_R + self.d, len(self.weights))
-        obs = observation.reshape(n, -1).numpy().astype(np.float64)
-        z = self._features(obs, action.reshape(n, -1).numpy().astype(np.float64),
-                           next_observation.reshape(n, -1).numpy().astype(np.float64))
-        prev = np.zeros((n, *width), np.float32) if state is None else state.reshape(n, *width).numpy()
-        bad = ~np.isfinite(z).all(-1) | np.isinf(prev).reshape(n, -1).any(-1)
-        steps = np.repeat(z[:, :, None], len(self.weights), -1)
-        if self.clip is not None:  # the smoothed statistics see bounded steps; column 0 the raw value
-            steps = np.where(self.smoothed, np.clip(steps, -self.clip, self.clip), steps)
-        new = self.keep * prev + self.weights * steps
-        new[bad] = np.inf
-        stats = self._statistics(new)
-        stats[bad] = np.inf
-        score = torch.from_numpy(stats.max(-1).astype(np.float32))
-        state = torch.from_numpy(new).reshape(*self.batch, *width)
-        if self.attribution:
-            self.detector._last_attribution = state, self._attribute(new, stats, bad)
-        return score.reshape(self.batch), state
+        n, (f, c) = self.n, self.width
+        z, judged = self._features(observation.numpy().reshape(n, -1), action.numpy().reshape(n, -1),
+                                   next_observation.numpy().reshape(n, -1))
+        prev = np.zeros((n, f, c), np.float32) if state is None else state.numpy().reshape(n, f, c)
+        if judged and math.isfinite(np.add.reduce(z, None)) and math.isfinite(np.add.reduce(prev, None)):
+            return self._finish(z, prev, None)
+        with np.errstate(invalid="ignore"):  # 0 * inf in the EWMA of a latched state
+            return self._finish(z, prev, ~np.isfinite(z).all(-1) | np.isinf(prev).reshape(n, -1).any(-1))
 
-    def _attribute(self, state: np.ndarray, stats: np.ndarray, bad: np.ndarray) -> torch.Tensor:
-        """:meth:`ResidualDetector.state_attribution` of the state just computed, from its statistics."""
-        d = self.d
-        best = np.nan_to_num(stats[:, self.attribution_stats], nan=0.0, posinf=0.0).argmax(-1)
-        r = state[self.rows, self.residual_rows, self.attribution_columns[best][:, None]]
-        per_dim = ((r @ self.chol_t) / self.dim_scale) ** 2
-        per_dim[bad | ~np.isfinite(per_dim).all(-1)] = 1.0
-        total = per_dim.sum(-1, keepdims=True)
-        shares = np.where(total > 0, per_dim / np.maximum(total, 1e-30), np.float32(1.0 / d)).astype(np.float32)
-        return torch.from_numpy(shares).reshape(*self.batch, d)
+    def _finish(self, z: np.ndarray, prev: np.ndarray, bad: np.ndarray | None):
+        """The new state, its score and attribution; ``bad``: the rows that latch at +inf (None: no row)."""
+        new = self._advance(z, prev)
+        if bad is not None:
+            new[bad] = np.inf
+        stats = self._statistics(new)
+        if bad is not None:
+            stats[bad] = np.inf
+        score = torch.from_numpy(np.maximum.reduce(stats, -1).astype(np.float32).reshape(self.batch))
+        state = torch.from_numpy(new.reshape(*self.batch, *self.width))
+        if self.attribution:
+            self.detector._last_attribution = state, self._attribute(stats, bad)
+        return score, state
+
+    def _advance(self, z: np.ndarray, prev: np.ndarray) -> np.ndarray:
+        """One EWMA step, as ``ResidualDetector._advance`` (same float32 operations, same order)."""
+        steps = self.steps
+        self.steps_raw[...] = z
+        if self.clip is None:
+            self.steps_smoothed[...] = self.features_column
+        else:  # the smoothed statistics see bounded steps; column 0 the raw value
+            np.minimum(np.maximum(self.features_column, -self.clip, out=self.steps_smoothed), self.clip,
+                       out=self.steps_smoothed)
+        np.multiply(steps, self.weights, out=steps)
+        new = np.multiply(self.keep, prev)
+        return np.add(new, steps, out=new)
+
+    def _statistics(self, state: np.ndarray) -> np.ndarray:
+        """Every statistic [n, S] in reduced Gumbel units, and (in ``self.candidates``) the squared per-dimension
+        attribution of every candidate residual."""
+        n = self.n
+        projected = np.matmul(state.reshape(n, -1), self.factor, out=self.projected)
+        np.multiply(projected, projected, out=projected)
+        raw = np.log1p(np.matmul(self.squares, self.sums, out=self.raw), out=self.raw)
+        return np.divide(np.subtract(raw, self.location, out=raw), self.scale, out=raw)
+
+    def _attribute(self, stats: np.ndarray, bad: np.ndarray | None) -> torch.Tensor:
+        """:meth:`ResidualDetector.state_attribution` of the state just advanced, from its statistics."""
+        candidates = stats[:, self.candidate_stats]
+        if bad is not None:
+            candidates = np.nan_to_num(candidates, nan=0.0, posinf=0.0)
+        per_dim = self.candidates[self.rows, candidates.argmax(-1)]
+        if bad is not None:
+            per_dim[bad | ~np.isfinite(per_dim).all(-1)] = 1.0
+        total = np.add.reduce(per_dim, -1, keepdims=True)
+        if np.minimum.reduce(total, None) > 0:
+            shares = np.divide(per_dim, total, out=per_dim)
+        else:
+            shares = np.where(total > 0, per_dim / np.maximum(total, 1e-30), 1.0 / self.d)
+        return torch.from_numpy(shares.astype(np.float32).reshape(*self.batch, self.d))
+
