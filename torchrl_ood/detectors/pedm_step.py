@@ -57,7 +57,7 @@ from torchrl_ood.detectors.ensemble import GaussianEnsemble, gaussian_output
 __all__ = ["BACKENDS", "StepTensors", "numpy_backend_error", "numpy_step_scorer", "torch_step_scorer"]
 
 BACKENDS = ("torch", "numpy")
-NUMPY_AGGREGATIONS = {"min": np.min, "mean": np.mean, "max": np.max}
+NUMPY_AGGREGATIONS = {"min": np.minimum, "mean": np.add, "max": np.maximum}  # their reductions aggregate
 
 
 class StepTensors(NamedTuple):
@@ -192,8 +192,9 @@ def numpy_step_scorer(p: StepTensors, batch: torch.Size, scoring: str, aggregati
     bank /= np.float32(out_dim)
     errors = np.empty((members, n, bank.shape[-1]), np.float32)
     target, root = np.empty((n, out_dim), np.float32), np.empty((members, n, out_dim), np.float32)
-    ones, inv_std = np.ones_like(root), (1.0 / p.delta_std).numpy()
+    inv_std, first_members = (1.0 / p.delta_std).numpy(), first.reshape(n, members, width).transpose(1, 0, 2)
     reduce, layers = NUMPY_AGGREGATIONS.get(aggregation), list(zip(weights[1:], biases, hidden, tanh[1:] + [None]))
+    particles = members * bank.shape[-1]
 
     def silu(y, t):  # of 2y (the layer is halved): y + y tanh(y)
         np.tanh(y, out=t)
@@ -205,7 +206,7 @@ def numpy_step_scorer(p: StepTensors, batch: torch.Size, scoring: str, aggregati
         x_obs[...] = obs
         x_act[...] = action.detach().numpy().reshape(n, -1)
         silu(np.dot(x, weights[0], out=first), tanh[0])
-        h = first.reshape(n, members, width).transpose(1, 0, 2)
+        h = first_members
         for weight, bias, y, t in layers:
             np.add(np.matmul(h, weight, out=y), bias, out=y)
             if t is not None:
@@ -214,7 +215,7 @@ def numpy_step_scorer(p: StepTensors, batch: torch.Size, scoring: str, aggregati
         if bounds is not None:
             np.minimum(neg_raw, bounds[2], out=neg_raw)
             np.add(np.exp(neg_raw, out=neg_raw), bounds[0], out=neg_raw)
-            np.add(np.divide(ones, neg_raw, out=neg_raw), bounds[1], out=var)
+            np.add(np.reciprocal(neg_raw, out=neg_raw), bounds[1], out=var)
         if scoring == "variance":  # predictive_variance
             scores = (var.mean(0) + mean.var(0)).mean(-1)
         else:  # particle_errors + aggregate of scores.py
@@ -224,10 +225,10 @@ def numpy_step_scorer(p: StepTensors, batch: torch.Size, scoring: str, aggregati
             np.multiply(squared, np.sqrt(var, out=root), out=scaled)
             np.multiply(squared, squared, out=squared)
             np.matmul(terms, bank, out=errors)
-            if reduce is np.mean:  # errors are >= 0 by definition (rounding aside): clip, then average
-                scores = np.maximum(errors, 0.0, out=errors).mean(axis=(0, 2))
+            if reduce is np.add:  # errors are >= 0 by definition (rounding aside): clip, then average
+                scores = np.add.reduce(np.maximum(errors, 0.0, out=errors), axis=(0, 2)) / np.float32(particles)
             else:  # min and max commute with the clip: clip the [n] result only
-                scores = reduce(errors, axis=(0, 2))
+                scores = reduce.reduce(errors, axis=(0, 2))
                 np.maximum(scores, 0.0, out=scores)
         return torch.from_numpy(scores.reshape(shape)), state
 

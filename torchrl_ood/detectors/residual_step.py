@@ -116,7 +116,9 @@ class NumpyResidualStep:
             h = y
         self.layers, self.out, self.members = layers, h, members
         self.mean, self.member_var = h[..., :d], h[:, :n, d:]  # [M, rows, D], [M, n, D]
+        self.mean_a = self.mean[:, :n]
         self.mixture = np.empty((rows, d))  # the members' mean at every row
+        self.m, self.m0 = self.mixture[:n], self.mixture[n:]  # at (s, a) and at (s, 0)
         self.dev, self.var = np.empty((members, n, d)), np.empty((n, d))
 
     def _prepare_features(self, detector, n: int) -> None:
@@ -124,13 +126,16 @@ class NumpyResidualStep:
         self.inv_std = 1.0 / b.delta_std.double().numpy()
         self.mu = detector.residual_mean_.double().numpy()
         self.inv_l_t = np.ascontiguousarray(torch.linalg.inv(detector.residual_cholesky_.double()).numpy().T)
-        self.blocks = np.zeros((n, 3, d))  # per sub-env: w − mu, motion, action effect (all over sqrt(v))
-        self.whitened = np.empty((n, 3, d))
-        self.gram = np.empty((n, 3, 3))
+        # per sub-env the rows w − mu, predicted motion, predicted action effect (each over sqrt(v)), whitened
+        self.blocks, self.whitened, self.gram = np.zeros((n, 3, d)), np.empty((n, 3, d)), np.empty((n, 3, 3))
+        self.w, self.motion, self.effect = self.blocks[:, 0], self.blocks[:, 1], self.blocks[:, 2]
+        self.sd_column, self.r, self.whitened_t = self.var[:, None], self.whitened[:, 0], self.whitened.mT
+        self.gram_r, self.gram_diagonal = self.gram[:, 0], self.gram.reshape(n, 9)[:, 4::4]  # r·[r, u, u], |u|²
         self.norms = np.full((n, 3), float(d))  # column 0 stays D: |r|² / D; then the direction norms
-        self.quotients = np.empty((n, 3))
+        self.direction_norms, self.quotients = self.norms[:, 1:], np.empty((n, 3))
         self.scalar_mean = detector.scalar_mean_.double().numpy()
         self.features = np.empty((n, _R + d), np.float32)
+        self.z_scalars, self.z_r = self.features[:, :_R], self.features[:, _R:]
         in_mean, in_std = b.input_mean.double().numpy(), b.input_std.double().numpy()
         self.in_mean, self.in_limit = in_mean, MAX_INPUT_Z * in_std
         # no input is that far when every |x_i| stays below this (checked with one reduction per step)
@@ -202,9 +207,9 @@ class NumpyResidualStep:
             np.add(y, bias, out=y)
             if t is not None:
                 _silu_of_double(y, t)
-        n, scale = self.n, 1.0 / self.members
+        scale = 1.0 / self.members
         np.multiply(np.add.reduce(self.mean, 0, out=self.mixture), scale, out=self.mixture)
-        dev = np.subtract(self.mean[:, :n], self.mixture[:n], out=self.dev)
+        dev = np.subtract(self.mean_a, self.m, out=self.dev)
         np.multiply(dev, dev, out=dev)
         if self.bounded:  # member variance e^lo + 1 / (e^-hi + e^-raw), in place of -raw
             neg_hi, e_lo, cap = self.var_terms
@@ -223,22 +228,18 @@ class NumpyResidualStep:
         if self.action:
             self.x_rest_obs[...] = self.x_obs
         self._forward()
-        n, blocks, sd = self.n, self.blocks, self.var
-        m = self.mixture[:n]
-        w = blocks[:, 0]
+        m, w, sd, norms, z = self.m, self.w, self.var, self.direction_norms, self.features
         np.subtract(np.multiply(np.subtract(nxt, self.x_obs, out=w), self.inv_std, out=w), m, out=w)
-        blocks[:, 1] = m  # the predicted motion (s' − s) / σ_Δ
+        self.motion[...] = m  # the predicted motion (s' − s) / σ_Δ
         if self.action:
-            np.subtract(m, self.mixture[n:], out=blocks[:, 2])
-        np.divide(blocks, sd[:, None], out=blocks)
+            np.subtract(m, self.m0, out=self.effect)
+        np.divide(self.blocks, self.sd_column, out=self.blocks)
         np.subtract(w, self.mu, out=w)
-        r = np.matmul(blocks, self.inv_l_t, out=self.whitened)  # [r, u_motion, u_effect]
-        gram = np.matmul(r, r.transpose(0, 2, 1), out=self.gram)
-        norms = self.norms[:, 1:]
-        np.maximum(np.sqrt(gram.reshape(n, 9)[:, 4::4], out=norms), _TINY, out=norms)
-        z = self.features
-        np.subtract(np.divide(gram[:, 0], self.norms, out=self.quotients), self.scalar_mean, out=z[:, :_R])
-        z[:, _R:] = r[:, 0]
+        np.matmul(self.blocks, self.inv_l_t, out=self.whitened)  # [r, u_motion, u_effect]
+        np.matmul(self.whitened, self.whitened_t, out=self.gram)
+        np.maximum(np.sqrt(self.gram_diagonal, out=norms), _TINY, out=norms)
+        np.subtract(np.divide(self.gram_r, self.norms, out=self.quotients), self.scalar_mean, out=self.z_scalars)
+        self.z_r[...] = self.r
         np.abs(self.x_in, out=self.abs_in)
         judged = np.maximum.reduce(self.abs_in, None) <= self.safe_abs and math.isfinite(np.add.reduce(sd, None))
         if not judged:  # row by row, as the batched path
@@ -248,7 +249,7 @@ class NumpyResidualStep:
 
     def __call__(self, observation, action, next_observation, state=None):
         n, (f, c) = self.n, self.width
-        z, judged = self._features(observation.numpy().reshape(n, -1), action.numpy().reshape(n, -1),
+        z, judged = self._features(observation.numpy().reshape(n, -1), action.detach().numpy().reshape(n, -1),
                                    next_observation.numpy().reshape(n, -1))
         prev = np.zeros((n, f, c), np.float32) if state is None else state.numpy().reshape(n, f, c)
         if judged and math.isfinite(np.add.reduce(z, None)) and math.isfinite(np.add.reduce(prev, None)):
