@@ -152,7 +152,9 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
         self.gumbel_: torch.Tensor | None = None
         self._pending_base_dims = pending_dims
         self._cache64 = None
-        self._last_attribution: tuple[torch.Tensor, torch.Tensor] | None = None  # (state, its attribution)
+        # [state, its attribution] of the numpy step scorer's last step: a list, filled in place (setting a module
+        # attribute costs microseconds, a step pays it)
+        self._last_attribution: list[torch.Tensor | None] = [None, None]
 
     # ----------------------------------------------------------------------------------------- parameters
     def get_params(self) -> dict[str, Any]:
@@ -370,7 +372,7 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
         over its nominal spread; uniform on a latched (+inf) state."""
         if not self.supports_attribution:
             raise ValueError("attribution needs the 'step' or 'mewma' statistic (the residual vector)")
-        if self._last_attribution is not None and self._last_attribution[0] is state:
+        if self._last_attribution[0] is state:
             return self._last_attribution[1]  # the numpy step scorer's, computed with the state it returned
         names, stats = self.statistic_names, self._statistics(state)
         columns = [(0, names.index("step"))] if "step" in names else []

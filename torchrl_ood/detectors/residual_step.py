@@ -268,7 +268,7 @@ class NumpyResidualStep:
         score = torch.from_numpy(np.maximum.reduce(stats, -1).astype(np.float32).reshape(self.batch))
         state = torch.from_numpy(new.reshape(*self.batch, *self.width))
         if self.attribution:
-            self.detector._last_attribution = state, self._attribute(stats, bad)
+            self.detector._last_attribution[:] = state, self._attribute(stats, bad)
         return score, state
 
     def _advance(self, z: np.ndarray, prev: np.ndarray) -> np.ndarray:

@@ -66,6 +66,16 @@ _KEPT_ERRORS = 100  # detector errors kept in OODTransform.errors (the most rece
 _F32 = torch.float32
 
 
+class _Online:
+    """The detector's state of the running episodes, in a plain object: an ``nn.Module`` attribute costs a few
+    microseconds to set, and a stateful detector returns a new state every step."""
+
+    __slots__ = ("state",)
+
+    def __init__(self):
+        self.state = None
+
+
 class OODTransform(Transform):
     """Writes ``ood_score``, ``ood_flag`` and ``ood_error`` for every step (see the module docstring).
 
@@ -124,9 +134,9 @@ class OODTransform(Transform):
         self.error_count = 0
         self._scorer: StepScorer | None = None  # built at reset (or at the first step without one)
         self._lean = False  # the next step may take the lean path (a scorer, no failed sub-envs; set at reset)
-        self._batch, self._flag_shape, self._cpu = torch.Size(), (1,), True
+        self._batch, self._flag_shape, self._cpu, self._single = torch.Size(), (1,), True, True
         self._device = detector.device  # where the scorer wants its inputs (read at reset)
-        self._state = None
+        self._online = _Online()  # the detector's state of the running episodes
         self._state_ready = False  # init_state succeeded since the last failure
         self._failed: torch.Tensor | None = None  # [*batch] sub-envs whose detector state could not be set up
 
@@ -158,7 +168,7 @@ class OODTransform(Transform):
         """The detector's attribution of the step just scored (equal shares if the detector failed)."""
         dim = self.detector.observation_dim_
         try:
-            return self.detector.state_attribution(self._state).reshape(*batch, dim)
+            return self.detector.state_attribution(self._online.state).reshape(*batch, dim)
         except Exception as e:  # noqa: BLE001 - as for the score: a monitor must not crash the rollout
             self._fail(e)
             return torch.full((*batch, dim), 1.0 / dim)
@@ -173,13 +183,13 @@ class OODTransform(Transform):
             and (obs.is_cpu if self._cpu else obs.device == self._device)
         if lean and math.isfinite(torch.cat((obs, action, next_obs), -1).sum().item()):
             try:
-                score, state = self._scorer(obs, action, next_obs, self._state)
+                score, state = self._scorer(obs, action, next_obs, self._online.state)
             except Exception as e:  # noqa: BLE001 - a monitor inside a rollout must not crash the rollout
                 return self._failed_step(e, obs)
-            if state is not self._state:  # (a module attribute: set only when it changes, e.g. not for None)
-                self._state = state
+            self._online.state = state
             if type(score) is torch.Tensor and score.dtype is _F32 and score.shape == self._batch:
-                total = score.sum().item()  # NaN if any score is NaN (or -inf beside +inf), -inf if any is -inf
+                # NaN if any score is NaN (or -inf beside +inf), -inf if any is -inf
+                total = score.item() if self._single else score.sum().item()
                 same_device = score.is_cpu if self._cpu else score.device == obs.device
                 if total == total and total != -math.inf and same_device:
                     return score.unsqueeze(-1), torch.zeros(self._flag_shape, dtype=torch.bool, device=obs.device)
@@ -193,11 +203,10 @@ class OODTransform(Transform):
                 self._build_scorer(obs.shape[:-1])
             inputs = tuple(t.to(self._device, _F32) for t in (obs, action, next_obs))
             if math.isfinite(torch.cat(inputs, -1).sum().item()):
-                score, state = self._scorer(*inputs, self._state)
+                score, state = self._scorer(*inputs, self._online.state)
             else:  # the checked path: +inf for the transitions with NaN/Inf in s, a or s'
-                score, state = self.detector.score_step(*inputs, self._state)
-            if state is not self._state:
-                self._state = state
+                score, state = self.detector.score_step(*inputs, self._online.state)
+            self._online.state = state
         except Exception as e:  # noqa: BLE001 - see _score_step
             return self._failed_step(e, obs)
         return self._validated(score, obs)
@@ -278,6 +287,7 @@ class OODTransform(Transform):
         backend = () if self.step_backend is None else (self.step_backend,)
         self._scorer, self._device = self.detector.step_scorer(batch, *backend), self.detector.device
         self._batch, self._flag_shape, self._cpu = torch.Size(batch), (*batch, 1), self._device.type == "cpu"
+        self._single = self._batch.numel() == 1
 
     def _reset_detector(self, batch: torch.Size, mask: torch.Tensor | None) -> None:
         """Build the step scorer and (re)set the detector's state of the sub-envs in ``mask`` (all if None)."""
@@ -285,12 +295,12 @@ class OODTransform(Transform):
         try:
             self._build_scorer(batch)
             if mask is None or not self._state_ready:
-                self._state = self.detector.init_state(batch)
+                self._online.state = self.detector.init_state(batch)
             else:
-                self._state = self.detector.reset_state(self._state, mask)
+                self._online.state = self.detector.reset_state(self._online.state, mask)
         except Exception as e:  # noqa: BLE001 - see _score_step
             self._fail(e)
-            self._state, self._state_ready = None, False
+            self._online.state, self._state_ready = None, False
             self._failed = torch.ones(batch, dtype=torch.bool)
             return
         self._state_ready = True
