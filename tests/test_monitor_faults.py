@@ -66,6 +66,23 @@ def test_online_equals_offline_on_huge_values(monitor, stuck):
     assert torch.equal(online > monitor.threshold_, offline > monitor.threshold_)
 
 
+def test_batched_step_latches_only_the_sub_env_that_cannot_be_judged(monitor):
+    """Three sub-envs stepped together, sub-env 1 with a 1e30 action at step 40: its scores are +inf from there on
+    (uniform attribution), the others' scores and attributions equal the offline ones. Catches: the numpy step's
+    checks (one reduction over all sub-envs) latching every sub-env, or the nominal rows taking the latched path."""
+    episodes = linear_episodes(3, seed=7)
+    episodes["action"][1, 40:41] = 1e30
+    step, state, scores, shares = monitor.step_scorer(torch.Size([3])), None, [], []
+    for t in range(HORIZON):
+        score, state = step(episodes["observation"][:, t], episodes["action"][:, t],
+                            episodes["next", "observation"][:, t], state)
+        scores.append(score), shares.append(monitor.state_attribution(state))
+    online, offline = torch.stack(scores, 1), monitor.score(episodes)
+    assert (online[1, 40:] == math.inf).all() and torch.isfinite(online[[0, 2]]).all()
+    torch.testing.assert_close(online, offline, **SCORE_TOLERANCE)
+    torch.testing.assert_close(torch.stack(shares, 1), monitor.attribute(episodes), **SCORE_TOLERANCE)
+
+
 # ----------------------------------------------------------------------------- numeric arguments
 @pytest.mark.parametrize("rate", [np.float32(0.05), np.float64(0.05), torch.tensor(0.05), 0.05])
 def test_false_alarm_rate_of_any_number_type_fits_and_saves(pedm, rate, tmp_path):
