@@ -2,7 +2,8 @@
 
 One env step scores one transition per sub-env. The arithmetic is the batched score's (:mod:`.residual`); what
 costs at this size is the number of calls, so every array is prepared once, when the scorer is built, and a step
-is a fixed sequence of about 60 numpy calls (5 more per further hidden layer), most into preallocated buffers:
+is a fixed sequence of about 80 numpy calls on arrays of a few dozen numbers (5 more per further hidden layer),
+most into buffers allocated here:
 
 - **forward**: the rows (s, a) and (s, 0) in one pass through all members, in float64 (the residuals cancel, see
   ``ResidualDetector._ensemble64``): the first layer of every member as one [in + 1, M·H] product with its bias
