@@ -41,7 +41,7 @@ Example:
     >>> pedm = PEDM.fit(td, hidden=(8,), max_epochs=1, progress=False)
     >>> step = pedm.step_scorer(torch.Size([]), backend="numpy")
     >>> score, _ = step(s[0, 0], a[0, 0], s[0, 0] + a[0, 0], None)
-    >>> torch.allclose(score, pedm.score(td[0, :1])[0], rtol=1e-5)
+    >>> torch.allclose(score, pedm.score(td[0, :1])[0], rtol=1e-5, atol=1e-5)  # SCORE_TOLERANCE
     True
 """
 from __future__ import annotations

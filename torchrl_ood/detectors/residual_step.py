@@ -171,7 +171,7 @@ class NumpyResidualStep:
                     add(index[i, 1 + k], np.array([[1.0 / scale[i, k]]]), names.index(f"{name}@{w:g}"))
         if "mewma" in detector.statistics:
             for k, (w, p) in enumerate(zip(detector.smoothing, detector.mewma_precision_.double())):
-                # E^T P E = |C^T E|² with P = C C^T (its symmetric part; clamped, as the batched quad is)
+                # E^T P E = |C^T E|² with C C^T the symmetric part of P (eigenvalues below 0, rounding, as 0)
                 values, vectors = torch.linalg.eigh((p + p.T) / 2)
                 root = (vectors * values.clamp_min(0.0).sqrt()).numpy()
                 add(index[_R:, 1 + k], root / math.sqrt(d), names.index(f"mewma@{w:g}"))
