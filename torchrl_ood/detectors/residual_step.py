@@ -115,7 +115,7 @@ class NumpyResidualStep:
             y = np.empty((members, rows, w.shape[-1]))
             layers.append((h, (scale * w).numpy(), (scale * bias).numpy(), y, np.empty_like(y) if hidden else None))
             h = y
-        self.layers, self.out, self.members = layers, h, members
+        self.layers, self.members = layers, members
         self.mean, self.member_var = h[..., :d], h[:, :n, d:]  # [M, rows, D], [M, n, D]
         self.mean_a = self.mean[:, :n]
         self.mixture = np.empty((rows, d))  # the members' mean at every row
@@ -137,11 +137,9 @@ class NumpyResidualStep:
         self.scalar_mean = detector.scalar_mean_.double().numpy()
         self.features = np.empty((n, _R + d), np.float32)
         self.z_scalars, self.z_r = self.features[:, :_R], self.features[:, _R:]
-        in_mean, in_std = b.input_mean.double().numpy(), b.input_std.double().numpy()
-        self.in_mean, self.in_limit = in_mean, MAX_INPUT_Z * in_std
-        # no input is that far when every |x_i| stays below this (checked with one reduction per step)
-        self.safe_abs = float(np.min(self.in_limit - np.abs(in_mean)))
-        self.abs_in = np.empty((n, in_mean.shape[-1]))
+        self.in_mean = b.input_mean.double().numpy()
+        self.in_scale = 1.0 / (MAX_INPUT_Z * b.input_std.double().numpy())
+        self.input_z = np.empty((n, self.in_mean.shape[-1]))  # |x − mean| in units of MAX_INPUT_Z stds
 
     def _prepare_statistics(self, detector, n: int) -> None:
         d, a = self.d, len(detector.smoothing)
@@ -241,11 +239,11 @@ class NumpyResidualStep:
         np.maximum(np.sqrt(self.gram_diagonal, out=norms), _TINY, out=norms)
         np.subtract(np.divide(self.gram_r, self.norms, out=self.quotients), self.scalar_mean, out=self.z_scalars)
         self.z_r[...] = self.r
-        np.abs(self.x_in, out=self.abs_in)
-        judged = np.maximum.reduce(self.abs_in, None) <= self.safe_abs and math.isfinite(np.add.reduce(sd, None))
+        far = np.abs(np.subtract(self.x_in, self.in_mean, out=self.input_z), out=self.input_z)
+        np.multiply(far, self.in_scale, out=far)
+        judged = np.maximum.reduce(far, None) <= 1.0 and math.isfinite(np.add.reduce(sd, None))
         if not judged:  # row by row, as the batched path
-            far = (np.abs(self.x_in - self.in_mean) > self.in_limit).any(-1)
-            z[far | ~np.isfinite(sd).all(-1)] = np.inf
+            z[(far > 1.0).any(-1) | ~np.isfinite(sd).all(-1)] = np.inf
         return z, judged
 
     def __call__(self, observation, action, next_observation, state=None):
