@@ -20,7 +20,7 @@ most into buffers allocated here:
   spread), so attribution costs a selection and a normalisation.
 
 A step the model cannot judge (an input beyond :data:`MAX_INPUT_Z`, a non-finite prediction, a latched state) is
-found by three reductions and then handled row by row, as in the batched path.
+found by four reductions over all sub-envs, then handled row by row as in the batched path.
 
 Equal to :meth:`ResidualDetector.score` within ``SCORE_TOLERANCE``: the float64 part rounds in another order; the
 EWMA state is float32 in both, in the same order of operations; the statistics are evaluated in float64 here and
