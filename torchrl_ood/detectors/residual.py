@@ -154,8 +154,7 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
         self.gumbel_: torch.Tensor | None = None
         self._pending_base_dims = pending_dims
         self._cache64 = None
-        # [state, its attribution] of the numpy step scorer's last step: a list, filled in place (setting a module
-        # attribute costs microseconds, a step pays it)
+        # [state, its attribution] of the numpy step scorer's last step, filled in place (a module setattr is slow)
         self._last_attribution: list[torch.Tensor | None] = [None, None]
 
     # ----------------------------------------------------------------------------------------- parameters
