@@ -1,4 +1,5 @@
-"""Renderers of the benchmark's docs blocks: the tables of ``docs/results.md`` and the per-disturbance page.
+"""Renderers of the benchmark's docs blocks: the tables of ``docs/results.md`` and the per-disturbance page, and the
+calibrated alarms against the alarm issue's aims.
 
 A block's data file (``docs/data/NAME.json``, see :mod:`torchrl_ood.apps.docs_pages`) names the tasks whose
 committed records (:mod:`torchrl_ood.benchmark.export`) it shows and, optionally, which tables.
@@ -11,6 +12,7 @@ Example:
 from __future__ import annotations
 
 from torchrl_ood.benchmark.export import read_rows
+from torchrl_ood.benchmark.panel_visibility import VISIBLE
 from torchrl_ood.benchmark.tables import all_tables
 
 
@@ -21,3 +23,55 @@ def render_tables(data: dict) -> str:
     body = "\n\n".join(tables[stem].markdown() for stem in chosen if stem in tables)
     return f"{body}\n\n*Generated from `docs/data/{data['_name']}.json`: {data['command']} ({data['machine']}, " \
            f"{data['date']}).*"
+
+
+def alarm_aims(rows: list[dict], detector: str = "monitor", rate: float = 0.05) -> list[str]:
+    """One line per aim of the calibrated alarm ``detector`` on the records' rows: every visible severe cell
+    (oracle visibility ≥ :data:`~torchrl_ood.benchmark.panel_visibility.VISIBLE`) detected in ≥ 90 % of episodes and
+    at AUROC ≥ 0.90; the minor cells' mean AUROC ≥ 0.70 per task; held-out false alarms within ``rate`` + sampling
+    (the 95 % interval reaching ``rate``). Each line says where the aim is missed, by how much.
+
+    Example:
+        >>> rows = [dict(kind="alarm", detector="monitor", task="t", scenario="nominal", severity=None,
+        ...              false_alarms=17, episodes=100, ci=[0.10, 0.26]),
+        ...         dict(kind="alarm", detector="monitor", task="t", scenario="force", severity="severe",
+        ...              magnitude=None, detected=0.75, auroc=0.98),
+        ...         dict(kind="visibility", task="t", scenario="force", severity="severe", visibility=1.0)]
+        >>> alarm_aims(rows)[0]
+        'visible severe cells detected in ≥ 90 % of episodes: missed on 1 of 1 cells: t force (75 %)'
+        >>> alarm_aims(rows)[3]
+        'held-out false alarms ≤ 5 % + sampling: exceeded on 1 of 1 tasks: t (17/100, interval 10–26 %)'
+    """
+    own = [r for r in rows if r.get("kind") == "alarm" and r["detector"] == detector and r.get("magnitude") is None]
+    seen = {(r["task"], r["scenario"], r["severity"]): r["visibility"] for r in rows if r.get("kind") == "visibility"}
+    severe = [r for r in own if r["severity"] == "severe" and (seen.get((r["task"], r["scenario"], "severe")) or 0)
+              >= VISIBLE]
+    minor = {}
+    for r in own:
+        if r["severity"] == "minor":
+            minor.setdefault(r["task"], []).append(r["auroc"])
+    nominal = [r for r in own if r["scenario"] == "nominal"]
+
+    def line(aim, misses, total, what="cells"):
+        return f"{aim}: " + (f"met on all {total} {what}" if not misses else
+                             f"missed on {len(misses)} of {total} {what}: {', '.join(misses)}")
+    low = [f"{r['task']} {r['scenario']} ({100 * r['detected']:.0f} %)" for r in severe if r["detected"] < 0.9]
+    weak = [f"{r['task']} {r['scenario']} ({r['auroc']:.2f})" for r in severe if r["auroc"] < 0.9]
+    tasks = [f"{t} ({sum(a) / len(a):.2f})" for t, a in minor.items() if sum(a) / len(a) < 0.7]
+    over = [f"{r['task']} ({r['false_alarms']}/{r['episodes']}, interval "
+            f"{100 * r['ci'][0]:.0f}–{100 * r['ci'][1]:.0f} %)" for r in nominal if r["ci"][0] > rate]
+    lines = [line("visible severe cells detected in ≥ 90 % of episodes", low, len(severe)),
+             line("visible severe cells at AUROC ≥ 0.90", weak, len(severe)),
+             line("minor cells' mean AUROC ≥ 0.70 per task", tasks, len(minor), "tasks"),
+             line(f"held-out false alarms ≤ {100 * rate:g} % + sampling", over, len(nominal), "tasks")]
+    return [text.replace("missed on", "exceeded on") if text.startswith("held-out") else text for text in lines]
+
+
+def render_alarms(data: dict) -> str:
+    """The calibrated-alarm table of the records (``data["tasks"]``) and the package default's aims under it."""
+    rows = read_rows(data["_data_dir"], data["tasks"])
+    table = all_tables(rows)["calibrated_alarms"].markdown()
+    aims = "\n".join(f"- {text}" for text in alarm_aims(rows))
+    return f"{table}\n\nThe aims of the package default (`monitor`), over the tasks above:\n\n{aims}\n\n" \
+           f"*Generated from `docs/data/{data['_name']}.json` and the records it names: {data['command']} " \
+           f"({data['machine']}, {data['date']}).*"
