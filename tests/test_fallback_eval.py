@@ -9,13 +9,14 @@ import torch
 from tensordict.nn import TensorDictModule
 
 from torchrl_ood.apps import fallback_report as report
-from torchrl_ood.apps.fallback_eval import DATA, onset_of, robust_stem, run_batched, run_switch
+from torchrl_ood.apps.fallback_eval import (DATA, calibration_episodes, evaluate_task, fit_monitors, onset_of,
+                                            robust_stem, run_batched, run_switch)
 from torchrl_ood.cli import build_parser
 from torchrl_ood.detectors.pedm import PEDM
 from torchrl_ood.envs import list_scenarios, make_env
 from torchrl_ood.evaluation import collect_episodes
 from torchrl_ood.fallback import FALLBACKS
-from torchrl_ood.trainers.loader import policy_sha256, shipped_policies
+from torchrl_ood.trainers.loader import load_policy, policy_sha256, shipped_policies
 
 torch.set_num_threads(1)
 PAGE = Path(__file__).resolve().parents[1] / "docs" / "fallback-results.md"
@@ -40,8 +41,10 @@ def test_committed_policy_hashes_are_the_shipped_policies(results):
 
 def test_committed_data_covers_every_severe_scenario_and_condition(results):
     """Nominal and every severe scenario, >= 20 episodes per row and condition, the same env seeds in every
-    condition of a row, and every condition the issue asks for. Catches: a row or a condition left out, too few
-    episodes, conditions compared on different onsets."""
+    condition of a row and at every budget of the trade-off, every condition the issue asks for, and the monitor
+    calibrated at the 5 % budget on nominal episodes apart from the evaluation ones. Catches: a row, condition or
+    budget left out, too few episodes, conditions compared on different onsets, a monitor calibrated on the
+    evaluation episodes."""
     assert results["tasks"]
     for res in results["tasks"]:
         wanted = ["nominal", *[s.scenario for s in list_scenarios(res["task"], severity="severe")]]
@@ -49,9 +52,17 @@ def test_committed_data_covers_every_severe_scenario_and_condition(results):
         robust = robust_stem(res["task"]) in res["policies"]
         conditions = {"primary", *[f"guarded:{f}" for f in FALLBACKS]}
         conditions |= {"robust", "guarded:robust", "switch:robust"} if robust else set()
+        assert res["config"]["budget"] == 0.05
+        budgets = {f"{b:g}" for b in res["config"]["budgets"]}
+        assert {"0.01", "0.05", "0.1", "0.2"} <= budgets | {"0.05"} and set(res["monitor"]["thresholds"]) == budgets
+        calibration = range(res["monitor"]["seeds"]["calibration"][0], res["monitor"]["seeds"]["calibration"][1] + 1)
+        train = range(res["monitor"]["seeds"]["train"][0], res["monitor"]["seeds"]["train"][1] + 1)
+        assert len(calibration) == res["monitor"]["calibration_episodes"] and not set(calibration) & set(train)
         for row in res["rows"]:
             assert set(row["conditions"]) == conditions
-            for records in row["conditions"].values():
+            assert not set(row["seeds"]) & (set(calibration) | set(train))
+            assert set(row["tradeoff"]) == (budgets - {"0.05"} if robust else set())
+            for records in [*row["conditions"].values(), *row["tradeoff"].values()]:
                 assert len(records) >= 20
                 assert [r["seed"] for r in records] == row["seeds"]
                 assert [r["onset"] for r in records] == [onset_of(res["task"], row["scenario"], s)
@@ -95,21 +106,73 @@ def test_summarise_unsafe_share_time_and_intervals():
 
 
 def test_aims_margins():
-    """Nominal: within 2 % of the primary and <= 5 % take-overs; fault: >= max(primary, robust) - 2 % and unsafe
-    share <= half the primary's. Catches: a wrong reference (min instead of max), the sign of a margin."""
+    """Nominal: within 2 % of the primary, take-overs within the budget up to sampling (the Wilson interval's low
+    end); fault: >= max(primary, robust) - 2 %, unsafe share <= min(primary's, robust's) + 5 points; on every
+    row not worse than CPS. Catches: a wrong reference (min instead of max), the sign of a margin, the take-over
+    aim read from the share instead of its interval."""
     nominal = {"primary": [_rec(onset=None, ret=200, would_takeover_at=-1)] * 20,
                "robust": [_rec(onset=None, ret=150)] * 20,
-               "guarded:robust": [_rec(onset=None, ret=197)] * 19 + [_rec(onset=None, ret=197, take=3)]}
+               "guarded:robust": [_rec(onset=None, ret=197)] * 18 + [_rec(onset=None, ret=197, take=3)] * 2,
+               "switch:robust": [_rec(onset=None, ret=200)] * 20}
     fault = {"primary": [_rec(ret=100, unsafe=70)] * 10 + [_rec(ret=100)] * 10,
-             "robust": [_rec(ret=120)] * 20, "guarded:robust": [_rec(ret=110, unsafe=60)] * 4 + [_rec(ret=110)] * 16}
-    checks = report.aims({"rows": [{"scenario": "nominal", "conditions": nominal},
-                                   {"scenario": "force", "conditions": fault}]})
+             "robust": [_rec(ret=120, unsafe=70)] * 2 + [_rec(ret=120)] * 18,
+             "guarded:robust": [_rec(ret=110, unsafe=60)] * 4 + [_rec(ret=110)] * 16,
+             "switch:robust": [_rec(ret=112, unsafe=60)] * 3 + [_rec(ret=112)] * 17}
+    checks = report.aims({"config": {"budget": 0.05}, "rows": [{"scenario": "nominal", "conditions": nominal},
+                                                                {"scenario": "force", "conditions": fault}]})
     by = {(a["scenario"], a["aim"]): a for a in checks}
-    assert by["nominal", "return >= primary - 2 %"]["met"]
-    assert by["nominal", "take-overs <= 5 % of episodes"]["met"]
-    miss = by["force", "return >= max(primary, robust) - 2 %"]
+    assert by["nominal", "return"]["met"] and by["nominal", "cps_return"]["met"]
+    takeovers = by["nominal", "takeovers"]  # 2 of 20 = 10 % > 5 %, but its interval [2.8 %, 30 %] reaches 5 %
+    assert takeovers["value"] == 0.1 and takeovers["met"] and takeovers["low"] == pytest.approx(report.wilson(2, 20)[0])
+    miss = by["force", "return"]
     assert not miss["met"] and miss["margin"] == pytest.approx(110 - 117.6)
-    assert by["force", "unsafe share <= half the primary's"]["met"]  # 20 % <= 25 %
+    unsafe = by["force", "unsafe"]  # 20 % against min(50 %, 10 %) + 5 points = 15 %
+    assert not unsafe["met"] and unsafe["margin"] == pytest.approx(-0.05)
+    assert by["force", "cps_return"]["met"] and by["force", "cps_unsafe"]["met"]  # 110 >= 109.8; 20 % <= 15 % + 5 points
+    assert set(by) == {("nominal", "return"), ("nominal", "takeovers"), ("nominal", "cps_return"),
+                       ("nominal", "cps_unsafe"), ("force", "return"), ("force", "unsafe"), ("force", "cps_return"),
+                       ("force", "cps_unsafe")}
+
+
+def test_why_missed_names_an_unseen_fault_and_a_hurt_fallback():
+    """A fault taken over after its onset in under half the episodes is 'not seen'; a robust fallback unsafe alone
+    as often as the primary is 'hurt by the fault'; a fault seen early by a fallback that holds gives no reason.
+    Catches: reasons stated that the row's data does not support."""
+    seen = {"primary": [_rec(unsafe=90)] * 4, "robust": [_rec()] * 4, "guarded:robust": [_rec(take=52)] * 4}
+    assert report.why_missed({"conditions": seen}) == []
+    unseen = {**seen, "guarded:robust": [_rec(take=52)] + [_rec()] * 3}
+    assert report.why_missed({"conditions": unseen}) == ["the monitor took over after the onset in 25 % of episodes"]
+    late = {**seen, "guarded:robust": [_rec(take=95)] * 4}
+    assert "after the onset, the primary alone fails after 40" in report.why_missed({"conditions": late})[0]
+    hurt = {**seen, "robust": [_rec(unsafe=80)] * 4}
+    assert report.why_missed({"conditions": hurt})[0].startswith("the robust fallback is itself hurt")
+
+
+def test_tradeoff_merges_the_evaluation_budget_with_the_recalibrated_ones():
+    """The trade-off's column at the evaluation budget is ``guarded:robust``; the other budgets come from the
+    row's ``tradeoff`` runs, in increasing order. Catches: the evaluation budget's column read from nowhere or
+    twice, budgets out of order."""
+    row = {"scenario": "force", "conditions": {"guarded:robust": [_rec(ret=150.0)]},
+           "tradeoff": {"0.2": [_rec(ret=120.0, unsafe=70)], "0.01": [_rec(ret=90.0)]}}
+    table = report.tradeoff({"config": {"budget": 0.05}, "rows": [row]})
+    assert list(table) == [0.01, 0.05, 0.2]
+    assert [table[b]["force"]["return"] for b in table] == [90.0, 150.0, 120.0]
+    assert table[0.2]["force"]["unsafe_share"] == 1.0
+
+
+def test_monitors_per_budget_share_one_pedm_and_their_calibration_split():
+    """``fit_monitors``: one PEDM, calibrated by ``fit_monitor`` on nominal episodes of seeds apart from the
+    training ones, the same standardisation / threshold split at every budget, so a larger budget gives a
+    lower threshold, and an evaluation monitor whose held-out nominal alarms stay near its budget. Catches:
+    a PEDM retrained per budget, calibration on the training episodes, budgets swapped."""
+    cfg = {"budget": 0.2, "budgets": [0.5], "fit_episodes": 2, "max_epochs": 1, "seed": 0}
+    monitors, info = fit_monitors("cartpole", load_policy("cartpole"), cfg)
+    assert list(monitors) == [0.2, 0.5] and monitors[0.2].base is monitors[0.5].base
+    assert [m.calibration_["target"] for m in monitors.values()] == [0.2, 0.5]
+    assert {m.calibration_["episodes"] for m in monitors.values()} == {info["threshold_episodes"]}
+    assert info["threshold_episodes"] + info["standardisation_episodes"] == calibration_episodes([0.2, 0.5]) == 9
+    assert info["thresholds"]["0.2"] > info["thresholds"]["0.5"]
+    assert info["seeds"] == {"train": [100_000, 100_001], "calibration": [200_000, 200_008]}
 
 
 @pytest.fixture(scope="module")
@@ -152,4 +215,27 @@ def test_switch_counts_the_steps_it_hides(tiny_monitor):
 def test_command_is_registered():
     args = build_parser().parse_args(["fallback-eval", "--tasks", "cartpole", "--fallbacks", "damping"])
     assert args.tasks == ["cartpole"] and args.fallbacks == ["damping"] and args.mode == "latch"
-    assert args.episodes >= 20
+    assert args.episodes >= 20 and args.budget == 0.05 and args.budgets == [0.01, 0.05, 0.1, 0.2]
+    args = build_parser().parse_args(["fallback-eval", "--budget", "0.1", "--budgets", "0.1", "0.3", "--fallbacks"])
+    assert args.budget == 0.1 and args.budgets == [0.1, 0.3] and args.fallbacks == []
+
+
+@pytest.mark.slow
+def test_evaluate_task_end_to_end():
+    """A tiny evaluation of cartpole (2 episodes per row, a 1-epoch monitor): every condition and budget recorded
+    on the same seeds, the shadow mode changes no action (its returns are the primary's alone), and the page
+    renders the aims and the trade-off. Catches: wiring between the monitor, the conditions and the page."""
+    cfg = {"tasks": ["cartpole"], "fallbacks": ["neutral"], "mode": "latch", "episodes": 2, "budget": 0.2,
+           "budgets": [0.5], "fit_episodes": 2, "max_epochs": 1, "scenarios": ["force"], "seed": 0, "threads": 1,
+           "damping_gain": 0.1, "switch": True}
+    res = evaluate_task("cartpole", cfg)
+    for row in res["rows"]:
+        assert set(row["conditions"]) == {"primary", "robust", "guarded:robust", "guarded:neutral", "switch:robust"}
+        assert list(row["tradeoff"]) == ["0.5"] and [r["seed"] for r in row["tradeoff"]["0.5"]] == row["seeds"]
+        alone, _ = run_batched("cartpole", None if row["scenario"] == "nominal" else row["scenario"], row["seeds"],
+                               load_policy("cartpole"))
+        assert [r["return"] for r in row["conditions"]["primary"]] == [r["return"] for r in alone]
+    res.update(config=cfg, command="test", machine="m", date="d", policies={}, provenance={
+        "machine": {"cpu": "cpu"}, "versions": dict.fromkeys(("torch", "torchrl", "gymnasium", "mujoco"), "0")})
+    page = report.render({"tasks": [res]})
+    assert "| threshold |" in page and "budget 50 %" in page and "take-overs ≤ budget" in page

@@ -1,29 +1,44 @@
 """``torchrl-ood fallback-eval``: what guarded control buys, per task, severe fault and fallback, as result data.
 
-For each task: fit the task's monitor (PEDM, the task's architecture) on nominal episodes of the shipped primary
-policy and calibrate its threshold on held-out ones; then, per row (nominal and every severe scenario, the fault
-injected at a step drawn per episode: the paper's protocol), run the same ``episodes`` env seeds (so the same
-onsets) under every condition:
+For each task the monitor is :func:`torchrl_ood.fit_monitor`'s calibrated one: a PEDM (the task's architecture)
+fitted on nominal *training* episodes of the shipped primary policy, standardised and thresholded on nominal
+*calibration* episodes of other env seeds (neither set shares a seed with the evaluation episodes), so that a
+nominal episode raises an alarm with probability at most the budget (``--budget``, default 5 % per episode). Then,
+per row (nominal and every severe scenario, the fault injected at a step drawn per episode: the paper's
+protocol), the same ``episodes`` env seeds (so the same onsets) run under every condition:
 
 - ``primary``: the primary alone, the monitor in shadow mode (its flags and the take-overs it *would* cause);
 - ``robust``: the task's robust fallback (``trainers/policies/<task>-robust``, domain-randomised TD3) alone;
-- ``guarded:<fallback>``: :class:`~torchrl_ood.fallback.FallbackPolicy` (``--mode``, latch by default) handing
-  control from the primary to ``robust`` or a stock fallback (``neutral``, ``hold``, ``damping``);
+- ``guarded:<fallback>``: :class:`~torchrl_ood.fallback.FallbackPolicy` handing control from the primary to
+  ``robust`` or a stock fallback (``neutral``, ``hold``, ``damping``);
 - ``switch:robust``: TorchRL's ``ConditionalPolicySwitch`` (the peer mechanism: a transform that steps the
-  robust policy inside ``env.step`` while the monitor flags).
+  robust policy inside ``env.step`` while the monitor flags), driven by the same monitor.
+
+The switching rule (``--mode latch``, the default): the fallback takes over at the step after the monitor's first
+alarm and keeps control until the episode ends. The monitor is calibrated on the episode's *first* alarm, so the
+budget bounds the share of nominal episodes handed over. (``--mode hysteresis`` hands control back after a clear
+step; its first take-over is the same.)
+
+The trade-off a user chooses from: the same fitted PEDM recalibrated at each of ``--budgets`` (1, 5, 10, 20 % by
+default; ``fit_monitor(None, calibration, budget, base=pedm)``) guards the primary with the robust fallback on every
+row (``row["tradeoff"]``, the evaluation budget's episodes being ``guarded:robust``). The calibration set holds
+twice the threshold episodes the smallest budget needs, so every budget splits it into the same standardisation
+and threshold halves: the monitors differ in their threshold only.
 
 Every episode records its return, env steps, fault onset, first unsafe step (:mod:`torchrl_ood.envs.safety`),
 first take-over and number of take-overs; :mod:`torchrl_ood.apps.fallback_report` summarises them (means with
-95 % intervals) and renders ``docs/fallback-results.md`` from ``docs/data/fallback-results.json``.
+95 % intervals), checks the aims of issue 30 and renders ``docs/fallback-results.md`` from
+``docs/data/fallback-results.json``.
 
 Example:
-    $ torchrl-ood fallback-eval --tasks cartpole dm-cartpole --episodes 20
+    $ torchrl-ood fallback-eval --tasks cartpole --episodes 20 --budget 0.05
 """
 from __future__ import annotations
 
 import argparse
 import datetime
 import json
+import os
 import platform
 import shlex
 import sys
@@ -35,18 +50,22 @@ import torch
 from torchrl.envs import Compose, ConditionalPolicySwitch, RewardSum, SerialEnv, StepCounter
 
 from torchrl_ood.apps import fallback_report
-from torchrl_ood.detectors.pedm import PEDM
+from torchrl_ood.detectors.episode_calibration import required_episodes
 from torchrl_ood.envs import TASKS, get_task, list_scenarios, make_env
 from torchrl_ood.envs.safety import UnsafeTracker
-from torchrl_ood.evaluation import collect_episodes, rollout_first_episodes, split_episodes
+from torchrl_ood.evaluation import collect_episodes_batched, rollout_first_episodes
 from torchrl_ood.fallback import FALLBACKS, DampingFallback, make_fallback, protect
 from torchrl_ood.hooks import summarize
+from torchrl_ood.monitor import MIN_STANDARDISATION_EPISODES, fit_monitor
 from torchrl_ood.provenance import provenance
 from torchrl_ood.trainers.loader import POLICY_DIR, load_policy, policy_sha256, shipped_policies, shipped_tasks
 from torchrl_ood.transforms import InjectionSchedule, OODTransform
 
 DATA = Path(__file__).resolve().parents[2] / "docs" / "data" / "fallback-results.json"
 ROBUST = "robust"
+#: first env seed (after the config seed) of the monitor's nominal training and calibration episodes: apart from
+#: the evaluation rows' seeds (config seed + 1000 * (row + 1) + episode).
+NOMINAL_SEEDS = {"train": 100_000, "calibration": 200_000}
 #: observation entries of the actuated joints' velocities (DampingFallback in batched envs), per task.
 VELOCITY_INDEX = {"cartpole": [2], "dm-cartpole": [3], "hopper": [8, 9, 10], "halfcheetah": [11, 12, 13, 14, 15, 16],
                   "pusher": [7, 8, 9, 10, 11, 12, 13], "reacher": [6, 7]}
@@ -158,43 +177,70 @@ def run_switch(task, scenario, seeds, policy, detector, fallback) -> list[dict]:
     return records
 
 
-def fit_pedm(task: str, policy, episodes: int, validation: int, max_epochs: int, rule: str, seed: int):
-    """The task's monitor: PEDM fitted on nominal episodes of ``policy``, threshold ``rule`` on ``validation``."""
-    torch.manual_seed(seed)
-    train, val = split_episodes(collect_episodes(make_env(task, seed=seed), policy, episodes), validation)
-    detector = PEDM.fit(train, seed=seed, max_epochs=max_epochs, progress=False, **get_task(task).pedm_kwargs())
-    return detector.calibrate(val, rule=rule), train.numel() + val.numel()
+def calibration_episodes(budgets) -> int:
+    """Nominal calibration episodes for the monitors at ``budgets``: twice the threshold episodes the smallest
+    budget needs (``fit_monitor`` then splits them into the same halves at every budget), at least enough for it.
+
+    Example:
+        >>> calibration_episodes([0.01, 0.05, 0.1, 0.2]), calibration_episodes([0.2])
+        (198, 9)
+    """
+    needed = required_episodes(min(budgets))
+    return max(2 * needed, needed + MIN_STANDARDISATION_EPISODES)
+
+
+def fit_monitors(task: str, policy, cfg: dict) -> tuple[dict[float, object], dict]:
+    """The task's calibrated monitor at ``cfg["budget"]`` and at each of ``cfg["budgets"]``: ``fit_monitor`` fits a
+    PEDM on ``cfg["fit_episodes"]`` nominal episodes of ``policy`` and calibrates it on
+    :func:`calibration_episodes` others; every other budget recalibrates that PEDM on the same episodes. Returns
+    the monitors by budget and what the page records of them (episodes, seeds, thresholds)."""
+    budgets = sorted({cfg["budget"], *cfg["budgets"]})
+    seeds = {part: list(range(cfg["seed"] + first, cfg["seed"] + first + n)) for (part, first), n in
+             zip(NOMINAL_SEEDS.items(), (cfg["fit_episodes"], calibration_episodes(budgets)))}
+    train, calibration = (collect_episodes_batched(task, seeds[part], policy) for part in NOMINAL_SEEDS)
+    monitor = fit_monitor(train, calibration, cfg["budget"], task=task, seed=cfg["seed"], max_epochs=cfg["max_epochs"])
+    monitors = {b: monitor if b == cfg["budget"] else fit_monitor(None, calibration, b, base=monitor.base,
+                                                                    seed=cfg["seed"]) for b in budgets}
+    info = {"train_episodes": len(seeds["train"]), "calibration_episodes": len(seeds["calibration"]),
+            "standardisation_episodes": monitor.calibration_["standardisation_episodes"],
+            "threshold_episodes": monitor.calibration_["episodes"],
+            "seeds": {part: [s[0], s[-1]] for part, s in seeds.items()},
+            "thresholds": {f"{b:g}": float(m.threshold_) for b, m in monitors.items()}}
+    return monitors, info
 
 
 def evaluate_task(task: str, cfg: dict) -> dict:
     """Every condition on every row of ``task`` (see the module docstring): the task's result data."""
-    started = time.perf_counter()
+    started, load = time.perf_counter(), os.getloadavg()[0]
     primary = load_policy(task)
     robust = load_policy(path=POLICY_DIR / f"{robust_stem(task)}.safetensors", env=make_env(task)) \
         if robust_stem(task) in shipped_policies() else None
-    detector, transitions = fit_pedm(task, primary, cfg["fit_episodes"], cfg["validation"], cfg["max_epochs"],
-                                        cfg["rule"], cfg["seed"])
+    monitors, monitor_info = fit_monitors(task, primary, cfg)
+    monitor = monitors[cfg["budget"]]
     fallbacks = ([ROBUST] if robust is not None else []) + list(cfg["fallbacks"])
     scenarios = cfg["scenarios"] or [s.scenario for s in list_scenarios(task, severity="severe")]
     rows = []
     for i, scenario in enumerate([None, *scenarios]):
         seeds = [cfg["seed"] + 1000 * (i + 1) + k for k in range(cfg["episodes"])]
-        shadow, detection = run_shadow(task, scenario, seeds, primary, detector, cfg["mode"])
+        shadow, detection = run_shadow(task, scenario, seeds, primary, monitor, cfg["mode"])
         conditions = {"primary": shadow}
         if robust is not None:
             conditions[ROBUST] = run_batched(task, scenario, seeds, robust)[0]
         for name in fallbacks:
-            conditions[f"guarded:{name}"] = run_batched(task, scenario, seeds, primary, detector,
+            conditions[f"guarded:{name}"] = run_batched(task, scenario, seeds, primary, monitor,
                                                         _fallback(task, name, robust, cfg["damping_gain"]),
                                                         cfg["mode"])[0]
         if robust is not None and cfg["switch"]:
-            conditions[f"switch:{ROBUST}"] = run_switch(task, scenario, seeds, primary, detector, robust)
+            conditions[f"switch:{ROBUST}"] = run_switch(task, scenario, seeds, primary, monitor, robust)
+        tradeoff = {} if robust is None else {
+            f"{b:g}": run_batched(task, scenario, seeds, primary, m, robust, cfg["mode"])[0]
+            for b, m in monitors.items() if b != cfg["budget"]}
         rows.append({"scenario": scenario or "nominal", "seeds": seeds, "detection": detection,
-                     "conditions": conditions})
+                     "conditions": conditions, "tradeoff": tradeoff})
         print(f"  {task} {scenario or 'nominal'}: " + fallback_report.row_line(rows[-1]), flush=True)
     return {"task": task, "env_id": get_task(task).env_id, "horizon": get_task(task).horizon,
-            "fit_transitions": transitions, "threshold": float(detector.threshold_),
-            "unsafe_event": fallback_report.unsafe_event(task), "wall_s": round(time.perf_counter() - started, 1),
+            "monitor": monitor_info, "unsafe_event": fallback_report.unsafe_event(task),
+            "wall_s": round(time.perf_counter() - started, 1), "load_average": [load, os.getloadavg()[0]],
             "rows": rows}
 
 
@@ -213,14 +259,15 @@ def run(cfg: dict, out: Path = DATA, command: str = "torchrl-ood fallback-eval",
     results = []
     for task in cfg["tasks"]:
         res = evaluate_task(task, cfg)
-        res.update(command=command, machine=machine, date=_now(), config=cfg,
+        res.update(command=command, machine=machine, date=_now(), config=cfg, provenance=provenance(),
                    policies={s: policy_sha256(s) for s in (task, robust_stem(task)) if s in shipped_policies()})
         results.append(res)
     if merge and Path(out).is_file():
         kept = [r for r in json.loads(Path(out).read_text())["tasks"] if r["task"] not in cfg["tasks"]]
         results = sorted(kept + results, key=lambda r: list(TASKS).index(r["task"]))
     data = {"command": command, "machine": machine, "date": _now(), "config": cfg,
-            "seeds": {"fit": "config seed", "rows": "config seed + 1000 * (row + 1) + episode"},
+            "seeds": {"monitor": {part: f"config seed + {first} + episode" for part, first in NOMINAL_SEEDS.items()},
+                      "rows": "config seed + 1000 * (row + 1) + episode"},
             "policies": {k: v for r in results for k, v in r["policies"].items()},
             "renderer": "torchrl_ood.apps.fallback_report:render", "torch": torch.__version__, "tasks": results,
             "provenance": provenance()}
@@ -236,8 +283,8 @@ def _now() -> str:
 
 def _cli(args) -> int:
     cfg = {"tasks": args.tasks, "fallbacks": args.fallbacks, "mode": args.mode, "episodes": args.episodes,
-           "fit_episodes": args.fit_episodes, "validation": args.validation, "max_epochs": args.max_epochs,
-           "rule": args.rule, "scenarios": args.scenarios, "seed": args.seed, "threads": args.threads,
+           "budget": args.budget, "budgets": args.budgets, "fit_episodes": args.fit_episodes,
+           "max_epochs": args.max_epochs, "scenarios": args.scenarios, "seed": args.seed, "threads": args.threads,
            "damping_gain": args.damping_gain, "switch": not args.no_switch}
     command = "torchrl-ood " + " ".join(shlex.quote(a) for a in sys.argv[1:]) \
         if sys.argv[1:2] == ["fallback-eval"] else "torchrl-ood fallback-eval"
@@ -253,14 +300,17 @@ def register_cli(subparsers) -> None:
     """
     p = subparsers.add_parser("fallback-eval", help="guarded control vs primary and fallbacks alone, per severe fault")
     p.add_argument("--tasks", nargs="+", default=["cartpole", "dm-cartpole"], help="suite tasks with a shipped policy")
-    p.add_argument("--fallbacks", nargs="+", default=list(FALLBACKS), choices=list(FALLBACKS),
+    p.add_argument("--fallbacks", nargs="*", default=list(FALLBACKS), choices=list(FALLBACKS),
                    help="stock fallbacks (the task's robust fallback is added when shipped)")
     p.add_argument("--mode", default="latch", choices=["immediate", "latch", "hysteresis"])
     p.add_argument("--episodes", type=int, default=20, help="episodes per row and condition")
-    p.add_argument("--fit-episodes", type=int, default=20, help="nominal episodes to fit and calibrate the monitor")
-    p.add_argument("--validation", type=int, default=5, help="of those, held out to calibrate the threshold")
+    p.add_argument("--budget", type=float, default=0.05,
+                   help="the monitor's per-episode false-alarm rate for every condition (default: %(default)s)")
+    p.add_argument("--budgets", type=float, nargs="*", default=[0.01, 0.05, 0.1, 0.2],
+                   help="budgets of the trade-off table (guarded by the robust fallback; default: %(default)s)")
+    p.add_argument("--fit-episodes", type=int, default=20, help="nominal episodes that train the monitor's PEDM "
+                   "(the calibration episodes are others: twice the threshold episodes the smallest budget needs)")
     p.add_argument("--max-epochs", type=int, default=40)
-    p.add_argument("--rule", default="max", help="threshold rule: mean, max, k_max, quantile")
     p.add_argument("--scenarios", nargs="+", default=None, help="default: every severe scenario of the task")
     p.add_argument("--damping-gain", type=float, default=0.1, help="gain of the damping fallback")
     p.add_argument("--no-switch", action="store_true", help="skip the ConditionalPolicySwitch condition")

@@ -3,8 +3,10 @@
 Per (task, row, condition) :func:`summarise` gives the mean return with its 95 % Student-t interval, the share of
 episodes with an unsafe event (95 % Wilson interval) and the median steps from the fault onset to it, the share
 of episodes the fallback took over, the *false* take-overs (before the onset; every take-over of a nominal
-episode) and the share of steps on the fallback. :func:`aims` checks the guarded-with-robust-fallback condition
-against the fallback's aims; :func:`render` writes the page block from the result data.
+episode), the share of episodes taken over after the onset with the median delay from the onset, and the share of
+steps on the fallback. :func:`aims` checks the guarded-with-robust-fallback condition against the aims of issue 30
+(and says, from the same data, why a missed one is missed); :func:`render` writes the page block from the result
+data, the budget trade-off table included.
 
 Example:
     >>> ep = lambda ret, unsafe, take: {"return": ret, "steps": 100, "onset": 50, "unsafe_at": unsafe,
@@ -12,6 +14,8 @@ Example:
     >>> s = summarise([ep(100.0, -1, 60), ep(80.0, 90, 20)])
     >>> s["return"], s["unsafe_share"], s["takeover_share"], s["false_takeover_share"], s["median_time_to_unsafe"]
     (90.0, 0.5, 1.0, 0.5, 40.0)
+    >>> s["detected_share"], s["median_takeover_delay"]
+    (0.5, 10.0)
 """
 from __future__ import annotations
 
@@ -29,9 +33,9 @@ from torchrl_ood.metrics import wilson
 LABELS = {"primary": "primary", "robust": "robust", "guarded:robust": "guarded: robust",
           "guarded:neutral": "guarded: neutral", "guarded:hold": "guarded: hold",
           "guarded:damping": "guarded: damping", "switch:robust": "CPS: robust"}
-#: the fallback's aims: nominal return within 2 % and take-overs on <= 5 % of episodes; under a fault the
-#: return >= max(primary, robust) - 2 % and the unsafe share <= half of the primary's.
-RETURN_TOLERANCE, TAKEOVER_LIMIT, UNSAFE_RATIO = 0.02, 0.05, 0.5
+#: the aims of issue 30 (see :func:`aims`): returns within 2 %, unsafe shares within 5 points.
+RETURN_TOLERANCE, UNSAFE_POINTS = 0.02, 0.05
+GUARDED, SWITCH = "guarded:robust", "switch:robust"
 
 
 def unsafe_event(task: str) -> str | None:
@@ -61,6 +65,10 @@ def _false_takeovers(rec: dict, key: str) -> int:
     return int(at < rec["onset"])
 
 
+def _median(values: list[float]) -> float:
+    return float(median(values)) if values else math.nan
+
+
 def summarise(records: list[dict]) -> dict:
     """The figures of one condition from its per-episode records (see the module docstring)."""
     n = len(records)
@@ -68,45 +76,99 @@ def summarise(records: list[dict]) -> dict:
     unsafe = [r for r in records if r["unsafe_at"] >= 0]
     key = "would_takeover_at" if any("would_takeover_at" in r for r in records) else "takeover_at"
     taken = [r for r in records if r.get(key, -1) >= 0]
+    detected = [r for r in taken if r["onset"] is not None and r[key] >= r["onset"]]
     return {
         "episodes": n, "return": mean(returns), "return_ci": t_interval(returns),
         "unsafe_share": len(unsafe) / n, "unsafe_ci": wilson(len(unsafe), n),
-        "median_time_to_unsafe": float(median(r["unsafe_at"] - (r["onset"] or 0) for r in unsafe)) if unsafe
-        else math.nan,
-        "takeover_share": len(taken) / n, "takeover_ci": wilson(len(taken), n),
+        "median_time_to_unsafe": _median([r["unsafe_at"] - (r["onset"] or 0) for r in unsafe]),
+        "takeover_share": len(taken) / n, "takeovers": len(taken), "takeover_ci": wilson(len(taken), n),
         "false_takeover_share": sum(_false_takeovers(r, key) > 0 for r in records) / n,
         "false_takeovers_per_episode": mean(_false_takeovers(r, key) for r in records),
+        "detected_share": len(detected) / n,
+        "median_takeover_delay": _median([r[key] - r["onset"] for r in detected]),
         "fallback_step_share": sum(r["fallback_steps"] for r in records) / max(sum(r["steps"] for r in records), 1),
         "would_takeover": key == "would_takeover_at",
     }
 
 
-def aims(task_result: dict, guarded: str = "guarded:robust") -> list[dict]:
-    """Per row: the aim, the figure and whether it is met (``margin``: by how much it is missed, < 0 = missed)."""
-    out = []
+def _check(scenario: str, aim: str, value: float, target: float, at_least: bool, **extra) -> dict:
+    margin = value - target if at_least else target - value
+    return {"scenario": scenario, "aim": aim, "value": value, "target": target, "margin": margin,
+            "met": margin >= -1e-9, **extra}
+
+
+def aims(task_result: dict) -> list[dict]:
+    """The aims of issue 30 for ``guarded:robust``, one check per row and aim (``margin`` < 0: missed by that much):
+
+    - ``return``: nominal, >= the primary's - 2 %; under a fault, >= max(primary's, robust's) - 2 %;
+    - ``unsafe`` (faults, tasks with an unsafe event): share <= min(primary's, robust's) + 5 points;
+    - ``takeovers`` (nominal): share <= the budget up to sampling, i.e. the share's 95 % Wilson interval reaches
+      the budget (``value``: the share, ``low``: the interval's low end, which the margin is measured from);
+    - ``cps_return`` / ``cps_unsafe``: equal or better than ``ConditionalPolicySwitch`` with the same monitor and
+      fallback, within the same tolerances (return >= CPS's - 2 %, unsafe share <= CPS's + 5 points).
+
+    Example:
+        >>> ep = lambda ret, unsafe: {"return": ret, "steps": 100, "onset": 50, "unsafe_at": unsafe,
+        ...                           "takeover_at": 60, "takeovers": 1, "fallback_steps": 40}
+        >>> row = {"scenario": "force", "conditions": {"primary": [ep(100.0, 70)], "robust": [ep(120.0, -1)],
+        ...                                           "guarded:robust": [ep(110.0, -1)]}}
+        >>> [(a["aim"], a["met"], round(a["margin"], 2)) for a in aims({"config": {"budget": 0.05}, "rows": [row]})]
+        [('return', False, -7.6), ('unsafe', True, 0.05)]
+    """
+    budget, out = task_result["config"]["budget"], []
     for row in task_result["rows"]:
         c = {name: summarise(recs) for name, recs in row["conditions"].items()}
-        if guarded not in c:
+        if GUARDED not in c:
             continue
-        g, p = c[guarded], c["primary"]
-        if row["scenario"] == "nominal":
-            ref = p["return"] - RETURN_TOLERANCE * abs(p["return"])
-            out.append({"scenario": "nominal", "aim": "return >= primary - 2 %", "value": g["return"],
-                        "target": ref, "margin": g["return"] - ref})
-            out.append({"scenario": "nominal", "aim": "take-overs <= 5 % of episodes", "value": g["takeover_share"],
-                        "target": TAKEOVER_LIMIT, "margin": TAKEOVER_LIMIT - g["takeover_share"]})
-            continue
-        best = max(p["return"], c["robust"]["return"])
-        ref = best - RETURN_TOLERANCE * abs(best)
-        out.append({"scenario": row["scenario"], "aim": "return >= max(primary, robust) - 2 %",
-                    "value": g["return"], "target": ref, "margin": g["return"] - ref})
-        if p["unsafe_share"] > 0:
-            ref = UNSAFE_RATIO * p["unsafe_share"]
-            out.append({"scenario": row["scenario"], "aim": "unsafe share <= half the primary's",
-                        "value": g["unsafe_share"], "target": ref, "margin": ref - g["unsafe_share"]})
-    for a in out:
-        a["met"] = a["margin"] >= 0
+        g, p, scenario = c[GUARDED], c["primary"], row["scenario"]
+        unsafe = task_result.get("unsafe_event", True) is not None
+        if scenario == "nominal":
+            out.append(_check(scenario, "return", g["return"], p["return"] * (1 - RETURN_TOLERANCE), True))
+            low = g["takeover_ci"][0]  # up to sampling: the margin is the interval's, not the share's
+            out.append({**_check(scenario, "takeovers", low, budget, False), "value": g["takeover_share"], "low": low})
+        else:
+            best = max(p["return"], c["robust"]["return"])
+            out.append(_check(scenario, "return", g["return"], best * (1 - RETURN_TOLERANCE), True))
+            if unsafe:
+                safest = min(p["unsafe_share"], c["robust"]["unsafe_share"])
+                out.append(_check(scenario, "unsafe", g["unsafe_share"], safest + UNSAFE_POINTS, False))
+        if SWITCH in c:
+            cps = c[SWITCH]
+            out.append(_check(scenario, "cps_return", g["return"], cps["return"] * (1 - RETURN_TOLERANCE), True))
+            if unsafe:
+                out.append(_check(scenario, "cps_unsafe", g["unsafe_share"], cps["unsafe_share"] + UNSAFE_POINTS,
+                                  False))
     return out
+
+
+def why_missed(row: dict) -> list[str]:
+    """Facts from the row's data that explain a missed aim under a fault: a fault the monitor does not see (taken
+    over after the onset in under half the episodes), a take-over later than the primary's failure, a fallback
+    that is itself hurt by the fault (unsafe alone at least as often as the primary, or a lower return).
+
+    Example:
+        >>> ep = lambda ret, unsafe, take: {"return": ret, "steps": 100, "onset": 50, "unsafe_at": unsafe,
+        ...                                 "takeover_at": take, "takeovers": int(take >= 0), "fallback_steps": 0}
+        >>> why_missed({"scenario": "force", "conditions": {"primary": [ep(90.0, 60, -1)],
+        ...             "robust": [ep(90.0, 62, -1)], "guarded:robust": [ep(90.0, 60, -1)]}})
+        ['the monitor took over after the onset in 0 % of episodes', 'the robust fallback is itself hurt by the fault (alone: 90.0, 100 % unsafe; the primary alone: 90.0, 100 % unsafe)']
+    """
+    c = {name: summarise(recs) for name, recs in row["conditions"].items()}
+    g, p, r = c[GUARDED], c["primary"], c["robust"]
+    facts = []
+    if g["detected_share"] < 0.5:
+        facts.append(f"the monitor took over after the onset in {_pct(g['detected_share'])} of episodes")
+    elif p["unsafe_share"] > 0 and g["median_takeover_delay"] >= p["median_time_to_unsafe"]:
+        facts.append(f"the take-over comes a median {_num(g['median_takeover_delay'])} steps after the onset, the "
+                     f"primary alone fails after {_num(p['median_time_to_unsafe'])}")
+    if (r["unsafe_share"] > 0 and r["unsafe_share"] >= p["unsafe_share"] - UNSAFE_POINTS) \
+            or r["return"] < p["return"] * (1 - RETURN_TOLERANCE):
+        facts.append(f"the robust fallback is itself hurt by the fault (alone: {r['return']:.1f}, "
+                     f"{_pct(r['unsafe_share'])} unsafe; the primary alone: {p['return']:.1f}, "
+                     f"{_pct(p['unsafe_share'])} unsafe)")
+    if g["false_takeover_share"] > 0:
+        facts.append(f"false take-overs before the onset in {_pct(g['false_takeover_share'])} of episodes")
+    return facts
 
 
 def _num(x: float, digits: int = 0) -> str:
@@ -115,6 +177,10 @@ def _num(x: float, digits: int = 0) -> str:
 
 def _pct(x: float) -> str:
     return "–" if x is None or x != x else f"{100 * x:.0f} %"
+
+
+def _points(x: float) -> str:
+    return f"{100 * x:.0f} points"
 
 
 def row_line(row: dict) -> str:
@@ -145,49 +211,130 @@ def _unsafe_cell(s, name, row):
 def _takeover_cell(s, name, row):
     if name == "robust":
         return "–"
+    delay = "" if s["detected_share"] == 0 else f", {_num(s['median_takeover_delay'])} steps"
     if name.startswith("switch:"):
-        return f"{_pct(s['takeover_share'])} ({_pct(s['fallback_step_share'])} of steps)"
-    return f"{_pct(s['takeover_share'])}, false {_pct(s['false_takeover_share'])}"
+        return f"{_pct(s['takeover_share'])} ({_pct(s['fallback_step_share'])} of steps){delay}"
+    return f"{_pct(s['takeover_share'])}, false {_pct(s['false_takeover_share'])}{delay}"
+
+
+def _verdict(a: dict) -> str:
+    if a["aim"] == "takeovers":
+        text = f"{_pct(a['value'])} [{_pct(a['low'])}, …] ≤ {_pct(a['target'])}"
+        return text + (": met" if a["met"] else f": **not met** (interval {_points(-a['margin'])} above)")
+    share = a["aim"] in ("unsafe", "cps_unsafe")
+    fmt = _pct if share else (lambda x: f"{x:.1f}")
+    by = _points(-a["margin"]) if share else f"{-a['margin']:.1f}"
+    return f"{fmt(a['value'])} {'≤' if share else '≥'} {fmt(a['target'])}" + (
+        ": met" if a["met"] else f": **not met** (by {by})")
+
+
+def _aims_table(res: dict) -> list[str]:
+    checks = aims(res)
+    if not checks:
+        return []
+    by_row: dict[str, dict] = {}
+    for a in checks:
+        by_row.setdefault(a["scenario"], {})[a["aim"]] = a
+    lines = ["Aims of issue 30 for `guarded: robust` (the figures above; *why* gives the row's own data where an aim "
+             "is missed under a fault):", "",
+             "| scenario | return ≥ primary − 2 % (nominal), ≥ max(primary, robust) − 2 % (faults) | unsafe share ≤ "
+             "min(primary, robust) + 5 points | take-overs ≤ budget + sampling (95 % interval) | ≥ CPS (return − 2 %; "
+             "unsafe + 5 points) | why |", "|---|---|---|---|---|---|"]
+    rows = {row["scenario"]: row for row in res["rows"]}
+    for scenario, a in by_row.items():
+        cell = lambda name: _verdict(a[name]) if name in a else "–"
+        cps = "; ".join(_verdict(a[k]) for k in ("cps_return", "cps_unsafe") if k in a) or "–"
+        missed = scenario != "nominal" and not all(x["met"] for x in a.values())
+        why = "; ".join(why_missed(rows[scenario])) if missed else ""
+        lines.append(f"| {scenario} | {cell('return')} | {cell('unsafe')} | {cell('takeovers')} | {cps} | "
+                     f"{why or '–'} |")
+    return lines + [""]
+
+
+def tradeoff(res: dict) -> dict[float, dict[str, dict]]:
+    """Per budget (sorted), per row: the figures of the primary guarded by the robust fallback with the monitor
+    recalibrated to that budget (the evaluation budget's are ``guarded:robust``)."""
+    budget, out = res["config"]["budget"], {}
+    for row in res["rows"]:
+        runs = {float(b): recs for b, recs in row.get("tradeoff", {}).items()}
+        if GUARDED in row["conditions"]:
+            runs[budget] = row["conditions"][GUARDED]
+        for b, recs in runs.items():
+            out.setdefault(b, {})[row["scenario"]] = summarise(recs)
+    return dict(sorted(out.items()))
+
+
+def _tradeoff_table(res: dict) -> list[str]:
+    table = tradeoff(res)
+    if len(table) < 2:
+        return []
+    budgets, scenarios = list(table), [row["scenario"] for row in res["rows"]]
+    thresholds = res["monitor"]["thresholds"]
+    lines = ["The budget trade-off: the primary guarded by the robust fallback, the same PEDM recalibrated to each "
+             "per-episode false-alarm budget (the column), on the same episodes as above. Cells: mean return; "
+             "unsafe share (nominal: take-over share, every one false):", "",
+             "| scenario | " + " | ".join(f"budget {_pct(b)}" for b in budgets) + " |",
+             "|---" * (len(budgets) + 1) + "|",
+             "| threshold | " + " | ".join(f"{thresholds[f'{b:g}']:.4g}" for b in budgets) + " |"]
+    for scenario in scenarios:
+        cells = [f"{s['return']:.1f}; " + (f"take-overs {_pct(s['takeover_share'])}" if scenario == "nominal"
+                                            else f"{_pct(s['unsafe_share'])} unsafe")
+                 for s in (table[b][scenario] for b in budgets)]
+        lines.append(f"| {scenario} | " + " | ".join(cells) + " |")
+    faults = [s for s in scenarios if s != "nominal"]
+    if faults:
+        cells = [f"{mean(table[b][f]['return'] for f in faults):.1f}; "
+                 f"{_pct(mean(table[b][f]['unsafe_share'] for f in faults))} unsafe" for b in budgets]
+        lines.append("| mean over the faults | " + " | ".join(cells) + " |")
+    return lines + [""]
 
 
 def render_task(res: dict) -> list[str]:
+    m, cfg = res["monitor"], res["config"]
+    nominal = summarise(res["rows"][0]["conditions"]["primary"])
+    lo, hi = nominal["takeover_ci"]
+    threshold = m["thresholds"][f"{cfg['budget']:g}"]
     lines = [f"### {res['task']} ({res['env_id']}, horizon {res['horizon']})", "", _provenance(res), "",
-             f"Monitor: PEDM threshold {res['threshold']:.4g}, fitted and calibrated on {res['fit_transitions']} "
-             f"nominal transitions; unsafe event: {res['unsafe_event'] or 'none defined (no failure state)'}.", "",
+             f"Monitor: `fit_monitor` at a {_pct(cfg['budget'])} per-episode false-alarm budget (threshold "
+             f"{threshold:.4g}); its PEDM trained on {m['train_episodes']} nominal "
+             f"episodes of the primary (env seeds {m['seeds']['train'][0]}–{m['seeds']['train'][1]}), standardised "
+             f"on {m['standardisation_episodes']} and thresholded on {m['threshold_episodes']} other nominal "
+             f"episodes (seeds {m['seeds']['calibration'][0]}–{m['seeds']['calibration'][1]}), none of them an "
+             f"evaluation episode. On the {nominal['episodes']} held-out nominal episodes of the first row it "
+             f"alarmed in {nominal['takeovers']} ({_pct(nominal['takeover_share'])} [{_pct(lo)}, {_pct(hi)}]). "
+             f"Switching: `{cfg['mode']}`"
+             + (" (the fallback acts from the step after the first alarm to the end of the episode)"
+                if cfg["mode"] == "latch" else "")
+             + f". Unsafe event: {res['unsafe_event'] or 'none defined (no failure state)'}.", "",
              "Return (mean ± 95 % t-interval half-width):", ""]
     lines += _table(res, _return_cell, "scenario") + [""]
     if res["unsafe_event"]:
         lines += ["Episodes with an unsafe event (share [95 % Wilson interval], median steps from the fault onset "
                   "to it):", ""]
         lines += _table(res, _unsafe_cell, "scenario") + [""]
-    lines += ["Take-overs: share of episodes where the fallback took control, and *false* ones (before the onset; "
-              "on nominal episodes every take-over is false). For `primary` the take-overs the monitor would have "
+    lines += ["Take-overs: share of episodes where the fallback took control, *false* ones (before the onset; "
+              "on nominal episodes every take-over is false), and the median steps from the onset to the take-over "
+              "(episodes taken over after the onset). For `primary` the take-overs the monitor would have "
               "caused (shadow mode); for `CPS` the share of episodes and of env steps the switch stepped the "
               "fallback:", ""]
     lines += _table(res, _takeover_cell, "scenario") + [""]
     det = ["| scenario | AUROC | flags after onset | false alarms (pre-onset steps) |", "|---|---|---|---|"]
     det += [f"| {r['scenario']} | {_num(r['detection']['auroc'], 2)} | {_pct(r['detection']['flag_rate'])} | "
             f"{_pct(r['detection']['false_alarm_rate'])} |" for r in res["rows"]]
-    lines += ["Monitor (shadow mode, the primary in control):", ""] + det + [""]
-    checks = aims(res)
-    if checks:
-        lines += ["Aims for `guarded: robust`:", "", "| scenario | aim | value | target | met |", "|---|---|---|---|---|"]
-        for a in checks:
-            fmt = _pct if "share" in a["aim"] or "take-overs" in a["aim"] else (lambda x: f"{x:.1f}")
-            verdict = "met" if a["met"] else f"not met (by {fmt(abs(a['margin']))})"
-            lines.append(f"| {a['scenario']} | {a['aim']} | {fmt(a['value'])} | {fmt(a['target'])} | {verdict} |")
-        lines.append("")
-    return lines
+    lines += ["Monitor (shadow mode, the primary in control; per step):", ""] + det + [""]
+    return lines + _aims_table(res) + _tradeoff_table(res)
 
 
 def _provenance(res: dict) -> str:
-    cfg = res["config"]
-    return (f"Produced by `{res['command']}` on {res['date']} ({res['machine']}) in {res['wall_s'] / 60:.1f} min; "
+    cfg, prov = res["config"], res["provenance"]
+    versions = ", ".join(f"{k} {prov['versions'][k]}" for k in ("torch", "torchrl", "gymnasium", "mujoco"))
+    load = " → ".join(f"{x:.1f}" for x in res["load_average"])
+    return (f"Produced by `{res['command']}` on {res['date']} ({res['machine']}; {prov['machine']['cpu']}; "
+            f"{versions}) in {res['wall_s'] / 60:.1f} min, 1-minute load average {load} (start → end); "
             "policies (SHA-256): " + ", ".join(f"`{k}` {v[:12]}" for k, v in res["policies"].items()) + ". "
             f"{cfg['episodes']} episodes per row and condition, the same env seeds (so the same fault onsets) in "
-            f"every column; fallback mode `{cfg['mode']}`, damping gain {cfg['damping_gain']}; monitor fitted on "
-            f"{cfg['fit_episodes'] - cfg['validation']} nominal episodes, threshold `{cfg['rule']}` over "
-            f"{cfg['validation']} held-out ones (max {cfg['max_epochs']} epochs).")
+            f"every column (seeds: config seed {cfg['seed']} + 1000 × (row + 1) + episode); damping gain "
+            f"{cfg['damping_gain']}; PEDM max {cfg['max_epochs']} epochs.")
 
 
 def render(data: dict) -> str:
