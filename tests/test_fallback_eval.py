@@ -158,6 +158,15 @@ def test_tradeoff_merges_the_evaluation_budget_with_the_recalibrated_ones():
     assert list(table) == [0.01, 0.05, 0.2]
     assert [table[b]["force"]["return"] for b in table] == [90.0, 150.0, 120.0]
     assert table[0.2]["force"]["unsafe_share"] == 1.0
+    nominal = {"scenario": "nominal", "conditions": {"primary": [_rec(onset=None, ret=200.0)] * 2,
+                                                     "guarded:robust": [_rec(onset=None, ret=200.0)] * 2},
+               "tradeoff": {"0.2": [_rec(onset=None, ret=200.0, take=3)] * 2, "0.01": [_rec(onset=None)] * 2}}
+    svg = report.tradeoff_plot({"config": {"budget": 0.05}, "rows": [nominal, row]})
+    takeovers, unsafe, returns = [[float(pt.split(",")[1]) for pt in line.split('"')[0].split()]
+                                  for line in svg.split('points="')[1:]]
+    top, bottom = 20.0, 160.0  # the plot's 100 % and 0 % lines
+    assert takeovers == [bottom, bottom, top] and unsafe == [bottom, bottom, top]
+    assert returns == pytest.approx([bottom - (bottom - top) * r / 200 for r in (90.0, 150.0, 120.0)], abs=0.1)
 
 
 def test_monitors_per_budget_share_one_pedm_and_their_calibration_split():

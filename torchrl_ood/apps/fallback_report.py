@@ -286,7 +286,56 @@ def _tradeoff_table(res: dict) -> list[str]:
         cells = [f"{mean(table[b][f]['return'] for f in faults):.1f}; "
                  f"{_pct(mean(table[b][f]['unsafe_share'] for f in faults))} unsafe" for b in budgets]
         lines.append("| mean over the faults | " + " | ".join(cells) + " |")
+        lines += ["", f'<div class="tradeoff-plot">{tradeoff_plot(res)}</div>']
     return lines + [""]
+
+
+#: the trade-off plot's series: (label, colour, share drawn from the nominal row's and the faults' figures).
+_SERIES = (("take-overs of nominal episodes", "#d62728", lambda nominal, faults, ref: nominal["takeover_share"]),
+           ("unsafe episodes (mean over the faults)", "#1f77b4",
+            lambda nominal, faults, ref: mean(f["unsafe_share"] for f in faults)),
+           ("return (mean over the faults, share of the primary's nominal)", "#2ca02c",
+            lambda nominal, faults, ref: mean(f["return"] for f in faults) / ref))
+
+
+def tradeoff_plot(res: dict, width: int = 560, height: int = 260) -> str:
+    """The trade-off table's budget columns as an inline SVG (0-100 % against the budget), drawn from the data.
+
+    Example:
+        >>> rec = lambda ret, take: {"return": ret, "steps": 200, "onset": None, "unsafe_at": -1,
+        ...                          "takeover_at": take, "takeovers": int(take >= 0), "fallback_steps": 0}
+        >>> row = lambda name, runs: {"scenario": name, "conditions": {"primary": runs[0], "guarded:robust": runs[0]},
+        ...                           "tradeoff": {"0.2": runs[1]}}
+        >>> res = {"config": {"budget": 0.05}, "rows": [row("nominal", ([rec(200.0, -1)], [rec(200.0, 3)])),
+        ...                                           row("force", ([rec(100.0, 9)], [rec(150.0, 9)]))]}
+        >>> svg = tradeoff_plot(res)
+        >>> svg.startswith("<svg") and svg.count("<polyline") == 3 and "budget 20 %" in svg
+        True
+    """
+    table = tradeoff(res)
+    budgets = list(table)
+    ref = summarise(res["rows"][0]["conditions"]["primary"])["return"]
+    left, right, top, bottom = 50, 20, 20, 100
+    x = {b: left + (width - left - right) * (i + 0.5) / len(budgets) for i, b in enumerate(budgets)}
+    y = lambda share: top + (height - top - bottom) * (1 - share)
+    parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" font-size="12" '
+             'font-family="sans-serif" role="img" aria-label="budget trade-off">']
+    for share in (0, 0.25, 0.5, 0.75, 1):
+        parts.append(f'<line x1="{left}" x2="{width - right}" y1="{y(share):.1f}" y2="{y(share):.1f}" '
+                     f'stroke="#ddd"/><text x="{left - 6}" y="{y(share) + 4:.1f}" text-anchor="end">'
+                     f'{_pct(share)}</text>')
+    parts += [f'<text x="{x[b]:.1f}" y="{height - bottom + 18}" text-anchor="middle">budget {_pct(b)}</text>'
+              for b in budgets]
+    for i, (label, colour, value) in enumerate(_SERIES):
+        points = [(x[b], y(value(table[b]["nominal"], [f for n, f in table[b].items() if n != "nominal"], ref)))
+                  for b in budgets]
+        parts.append(f'<polyline fill="none" stroke="{colour}" stroke-width="2" points="'
+                     + " ".join(f"{px:.1f},{py:.1f}" for px, py in points) + '"/>')
+        parts += [f'<circle cx="{px:.1f}" cy="{py:.1f}" r="3" fill="{colour}"/>' for px, py in points]
+        ly = height - bottom + 40 + 18 * i
+        parts.append(f'<line x1="{left}" x2="{left + 24}" y1="{ly - 4}" y2="{ly - 4}" stroke="{colour}" '
+                     f'stroke-width="2"/><text x="{left + 30}" y="{ly}">{label}</text>')
+    return "".join(parts) + "</svg>"
 
 
 def render_task(res: dict) -> list[str]:
