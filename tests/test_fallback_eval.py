@@ -136,7 +136,8 @@ def test_aims_margins():
 
 def test_why_missed_names_an_unseen_fault_and_a_hurt_fallback():
     """A fault taken over after its onset in under half the episodes is 'not seen'; a robust fallback unsafe alone
-    as often as the primary is 'hurt by the fault'; a fault seen early by a fallback that holds gives no reason.
+    as often as the primary is 'hurt by the fault'; guarded worse than both alone is a costly hand-over; a fault
+    seen early by a fallback that holds gives no reason.
     Catches: reasons stated that the row's data does not support."""
     seen = {"primary": [_rec(unsafe=90)] * 4, "robust": [_rec()] * 4, "guarded:robust": [_rec(take=52)] * 4}
     assert report.why_missed({"conditions": seen}) == []
@@ -146,6 +147,9 @@ def test_why_missed_names_an_unseen_fault_and_a_hurt_fallback():
     assert "after the onset, the primary alone fails after 40" in report.why_missed({"conditions": late})[0]
     hurt = {**seen, "robust": [_rec(unsafe=80)] * 4}
     assert report.why_missed({"conditions": hurt})[0].startswith("the robust fallback is itself hurt")
+    handover = {"primary": [_rec(unsafe=90)] * 2 + [_rec()] * 2, "robust": [_rec()] * 4,
+                "guarded:robust": [_rec(take=52, unsafe=90)] * 4}  # worse than either alone
+    assert report.why_missed({"conditions": handover})[0].startswith("guarded is worse than either policy alone")
 
 
 def test_tradeoff_merges_the_evaluation_budget_with_the_recalibrated_ones():

@@ -144,14 +144,15 @@ def aims(task_result: dict) -> list[dict]:
 def why_missed(row: dict) -> list[str]:
     """Facts from the row's data that explain a missed aim under a fault: a fault the monitor does not see (taken
     over after the onset in under half the episodes), a take-over later than the primary's failure, a fallback
-    that is itself hurt by the fault (unsafe alone at least as often as the primary, or a lower return).
+    that is itself hurt by the fault (unsafe alone at least as often as the primary, or a lower return), or else
+    a hand-over that costs (guarded worse than either policy alone), and false take-overs.
 
     Example:
         >>> ep = lambda ret, unsafe, take: {"return": ret, "steps": 100, "onset": 50, "unsafe_at": unsafe,
         ...                                 "takeover_at": take, "takeovers": int(take >= 0), "fallback_steps": 0}
         >>> why_missed({"scenario": "force", "conditions": {"primary": [ep(90.0, 60, -1)],
         ...             "robust": [ep(90.0, 62, -1)], "guarded:robust": [ep(90.0, 60, -1)]}})
-        ['the monitor took over after the onset in 0 % of episodes', 'the robust fallback is itself hurt by the fault (alone: 90.0, 100 % unsafe; the primary alone: 90.0, 100 % unsafe)']
+        ['the monitor took over after the onset in 0 % of episodes', 'the robust fallback is itself hurt by the fault (alone: robust 90.0, 100 % unsafe; primary 90.0, 100 % unsafe)']
     """
     c = {name: summarise(recs) for name, recs in row["conditions"].items()}
     g, p, r = c[GUARDED], c["primary"], c["robust"]
@@ -161,11 +162,14 @@ def why_missed(row: dict) -> list[str]:
     elif p["unsafe_share"] > 0 and g["median_takeover_delay"] >= p["median_time_to_unsafe"]:
         facts.append(f"the take-over comes a median {_num(g['median_takeover_delay'])} steps after the onset, the "
                      f"primary alone fails after {_num(p['median_time_to_unsafe'])}")
+    alone = (f"alone: robust {r['return']:.1f}, {_pct(r['unsafe_share'])} unsafe; primary {p['return']:.1f}, "
+             f"{_pct(p['unsafe_share'])} unsafe")
     if (r["unsafe_share"] > 0 and r["unsafe_share"] >= p["unsafe_share"] - UNSAFE_POINTS) \
             or r["return"] < p["return"] * (1 - RETURN_TOLERANCE):
-        facts.append(f"the robust fallback is itself hurt by the fault (alone: {r['return']:.1f}, "
-                     f"{_pct(r['unsafe_share'])} unsafe; the primary alone: {p['return']:.1f}, "
-                     f"{_pct(p['unsafe_share'])} unsafe)")
+        facts.append(f"the robust fallback is itself hurt by the fault ({alone})")
+    elif g["unsafe_share"] > max(p["unsafe_share"], r["unsafe_share"]) \
+            or g["return"] < min(p["return"], r["return"]) * (1 - RETURN_TOLERANCE):
+        facts.append(f"guarded is worse than either policy alone, so the hand-over itself costs ({alone})")
     if g["false_takeover_share"] > 0:
         facts.append(f"false take-overs before the onset in {_pct(g['false_takeover_share'])} of episodes")
     return facts
@@ -181,6 +185,10 @@ def _pct(x: float) -> str:
 
 def _points(x: float) -> str:
     return f"{100 * x:.0f} points"
+
+
+def _steps(x: float) -> str:
+    return f"{_num(x)} step{'' if x == 1 else 's'}"
 
 
 def row_line(row: dict) -> str:
@@ -204,14 +212,14 @@ def _return_cell(s, name, row):
 
 def _unsafe_cell(s, name, row):
     lo, hi = s["unsafe_ci"]
-    when = "" if s["unsafe_share"] == 0 else f", {_num(s['median_time_to_unsafe'])} steps"
+    when = "" if s["unsafe_share"] == 0 else f", {_steps(s['median_time_to_unsafe'])}"
     return f"{_pct(s['unsafe_share'])} [{_pct(lo)}, {_pct(hi)}]{when}"
 
 
 def _takeover_cell(s, name, row):
     if name == "robust":
         return "–"
-    delay = "" if s["detected_share"] == 0 else f", {_num(s['median_takeover_delay'])} steps"
+    delay = "" if s["detected_share"] == 0 else f", {_steps(s['median_takeover_delay'])}"
     if name.startswith("switch:"):
         return f"{_pct(s['takeover_share'])} ({_pct(s['fallback_step_share'])} of steps){delay}"
     return f"{_pct(s['takeover_share'])}, false {_pct(s['false_takeover_share'])}{delay}"
@@ -219,8 +227,8 @@ def _takeover_cell(s, name, row):
 
 def _verdict(a: dict) -> str:
     if a["aim"] == "takeovers":
-        text = f"{_pct(a['value'])} [{_pct(a['low'])}, …] ≤ {_pct(a['target'])}"
-        return text + (": met" if a["met"] else f": **not met** (interval {_points(-a['margin'])} above)")
+        text = f"{_pct(a['value'])}, interval from {_pct(a['low'])}, ≤ {_pct(a['target'])}"
+        return text + (": met" if a["met"] else f": **not met** (the interval starts {_points(-a['margin'])} above)")
     share = a["aim"] in ("unsafe", "cps_unsafe")
     fmt = _pct if share else (lambda x: f"{x:.1f}")
     by = _points(-a["margin"]) if share else f"{-a['margin']:.1f}"
