@@ -50,6 +50,7 @@ import torch
 from torchrl.envs import Compose, ConditionalPolicySwitch, RewardSum, SerialEnv, StepCounter
 
 from torchrl_ood.apps import fallback_report
+from torchrl_ood.detectors import ResidualDetector
 from torchrl_ood.detectors.episode_calibration import required_episodes
 from torchrl_ood.envs import TASKS, get_task, list_scenarios, make_env
 from torchrl_ood.envs.safety import UnsafeTracker
@@ -189,7 +190,7 @@ def calibration_episodes(budgets) -> int:
     return max(2 * needed, needed + MIN_STANDARDISATION_EPISODES)
 
 
-def fit_monitors(task: str, policy, cfg: dict) -> tuple[dict[float, object], dict]:
+def fit_monitors(task: str, policy, cfg: dict) -> tuple[dict[float, ResidualDetector], dict]:
     """The task's calibrated monitor at ``cfg["budget"]`` and at each of ``cfg["budgets"]``: ``fit_monitor`` fits a
     PEDM on ``cfg["fit_episodes"]`` nominal episodes of ``policy`` and calibrates it on
     :func:`calibration_episodes` others; every other budget recalibrates that PEDM on the same episodes. Returns
