@@ -91,6 +91,11 @@ def summarise(records: list[dict]) -> dict:
     }
 
 
+def _return_floor(reference: float) -> float:
+    """``reference`` less the return tolerance of its magnitude (negative returns too)."""
+    return reference - RETURN_TOLERANCE * abs(reference)
+
+
 def _check(scenario: str, aim: str, value: float, target: float, at_least: bool, **extra) -> dict:
     margin = value - target if at_least else target - value
     return {"scenario": scenario, "aim": aim, "value": value, "target": target, "margin": margin,
@@ -123,18 +128,18 @@ def aims(task_result: dict) -> list[dict]:
         g, p, scenario = c[GUARDED], c["primary"], row["scenario"]
         unsafe = task_result.get("unsafe_event", True) is not None
         if scenario == "nominal":
-            out.append(_check(scenario, "return", g["return"], p["return"] * (1 - RETURN_TOLERANCE), True))
+            out.append(_check(scenario, "return", g["return"], _return_floor(p["return"]), True))
             low = g["takeover_ci"][0]  # up to sampling: the margin is the interval's, not the share's
             out.append({**_check(scenario, "takeovers", low, budget, False), "value": g["takeover_share"], "low": low})
         else:
             best = max(p["return"], c["robust"]["return"])
-            out.append(_check(scenario, "return", g["return"], best * (1 - RETURN_TOLERANCE), True))
+            out.append(_check(scenario, "return", g["return"], _return_floor(best), True))
             if unsafe:
                 safest = min(p["unsafe_share"], c["robust"]["unsafe_share"])
                 out.append(_check(scenario, "unsafe", g["unsafe_share"], safest + UNSAFE_POINTS, False))
         if SWITCH in c:
             cps = c[SWITCH]
-            out.append(_check(scenario, "cps_return", g["return"], cps["return"] * (1 - RETURN_TOLERANCE), True))
+            out.append(_check(scenario, "cps_return", g["return"], _return_floor(cps["return"]), True))
             if unsafe:
                 out.append(_check(scenario, "cps_unsafe", g["unsafe_share"], cps["unsafe_share"] + UNSAFE_POINTS,
                                   False))
@@ -165,10 +170,10 @@ def why_missed(row: dict) -> list[str]:
     alone = (f"alone: robust {r['return']:.1f}, {_pct(r['unsafe_share'])} unsafe; primary {p['return']:.1f}, "
              f"{_pct(p['unsafe_share'])} unsafe")
     if (r["unsafe_share"] > 0 and r["unsafe_share"] >= p["unsafe_share"] - UNSAFE_POINTS) \
-            or r["return"] < p["return"] * (1 - RETURN_TOLERANCE):
+            or r["return"] < _return_floor(p["return"]):
         facts.append(f"the robust fallback is itself hurt by the fault ({alone})")
     elif g["unsafe_share"] > max(p["unsafe_share"], r["unsafe_share"]) \
-            or g["return"] < min(p["return"], r["return"]) * (1 - RETURN_TOLERANCE):
+            or g["return"] < _return_floor(min(p["return"], r["return"])):
         facts.append(f"guarded is worse than either policy alone, so the hand-over itself costs ({alone})")
     if g["false_takeover_share"] > 0:
         facts.append(f"false take-overs before the onset in {_pct(g['false_takeover_share'])} of episodes")
@@ -334,7 +339,8 @@ def tradeoff_plot(res: dict, width: int = 560, height: int = 260) -> str:
                      f'{_pct(share)}</text>')
     parts += [f'<text x="{x[b]:.1f}" y="{height - bottom + 18}" text-anchor="middle">budget {_pct(b)}</text>'
               for b in budgets]
-    for i, (label, colour, value) in enumerate(_SERIES):
+    series = _SERIES if ref > 0 else _SERIES[:2]  # a return share needs a positive nominal return
+    for i, (label, colour, value) in enumerate(series):
         points = [(x[b], y(value(table[b]["nominal"], [f for n, f in table[b].items() if n != "nominal"], ref)))
                   for b in budgets]
         parts.append(f'<polyline fill="none" stroke="{colour}" stroke-width="2" points="'
