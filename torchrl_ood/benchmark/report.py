@@ -75,3 +75,31 @@ def render_alarms(data: dict) -> str:
     return f"{table}\n\nThe aims of the package default (`monitor`), over the tasks above:\n\n{aims}\n\n" \
            f"*Generated from `docs/data/{data['_name']}.json` and the records it names: {data['command']} " \
            f"({data['machine']}, {data['date']}).*"
+
+
+def render_visibility(data: dict) -> str:
+    """The visibility oracle's rows of the records (``data["tasks"]``): per task and scenario cell, the share of
+    post-onset steps the fault moves beyond the run's PEDM residual spread, the median scaled effect, and whether
+    the cell counts as visible (share ≥ :data:`~torchrl_ood.benchmark.panel_visibility.VISIBLE`).
+
+    Example:
+        >>> import json, tempfile
+        >>> from pathlib import Path
+        >>> d = Path(tempfile.mkdtemp()); (d / "benchmark").mkdir()
+        >>> row = dict(kind="visibility", task="t", condition="force-severe", scenario="force", severity="severe",
+        ...            visibility=0.2, scaled_effect=0.9, episodes=5)
+        >>> _ = (d / "benchmark" / "t.json").write_text(json.dumps({"rows": [row], "policy_sha256": "x"}))
+        >>> render_visibility({"tasks": ["t"], "_data_dir": str(d), "_name": "v", "command": "c"}).splitlines()[2]
+        '| t | force | severe | 20 % | 0.9 | below the rule (< 50 % of steps) |'
+    """
+    rows = [r for r in read_rows(data["_data_dir"], data["tasks"]) if r.get("kind") == "visibility"]
+    lines = ["| task | scenario | severity | post-onset steps beyond the spread | median scaled effect | |",
+             "|---|---|---|---|---|---|"]
+    for r in rows:
+        below = f"below the rule (< {100 * VISIBLE:.0f} % of steps)"
+        verdict = "visible" if (r["visibility"] or 0) >= VISIBLE else below
+        share = "–" if r["visibility"] is None else f"{100 * r['visibility']:.0f} %"
+        effect = "–" if r["scaled_effect"] is None else f"{r['scaled_effect']:.1f}"
+        lines.append(f"| {r['task']} | {r['scenario']} | {r['severity']} | {share} | {effect} | {verdict} |")
+    return "\n".join(lines) + f"\n\n*Generated from `docs/data/{data['_name']}.json` and the records it names: " \
+                              f"{data['command']}.*"
