@@ -134,6 +134,18 @@ def _check_inputs(base: PEDM, train: TensorDictBase | None, calibration: TensorD
         raise ValueError(f"observation / action dims differ: {found}; train and calibrate on episodes of the same env")
 
 
+def calibration_episodes_needed(false_alarm_rate: float, confidence: float | None = None) -> int:
+    """The fewest nominal calibration episodes :func:`fit_monitor` accepts for a rate (and confidence): the
+    threshold's :func:`~torchrl_ood.detectors.episode_calibration.required_episodes` plus
+    :data:`MIN_STANDARDISATION_EPISODES`.
+
+    Example:
+        >>> calibration_episodes_needed(0.05), calibration_episodes_needed(0.05, confidence=0.9)
+        (24, 50)
+    """
+    return required_episodes(false_alarm_rate, confidence) + MIN_STANDARDISATION_EPISODES
+
+
 def split_calibration(nominal: TensorDictBase, false_alarm_rate: float, seed: int = 0, *,
                       confidence: float | None = None) -> tuple[TensorDictBase, TensorDictBase]:
     """Split nominal episodes into (standardisation, threshold) parts, whole episodes each, flat with
@@ -158,7 +170,7 @@ def split_calibration(nominal: TensorDictBase, false_alarm_rate: float, seed: in
     flat.set(("collector", "traj_ids"), ids)
     episodes = ids.unique()
     n, needed = episodes.numel(), required_episodes(false_alarm_rate, confidence)
-    if n < needed + MIN_STANDARDISATION_EPISODES:
+    if n < calibration_episodes_needed(false_alarm_rate, confidence):
         pair, rule, fix = ((f"false_alarm_rate={false_alarm_rate:g}", " = ceil(1/rate) - 1", "")
                            if confidence is None else
                            (f"false_alarm_rate={false_alarm_rate:g} with confidence={confidence:g}", "",

@@ -179,15 +179,17 @@ def fit_score_job(config_json: str, root: str, task: str, fit_key: str) -> dict:
         for condition in todo[spec.name]:
             data, seeds = store.read_episodes(task, condition)
             started = time.perf_counter()
-            if spec.calibrated is not None:
+            if spec.calibrated is not None:  # scores and alarm metrics in one pass: score_s counts both
                 result = (false_alarm_row if condition == NOMINAL_TEST else cell_row)(scorer, data)
-            elif condition == NOMINAL_TEST:
-                result = nominal_cell_metrics(_split_scores(scorer, data), _returns(data), thresholds)
+                score_s = time.perf_counter() - started
             else:
-                labels = _per_episode(data, ("next", "ood_label"))
-                result = perturbed_cell_metrics(_split_scores(scorer, data), labels, _returns(data), thresholds,
-                                                nominal_return)
-            score_s = time.perf_counter() - started
+                scores = _split_scores(scorer, data)
+                score_s = time.perf_counter() - started
+                if condition == NOMINAL_TEST:
+                    result = nominal_cell_metrics(scores, _returns(data), thresholds)
+                else:
+                    labels = _per_episode(data, ("next", "ood_label"))
+                    result = perturbed_cell_metrics(scores, labels, _returns(data), thresholds, nominal_return)
             store.write_cell(task, spec.name, condition,
                              {**header, **_describe(config, task, condition), "seeds": seeds, "score_s": score_s,
                               "policy_sha256": store.read_json(f"episodes/{task}/{condition}.policy.json")["sha256"],

@@ -31,8 +31,7 @@ from torchrl_ood.benchmark.registry import get_detector_spec
 from torchrl_ood.benchmark.runner import run_jobs
 from torchrl_ood.benchmark.store import RunStore
 from torchrl_ood.benchmark.tables import all_tables
-from torchrl_ood.detectors.episode_calibration import required_episodes
-from torchrl_ood.monitor import MIN_STANDARDISATION_EPISODES
+from torchrl_ood.monitor import calibration_episodes_needed
 from torchrl_ood.provenance import provenance
 
 #: config fields the stored episodes, fits and thresholds depend on: a rerun in the same directory must keep them
@@ -85,7 +84,7 @@ def check_calibration(config: BenchmarkConfig) -> None:
     """Raise ``ValueError``, before anything runs, if a calibrated alarm is asked for without enough
     ``calibration_episodes`` for the config's per-episode false-alarm rate."""
     alarms = [name for name in config.detectors if get_detector_spec(name).calibrated is not None]
-    needed = required_episodes(config.false_alarm_rate) + MIN_STANDARDISATION_EPISODES
+    needed = calibration_episodes_needed(config.false_alarm_rate)
     if alarms and config.calibration_episodes < needed:
         raise ValueError(f"the calibrated alarms {', '.join(alarms)} need at least {needed} nominal calibration "
                          f"episodes at a "

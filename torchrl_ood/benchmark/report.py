@@ -52,19 +52,18 @@ def alarm_aims(rows: list[dict], detector: str = "monitor", rate: float = 0.05) 
             minor.setdefault(r["task"], []).append(r["auroc"])
     nominal = [r for r in own if r["scenario"] == "nominal"]
 
-    def line(aim, misses, total, what="cells"):
+    def line(aim, misses, total, what="cells", verb="missed"):
         return f"{aim}: " + (f"met on all {total} {what}" if not misses else
-                             f"missed on {len(misses)} of {total} {what}: {', '.join(misses)}")
+                             f"{verb} on {len(misses)} of {total} {what}: {', '.join(misses)}")
     low = [f"{r['task']} {r['scenario']} ({100 * r['detected']:.0f} %)" for r in severe if r["detected"] < 0.9]
     weak = [f"{r['task']} {r['scenario']} ({r['auroc']:.2f})" for r in severe if r["auroc"] < 0.9]
     tasks = [f"{t} ({sum(a) / len(a):.2f})" for t, a in minor.items() if sum(a) / len(a) < 0.7]
     over = [f"{r['task']} ({r['false_alarms']}/{r['episodes']}, interval "
             f"{100 * r['ci'][0]:.0f}–{100 * r['ci'][1]:.0f} %)" for r in nominal if r["ci"][0] > rate]
-    lines = [line("visible severe cells detected in ≥ 90 % of episodes", low, len(severe)),
+    return [line("visible severe cells detected in ≥ 90 % of episodes", low, len(severe)),
              line("visible severe cells at AUROC ≥ 0.90", weak, len(severe)),
              line("minor cells' mean AUROC ≥ 0.70 per task", tasks, len(minor), "tasks"),
-             line(f"held-out false alarms ≤ {100 * rate:g} % + sampling", over, len(nominal), "tasks")]
-    return [text.replace("missed on", "exceeded on") if text.startswith("held-out") else text for text in lines]
+             line(f"held-out false alarms ≤ {100 * rate:g} % + sampling", over, len(nominal), "tasks", "exceeded")]
 
 
 def render_alarms(data: dict) -> str:

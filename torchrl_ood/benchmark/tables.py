@@ -221,9 +221,8 @@ def calibrated_alarm_table(cells: list[dict]) -> Table:
     order = {name: i for i, name in enumerate(("nominal",) + SEMANTIC_SCENARIOS + SENSOR_SCENARIOS)}
     index = {(c["task"], c["scenario"], c["severity"], c["detector"]): c for c in alarms}
     keys = sorted({k[:3] for k in index}, key=lambda k: (k[0], k[1] != "nominal", k[2] or "", order.get(k[1], 99)))
-    seen = [_visibility_entry(oracle.get(k), k[1]) for k in keys] if oracle else []
-    rows = [[t, s, v or "—", *seen[i:i + 1]] + [_alarm_entry(index.get((t, s, v, d))) for d in detectors]
-            for i, (t, s, v) in enumerate(keys)]
+    rows = [[t, s, v or "—", *([_visibility_entry(oracle.get((t, s, v)), s)] if oracle else []),
+             *(_alarm_entry(index.get((t, s, v, d))) for d in detectors)] for t, s, v in keys]
     rate = alarms[0]["false_alarm_rate"] if alarms and "false_alarm_rate" in alarms[0] else None
     budget = "" if rate is None else f" at {100 * rate:g} % per episode"
     header = ["task", "scenario", "severity", *(["visibility · effect"] if oracle else []), *detectors]

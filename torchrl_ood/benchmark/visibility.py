@@ -92,7 +92,8 @@ def visibility_rows(store: RunStore, task: str) -> list[dict]:
         return []
     config = BenchmarkConfig.from_json(json.dumps(store.read_json("config.json")))
     cells = {c.key: c for c in config.scenario_cells(task)}
-    return [{"kind": "visibility", "task": task, "detector": "oracle", "condition": key, "scenario": cells[key].scenario,
-             "severity": cells[key].severity, "magnitude": None, "episodes": record["episodes"],
+    return [{"kind": "visibility", "task": task, "detector": "oracle", "condition": key,
+             "scenario": cells[key].scenario, "severity": cells[key].severity, "magnitude": None,
+             "episodes": record["episodes"],
              **{k: row[k] for k in ("visibility", "scaled_effect", "pre_onset_max", "reached_onset")}}
             for key, row in record["conditions"].items() if key in cells]
