@@ -102,3 +102,34 @@ def render_visibility(data: dict) -> str:
         lines.append(f"| {r['task']} | {r['scenario']} | {r['severity']} | {share} | {effect} | {verdict} |")
     return "\n".join(lines) + f"\n\n*Generated from `docs/data/{data['_name']}.json` and the records it names: " \
                               f"{data['command']}.*"
+
+
+def render_recalibration(data: dict) -> str:
+    """``fit_monitor`` recalibrated on many disjoint calibration sets (``docs/data/benchmark/recalibrate.py``): per
+    calibration mode, the held-out false-alarm rates across sets and the share of sets above the target, beside
+    the share the order statistic's Beta law predicts with the held-out set's own sampling.
+
+    Example:
+        >>> row = dict(mode="m", threshold_episodes=50, rank=49, mean_rate=0.05, min_rate=0.0, max_rate=0.1,
+        ...            exceed=12, sets=40, exceed_ci=[0.17, 0.46], predicted_exceed=0.26)
+        >>> data = dict(rows=[row], config=dict(task="t", false_alarm_rate=0.05, sets=40, per_set=100, held_out=1000),
+        ...             command="c", machine="m", date="d", _name="r")
+        >>> render_recalibration(data).splitlines()[2]
+        '| m | 49 of 50 | 5.0 % | 0.0–10.0 % | 12/40 (17–46 %) | 26 % |'
+    """
+    config = data["config"]
+    lines = ["| mode | threshold (rank of threshold episodes) | mean held-out rate | range over sets | "
+             f"sets above {100 * config['false_alarm_rate']:g} % (95 % interval) | predicted |",
+             "|---|---|---|---|---|---|"]
+    for r in data["rows"]:
+        lines.append(f"| {r['mode']} | {r['rank']} of {r['threshold_episodes']} | {100 * r['mean_rate']:.1f} % | "
+                     f"{100 * r['min_rate']:.1f}–{100 * r['max_rate']:.1f} % | {r['exceed']}/{r['sets']} "
+                     f"({100 * r['exceed_ci'][0]:.0f}–{100 * r['exceed_ci'][1]:.0f} %) | "
+                     f"{100 * r['predicted_exceed']:.0f} % |")
+    return "\n".join(lines) + (
+        f"\n\n{config['task']}, {config['sets']} disjoint sets of "
+        f"{config['per_set']} calibration episodes, each monitor judged on the same {config['held_out']} held-out "
+        "nominal episodes. *Predicted*: the share of sets above the target if the rate follows the order "
+        "statistic's Beta law and the held-out count is Binomial on top of it (so a figure within sampling of it "
+        f"is what the guarantee promises).\n\n*Generated from `docs/data/{data['_name']}.json`: {data['command']} "
+        f"({data['machine']}, {data['date']}).*")
