@@ -41,9 +41,12 @@ QUICK = dict(envs=["reacher", "dm-cartpole"], faults=["actuator_gain", "push", "
              train=4, calibration=24, held_out=4, per_fault=3, max_steps=30, hidden=[16], members=2, max_epochs=3)
 
 
-def panel_config(quick: bool = False, envs=None, faults=None) -> PanelConfig:
-    """The full or ``quick`` config, restricted to ``envs`` / ``faults`` when given (names checked)."""
+def panel_config(quick: bool = False, envs=None, faults=None, calibration: int | None = None) -> PanelConfig:
+    """The full or ``quick`` config, restricted to ``envs`` / ``faults`` when given (names checked), with
+    ``calibration`` nominal calibration episodes per (env, policy) when given."""
     config = PanelConfig(**QUICK) if quick else PanelConfig(envs=list(ENVS))
+    if calibration is not None:
+        config.calibration = calibration
     config.envs = list(envs or config.envs)
     config.faults = list(faults or config.faults)
     split(config.envs, config.faults)  # unknown env / fault names: ValueError listing the valid ones
@@ -101,7 +104,7 @@ def _cli(parser: argparse.ArgumentParser, args) -> int:
     detectors = args.detectors or detector_names(stored=args.export_only)
     for name in detectors:
         get_panel_detector(name)
-    config = panel_config(args.quick, args.envs, args.faults)
+    config = panel_config(args.quick, args.envs, args.faults, args.calibration)
     check_run_dir(Path(args.out), config)
     if args.visibility and not args.export_only:
         run_jobs(pair_visibility, visibility_jobs(config, args.out, args.visibility), workers=args.workers,
@@ -126,6 +129,8 @@ def register_cli(subparsers) -> None:
     p.add_argument("--envs", nargs="+", help="only these panel envs")
     p.add_argument("--faults", nargs="+", help="only these faults")
     p.add_argument("--detectors", nargs="+", help=f"only these detectors (registered: {', '.join(detector_names(stored=True))})")
+    p.add_argument("--calibration", type=int, metavar="N",
+                   help="nominal calibration episodes per (env, policy) (default 40; the first 40 are the default's)")
     p.add_argument("--half", choices=("all", "design", "report"), default="all", help="faults of this half only")
     p.add_argument("--workers", type=int, default=1, help="(env, policy) jobs in parallel processes")
     p.add_argument("--ray-address", help="run the jobs on this Ray cluster ('local' starts one)")

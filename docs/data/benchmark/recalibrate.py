@@ -6,13 +6,15 @@ usage: recalibrate.py RUN_DIR TASK CACHE_DIR OUT_JSON [--sets 40] [--per-set 100
 On a stored full-protocol run (``torchrl-ood benchmark``): the run's fitted PEDM is the base of every monitor (no
 training here). ``sets * per_set`` calibration episodes and ``held_out`` test episodes of the shipped policy are
 collected once into CACHE_DIR (resumable, 100 episodes per file) with seeds of their own
-(``BenchmarkConfig.episode_seed(task, "recalibration" / "recalibration-held-out", i)``, none shared with the run).
+(``BenchmarkConfig.episode_seed(task, "recalibration" / "recalibration-held-out", i)``, none shared with the run);
+each judged set's result is cached there too, so ``--max-new-sets`` splits the work into short jobs.
 Each set calibrates ``fit_monitor(None, set, 0.05, base=pedm, confidence=c)`` for ``c`` in (None, 0.9); its
 held-out false-alarm rate is the share of held-out episodes whose maximum exceeds its threshold. The record holds
 every set's rate, and the share of sets above the 5 % target beside what the Beta law of the order statistic
 predicts once the held-out set's own sampling is added (Monte Carlo), so "within sampling" is a figure.
 """
 import argparse
+import copy
 import datetime
 import json
 import os
@@ -56,6 +58,23 @@ def episodes(task: str, condition: str, count: int, cache: Path, policy) -> torc
     return torch.cat(parts)
 
 
+def judge(part, test, pedm, modes: dict, check: bool) -> dict:
+    """Held-out alarms of one calibration set's monitor in each mode. Both modes split a set alike (the threshold
+    part is max(required, half) of it), so they share the standardisation and differ only in the order statistic:
+    one ``fit_monitor`` per set, recalibrated on its threshold part per mode (checked against ``fit_monitor`` in
+    that mode when ``check``)."""
+    monitor = fit_monitor(None, part, TARGET, base=pedm)
+    threshold_part = split_calibration(part, TARGET)[1]
+    maxima, alarms = monitor.episode_maxima(test), {}
+    for mode, confidence in modes.items():
+        threshold = copy.deepcopy(monitor).calibrate(threshold_part, target=TARGET, confidence=confidence).threshold_
+        if check:
+            direct = fit_monitor(None, part, TARGET, confidence=confidence, base=pedm)
+            assert direct.threshold_ == threshold, (mode, direct.threshold_, threshold)
+        alarms[mode] = int((maxima > threshold).sum())
+    return alarms
+
+
 def predicted_exceed(n_threshold: int, rank: int, held_out: int, draws: int = 200_000) -> float:
     """P(held-out share > TARGET) when the true rate is Beta(n + 1 - rank, rank) and the held-out count Binomial."""
     rng = np.random.default_rng(0)
@@ -71,6 +90,7 @@ def main() -> None:
     parser.add_argument("--per-set", type=int, default=100)
     parser.add_argument("--held-out", type=int, default=1000)
     parser.add_argument("--collect-only", action="store_true", help="fill CACHE_DIR and stop")
+    parser.add_argument("--max-new-sets", type=int, default=-1, help="judge at most this many new sets, then stop")
     args = parser.parse_args()
     torch.set_num_threads(1)
     cache = Path(args.cache)
@@ -80,24 +100,32 @@ def main() -> None:
     start, load_start = time.perf_counter(), [round(x, 2) for x in os.getloadavg()]
     calibration = episodes(args.task, "recalibration", args.sets * args.per_set, cache, policy)
     test = episodes(args.task, "recalibration-held-out", args.held_out, cache, policy)
-    collect_s = time.perf_counter() - start
+    collect_s, timing = time.perf_counter() - start, cache / f"{args.task}-collect.json"
+    if collect_s > 1 or not timing.exists():  # this invocation collected: its wall time and load are the record's
+        timing.write_text(json.dumps({"collect_s": round(collect_s, 1), "load_average_start": load_start,
+                                      "load_average_end": [round(x, 2) for x in os.getloadavg()]}))
     if args.collect_only:
         return
     ids = calibration["collector", "traj_ids"]
     modes = {"average (confidence=None)": None, f"confidence={CONFIDENCE}": CONFIDENCE}
     rows = {mode: [] for mode in modes}
+    fresh, judged = 0, []
     for index in range(args.sets):
-        part = calibration[(ids >= index * args.per_set) & (ids < (index + 1) * args.per_set)]
-        monitors = {mode: fit_monitor(None, part, TARGET, confidence=c, base=pedm) for mode, c in modes.items()}
-        # both modes split a set alike (the threshold part is max(required, half)), so they standardise alike and
-        # differ only in the order statistic: the held-out maxima are scored once (checked on the first set)
-        maxima = monitors[next(iter(modes))].episode_maxima(test)
-        if index == 0:
-            for monitor in monitors.values():
-                torch.testing.assert_close(monitor.episode_maxima(test), maxima)
-        for mode, monitor in monitors.items():
-            rows[mode].append(int((maxima > monitor.threshold_).sum()))
-            print(f"set {index} {mode}: {rows[mode][-1]}/{args.held_out}", flush=True)
+        done = cache / f"{args.task}-set-{index}.json"
+        if not done.exists():
+            if fresh == args.max_new_sets:
+                print(f"stopped after {fresh} new sets; rerun to go on", flush=True)
+                return
+            part = calibration[(ids >= index * args.per_set) & (ids < (index + 1) * args.per_set)]
+            began = time.perf_counter()
+            alarms = judge(part, test, pedm, modes, check=index == 0)
+            done.write_text(json.dumps({"alarms": alarms, "seconds": round(time.perf_counter() - began, 1),
+                                        "load_average": [round(x, 2) for x in os.getloadavg()]}))
+            fresh += 1
+        judged.append(json.loads(done.read_text()))
+        for mode, alarms in judged[-1]["alarms"].items():
+            rows[mode].append(alarms)
+        print(f"set {index}: {judged[-1]['alarms']} of {args.held_out}", flush=True)
     summary = []
     for mode, confidence in modes.items():
         n = int(split_calibration(calibration[ids < args.per_set], TARGET, confidence=confidence)[1]
@@ -125,8 +153,9 @@ def main() -> None:
                   "split": 0},
         "policies": {args.task: policy_sha256(args.task)},
         "provenance": provenance(),
-        "timing": {"collect_s": round(collect_s, 1), "total_s": round(time.perf_counter() - start, 1),
-                   "load_average_start": load_start, "load_average_end": [round(x, 2) for x in os.getloadavg()]},
+        "timing": {**json.loads(timing.read_text()), "judge_s": round(sum(j["seconds"] for j in judged), 1),
+                   "judge_load_average": [min(x for j in judged for x in j["load_average"]),
+                                          max(x for j in judged for x in j["load_average"])]},
         "rows": summary,
     }
     Path(args.out).write_text(json.dumps(record, indent=1) + "\n")
