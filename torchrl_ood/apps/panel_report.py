@@ -23,6 +23,9 @@ Example:
 """
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 from torchrl_ood.metrics import clopper_pearson
 
 
@@ -143,3 +146,45 @@ def render_design_choice(data: dict) -> str:
                      f"{row['below_half']} | {delay} | {k}/{n} ({100 * lo:.0f}–{100 * hi:.0f} %) | "
                      f"{worst}/{episodes} ({pair}) |")
     return "\n".join(lines) + f"\n\n{data['config']['pairs']} (env, policy) pairs of the design half."
+
+
+def render_calibration_size(data: dict) -> str:
+    """The same panel measured at several calibration-set sizes (``data["runs"]``: panel data files, each with its
+    ``calibration`` episodes per pair): per half, detector and size, the mean detected share over every cell and over
+    the visible ones, the visible cells detected in fewer than half their episodes, and the held-out nominal false
+    alarms pooled over the pairs (Clopper-Pearson 95 % interval).
+
+    Example:
+        >>> import json, tempfile
+        >>> from pathlib import Path
+        >>> d = Path(tempfile.mkdtemp())
+        >>> rows = [dict(env="e", policy="p", detector="m", cell="f", half="report", episodes=10, detected=0.4),
+        ...         dict(env="e", policy="p", detector="m", cell="nominal", false_alarms=1, episodes=20)]
+        >>> vis = [dict(env="e", policy="p", cell="f", visibility=0.9)]
+        >>> _ = (d / "p.json").write_text(json.dumps(dict(rows=rows, visibility=vis, visibility_threshold=0.5)))
+        >>> text = render_calibration_size(dict(_data_dir=str(d), runs=[dict(file="p.json", calibration=40)],
+        ...                                     detectors=["m"], command="c"))
+        >>> text.splitlines()[2]
+        '| report | m | 40 | 1 | 40 % | 40 % | 1 of 1 | 1/20 (0–25 %) |'
+    """
+    out = ["| half | detector | calibration episodes per pair | cells | mean detected | mean detected, visible cells | "
+           "visible cells below 50 % | held-out false alarms |", "|---|---|---|---|---|---|---|---|"]
+    runs = [(run["calibration"], json.loads((Path(data["_data_dir"]) / run["file"]).read_text()))
+            for run in data["runs"]]
+    for half in ("report", "design"):
+        for detector in data["detectors"]:
+            for size, panel in runs:
+                threshold = panel["visibility_threshold"]
+                visibility = {(v["env"], v["policy"], v["cell"]): {**v, "threshold": threshold}
+                              for v in panel["visibility"]}
+                own = [r for r in panel["rows"] if r["detector"] == detector]
+                cells = [r for r in own if r.get("half") == half and r.get("episodes")]
+                visible = [r["detected"] for r in cells if _is_visible(visibility, r)]
+                nominal = [r for r in own if r["cell"] == "nominal"]
+                k, n = sum(r["false_alarms"] for r in nominal), sum(r["episodes"] for r in nominal)
+                low, high = clopper_pearson(k, n)
+                out.append(f"| {half} | {detector} | {size} | {len(cells)} | {_mean([r['detected'] for r in cells])} "
+                           f"| {_mean(visible)} | {sum(v < 0.5 for v in visible)} of {len(visible)} | "
+                           f"{k}/{n} ({100 * low:.0f}–{100 * high:.0f} %) |")
+    return "\n".join(out) + f"\n\n*Generated from `docs/data/{data.get('_name', 'NAME')}.json` and the panel files it " \
+                            f"names: {data['command']}.*"

@@ -71,7 +71,10 @@ def render_alarms(data: dict) -> str:
     rows = read_rows(data["_data_dir"], data["tasks"])
     table = all_tables(rows)["calibrated_alarms"].markdown()
     aims = "\n".join(f"- {text}" for text in alarm_aims(rows))
-    return f"{table}\n\nThe aims of the package default (`monitor`), over the tasks above:\n\n{aims}\n\n" \
+    counts = data["config"]["calibration_episodes"]
+    sizes = ", ".join(f"{t} {n}" for t, n in counts.items()) if isinstance(counts, dict) else str(counts)
+    return f"{table}\n\nNominal calibration episodes per task (half standardise, half set the threshold): {sizes}." \
+           f"\n\nThe aims of the package default (`monitor`), over the tasks above:\n\n{aims}\n\n" \
            f"*Generated from `docs/data/{data['_name']}.json` and the records it names: {data['command']} " \
            f"({data['machine']}, {data['date']}).*"
 

@@ -10,12 +10,13 @@ out = {
     "renderer": "torchrl_ood.benchmark.report:render_alarms",
     "tasks": tasks,
     "command": "torchrl-ood benchmark --tasks TASK --nominal-episodes 50 --episodes 100 --magnitudes 0 0.05 0.1 0.25 0.5 1 1.5 "
-               "--detectors monitor \"PEDM per-step\" \"PEDM + CUSUM\" --calibration-episodes 40 --workers 1 --out RUN "
+               "--detectors monitor \"PEDM per-step\" \"PEDM + CUSUM\" --calibration-episodes N --workers 1 --out RUN "
                "(on the stored full-protocol run of the task), torchrl-ood benchmark --out RUN --visibility 5, "
                "then torchrl-ood benchmark --out RUN --export docs/data",
     "machine": "AMD EPYC, 2 cores, one run per core, 1 torch thread, nice 10; each record's runs carry their load",
-    "date": "2026-12-20",
-    "config": {"false_alarm_rate": 0.05, "calibration_episodes": 40, "visibility_episodes": 5,
+    "date": "2026-12-21",
+    "config": {"false_alarm_rate": 0.05, "visibility_episodes": 5,
+               "calibration_episodes": {t: rec["config"]["calibration_episodes"] for t, rec in records.items()},
                "records": [f"docs/data/benchmark/{t}.json" for t in tasks]},
     "seeds": {"master": 0, "per_episode": "BenchmarkConfig.episode_seed; listed per condition in each record"},
     "policies": {t: rec["policy_sha256"] for t, rec in records.items()},
