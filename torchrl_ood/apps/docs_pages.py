@@ -11,7 +11,10 @@ and ``docs/data/NAME.json`` holds the data: the run's ``command``, ``machine``, 
 ``render(data) -> str``) and whatever rows the renderer reads. ``--check`` rewrites nothing and fails when a page
 differs from its regeneration, when a data file lacks a required field, or when a recorded policy hash is not the
 hash of the policy shipped today (a re-shipped policy needs its pages regenerated). Renderers also receive
-``data["_data_dir"]`` (to read further files there) and ``data["_name"]``.
+``data["_data_dir"]`` (to read further files there) and ``data["_name"]``. A renderer whose block links to files
+it draws (figures) returns a :class:`Rendered`: the markdown and a :class:`PageFile` per file, which is current
+while it holds its ``stamp`` (the SHA-256 of the data drawn) and is redrawn otherwise; ``--check`` compares the
+stamp, not the drawing.
 
 Example:
     >>> import json, tempfile
@@ -30,6 +33,7 @@ import json
 import re
 from collections.abc import Callable
 from pathlib import Path
+from typing import NamedTuple
 
 from torchrl_ood.trainers.loader import policy_sha256, shipped_policies
 
@@ -41,6 +45,30 @@ _BLOCK = re.compile(r"(<!-- BEGIN GENERATED (?P<name>[\w.-]+) -->\n)(?P<body>.*?
 
 class StaleDocsError(RuntimeError):
     """A generated docs block differs from its data, or its data is incomplete or names an outdated policy."""
+
+
+class PageFile(NamedTuple):
+    """A file that a generated block links to, at ``path`` under the docs directory: current while its text holds
+    ``stamp``, written by ``draw(path)`` otherwise.
+
+    Example:
+        >>> PageFile("img/a.svg", "data sha256 0f1e", lambda path: path.write_text("<svg>data sha256 0f1e</svg>"))[0]
+        'img/a.svg'
+    """
+    path: str
+    stamp: str
+    draw: Callable[[Path], object]
+
+
+class Rendered(NamedTuple):
+    """What a renderer returns when its block links to files it draws: the block's markdown and those files.
+
+    Example:
+        >>> Rendered("![a](img/a.svg)", ()).markdown
+        '![a](img/a.svg)'
+    """
+    markdown: str
+    files: tuple[PageFile, ...] = ()
 
 
 def load_data(data_dir: Path, name: str) -> dict:
@@ -63,23 +91,39 @@ def outdated_policies(data: dict) -> list[str]:
             for stem, sha in data["policies"].items() if current[stem] != sha]
 
 
-def _renderer(spec: str) -> Callable[[dict], str]:
+def _renderer(spec: str) -> Callable[[dict], "str | Rendered"]:
     module, _, function = spec.partition(":")
     return getattr(importlib.import_module(module), function)
 
 
-def render_page(text: str, data_dir: Path) -> str:
-    """``text`` with every generated block rewritten from its data."""
+def render_page(text: str, data_dir: Path, files: list[PageFile] | None = None) -> str:
+    """``text`` with every generated block rewritten from its data; the files the blocks draw are appended to
+    ``files``."""
     def replace(match: re.Match) -> str:
         data = {**load_data(data_dir, match["name"]), "_data_dir": str(data_dir), "_name": match["name"]}
-        body = _renderer(data["renderer"])(data).rstrip("\n") + "\n"
-        return match.group(1) + body + match.group(4)
+        out = _renderer(data["renderer"])(data)
+        if isinstance(out, Rendered):
+            out, drawn = out
+            if files is not None:
+                files.extend(drawn)
+        return match.group(1) + out.rstrip("\n") + "\n" + match.group(4)
 
     return _BLOCK.sub(replace, text)
 
 
+def _stale_file(docs_dir: Path, file: PageFile, write: bool) -> Path | None:
+    path = docs_dir / file.path
+    if path.is_file() and file.stamp in path.read_text():
+        return None
+    if write:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        file.draw(path)
+    return path
+
+
 def stale_pages(docs_dir: Path, write: bool = False) -> list[Path]:
-    """Pages under ``docs_dir`` whose generated blocks differ from their regeneration (rewritten if ``write``).
+    """Pages under ``docs_dir`` whose generated blocks differ from their regeneration, and files drawn by the blocks
+    that lack their stamp (all rewritten if ``write``).
 
     Raises ``StaleDocsError`` when a block's data is missing or incomplete, or records an outdated policy.
     """
@@ -92,11 +136,13 @@ def stale_pages(docs_dir: Path, write: bool = False) -> list[Path]:
             if outdated:
                 raise StaleDocsError(f"{page.name}: block {name!r} was produced with policies that are no longer "
                                      f"shipped: {'; '.join(outdated)}; rerun its command and regenerate")
-        new = render_page(text, data_dir)
+        files: list[PageFile] = []
+        new = render_page(text, data_dir, files)
         if new != text:
             stale.append(page)
             if write:
                 page.write_text(new)
+        stale += [path for f in files if (path := _stale_file(docs_dir, f, write)) is not None]
     return stale
 
 

@@ -1,13 +1,14 @@
 """Benchmark results as committed data: a run's cells compacted into ``docs/data/benchmark/TASK.json``.
 
 One file per task holds the run's config (that of its last invocation, with ``detectors`` every detector that has
-cells) and its SHA-256, the policy's SHA-256, the env seeds, the SHA-256 and the
-step count of the stored episodes of every condition, one row per (condition, detector) with every metric of the
-tables (the ROC curve thinned to ``ROC_KEEP`` points) and, where the run has them, the visibility oracle's rows
-(:mod:`torchrl_ood.benchmark.visibility`), ``runs``: each invocation's wall time per phase, load
-averages, machine and versions (``timing.jsonl`` of the run directory), and their ``provenance``. Stored episodes stay out of git: the hashes let a test recollect a cell from
+cells) and its SHA-256, the policy's SHA-256, the env seeds, the SHA-256 and the step count of the stored episodes
+of every condition, one row per (condition, detector) with every metric of the tables (the ROC curve thinned to
+``ROC_KEEP`` points) and, where the run has them, the visibility oracle's rows
+(:mod:`torchrl_ood.benchmark.visibility`) and the Fig. 1 artifact (``fig1``: :func:`compact_artifact`), ``runs``:
+each invocation's wall time per phase, load averages, machine and versions (``timing.jsonl`` of the run
+directory), and their ``provenance``. Stored episodes stay out of git: the hashes let a test recollect a cell from
 its seeds and check it (``tests/test_benchmark_data.py``). The results pages render from these files
-(:mod:`torchrl_ood.benchmark.report`).
+(:mod:`torchrl_ood.benchmark.report`, :mod:`torchrl_ood.apps.paper_figures`).
 
 Example:
     >>> episodes_sha256(TensorDict({"observation": torch.zeros(2, 3)}, [2]))[:12]
@@ -27,6 +28,7 @@ from torchrl_ood.benchmark.store import RunStore
 from torchrl_ood.benchmark.visibility import visibility_rows
 
 ROC_KEEP = 21
+FIG1_KEEP = 50  # particle traces of the Fig. 1 artifact kept in a record
 _DROP = ("config", "seeds", "policy_sha256", "params", "fit_key")
 
 
@@ -51,11 +53,33 @@ def episode_lengths(data: TensorDictBase) -> list[int]:
     return counts.tolist()
 
 
+def _spread(n: int, keep: int) -> list[int]:
+    """At most ``keep`` indices of ``range(n)``, evenly spread, first and last included."""
+    return np.unique(np.linspace(0, n - 1, min(n, keep)).round().astype(int)).tolist()
+
+
 def _thin_roc(roc: dict) -> dict:
     if len(roc.get("fpr", [])) <= ROC_KEEP:
         return roc
-    keep = np.unique(np.linspace(0, len(roc["fpr"]) - 1, ROC_KEEP).round().astype(int))
+    keep = _spread(len(roc["fpr"]), ROC_KEEP)
     return {axis: [roc[axis][i] for i in keep] for axis in ("fpr", "tpr")}
+
+
+def compact_artifact(artifact: dict) -> dict:
+    """A run's Fig. 1 artifact (``artifacts/fig1-TASK.json``) with ``FIG1_KEEP`` of its particle traces, evenly
+    spread over the ensemble's members, and every error to 3 significant digits.
+
+    Example:
+        >>> art = {"task": "t", "onset": 1, "particles": [[0.123456, 1.0]] * 80, "score": [0.123456, 1.0]}
+        >>> small = compact_artifact(art)
+        >>> len(small["particles"]), small["score"]
+        (50, [0.123, 1.0])
+    """
+    def digits(values):
+        return [float(f"{v:.3g}") for v in values]
+    traces = artifact["particles"]
+    return {**artifact, "particles": [digits(traces[i]) for i in _spread(len(traces), FIG1_KEEP)],
+            "score": digits(artifact["score"])}
 
 
 def compact_row(cell: dict) -> dict:
@@ -101,8 +125,10 @@ def export_task(store: RunStore, task: str) -> dict:
     for condition in conditions:
         data, seeds = store.read_episodes(task, condition)
         episodes[condition] = {"seeds": seeds, "sha256": episodes_sha256(data), "steps": episode_lengths(data)}
+    artifact = store.read_json(f"artifacts/fig1-{task}.json")
     return {
         "task": task,
+        **({"fig1": compact_artifact(artifact)} if artifact else {}),
         "config": config,
         "config_sha256": hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest(),
         "policy_sha256": cells[0]["policy_sha256"],

@@ -5,7 +5,8 @@
 #
 #   TASKS="halfcheetah hopper" ../shared/bin/cpujob full-protocol -- bash docs/data/benchmark/full-protocol.sh
 #
-# Then list the new records in docs/data/results-full.json (tasks, policies, timing) and run torchrl-ood docs-pages.
+# Then list the new records in docs/data/results-full.json (tasks, policies, timing), rerun
+# python docs/data/benchmark/results_figures.py docs/data (the figures block, Figs. 1-4) and run torchrl-ood docs-pages.
 set -uo pipefail
 cd "$(dirname "$0")/../../.."
 OUT=${OUT:-runs/full}
