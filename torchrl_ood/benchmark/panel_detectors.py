@@ -9,8 +9,8 @@ with ``torchrl-ood panel --detectors NAME``: it reuses the stored episodes and P
 - ``monitor``: :func:`~torchrl_ood.monitor.fit_monitor` on the calibration episodes with the PEDM as base;
   ``monitor (1464233)`` is the previous ``fit_monitor`` (before the alarm redesign), whose stored results a run
   keeps: it cannot be measured again.
-- ``PEDM per-step`` and ``PEDM + CUSUM``: as in ``docs/data/alarm/measure.py`` (a 1-step window, and CUSUM with
-  per-step standardisation, over PEDM's log-scores).
+- ``PEDM per-step`` and ``PEDM + CUSUM``: a 1-step window, and CUSUM with per-step standardisation, over PEDM's
+  log-scores.
 - ``KNN+``: the paper's KNN+ (1-NN distance of the z-scored transition (s, a, s') to the training transitions),
   calibrated per episode as PEDM per-step (``SequentialDetector(statistic="window", window=1)``).
 
