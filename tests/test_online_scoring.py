@@ -57,6 +57,23 @@ def test_numpy_step_scorer_equals_batched_score(pendulum_data, options):
         torch.testing.assert_close(scores, detector.score(flat).reshape(batch), rtol=RTOL, atol=ATOL)
 
 
+@pytest.mark.parametrize("options", [{}, {"scoring": "variance"}])
+def test_numpy_step_scorer_scores_nonfinite_inputs_as_score_step(pendulum_data, options):
+    """Catches: the numpy backend, which OODTransform trusts with non-finite inputs (``checks_inputs``), scoring a
+    transition with NaN / inf in s, a or s' as anything but +inf, touching the other sub-envs' scores, or warning."""
+    detector = PEDM.fit(pendulum_data, hidden=(16,), max_epochs=1, particles=30, progress=False, **options)
+    step = detector.step_scorer(torch.Size([4]), backend="numpy")
+    assert step.checks_inputs
+    obs, act, nxt = (t.clone() for t in _steps(pendulum_data, (4,))[0])
+    obs[1, 0], act[2, 0], nxt[3, 2] = math.nan, math.inf, -math.inf
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        scores, _ = step(obs, act, nxt, None)
+    expected, _ = detector.score_step(obs, act, nxt)
+    assert (scores[1:] == math.inf).all() and math.isfinite(scores[0])
+    torch.testing.assert_close(scores, expected, rtol=RTOL, atol=ATOL)
+
+
 @pytest.mark.parametrize("below", [8.0, 150.0])
 def test_numpy_step_scorer_far_below_the_variance_bound(pendulum_data, below):
     """Catches: the numpy backend's closed-form log-variance bound wrong where the raw log-variance falls far below

@@ -1,11 +1,13 @@
 """ResidualDetector and fit_monitor: a fault that *lowers* the error magnitude, calibration on held-out nominal
 episodes, attribution, online == offline in OODTransform (partial resets), persistence, bad inputs, NaN safety."""
 import math
+import warnings
 
 import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.envs import SerialEnv, TransformedEnv
+from torchrl.envs.utils import step_mdp
 
 from torchrl_ood import PEDM, SCORE_TOLERANCE, NotFittedError, OODDetector, OODTransform, ResidualDetector, \
     SequentialDetector, fit_monitor
@@ -226,3 +228,40 @@ def test_nan_step_scores_inf_latches_and_online_equals_offline(linear_monitor):
     torch.testing.assert_close(torch.stack(online, 1), offline, **SCORE_TOLERANCE)
     state = linear_monitor.reset_state(state, torch.tensor([True, False]))
     assert (state[0] == 0).all() and torch.isfinite(state[1]).all()
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, 1e12])
+@pytest.mark.parametrize("entry", ["observation", "action", ("next", "observation")])
+def test_numpy_scorer_takes_any_input_as_score_step_does(linear_monitor, entry, bad):
+    """Catches: the numpy step scorer, which OODTransform trusts with non-finite inputs (``checks_inputs``),
+    scoring NaN / inf as finite, not latching the sub-env, warning, or differing from score_step (1e12: finite,
+    past MAX_INPUT_Z for s and a)."""
+    data = linear_episodes(3, seed=9)
+    data[entry][1, 5] = bad
+    step, state, expected_state = linear_monitor.step_scorer(torch.Size([3]), backend="numpy"), None, None
+    assert step.checks_inputs
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for t in range(12):
+            s, a, s_next = data[:, t]["observation"], data[:, t]["action"], data[:, t]["next", "observation"]
+            score, state = step(s, a, s_next, state)
+            expected, expected_state = linear_monitor.score_step(s, a, s_next, expected_state)
+            torch.testing.assert_close(score, expected, **SCORE_TOLERANCE)
+    assert torch.isfinite(score[[0, 2]]).all()
+    assert score[1] == math.inf or (entry == ("next", "observation") and bad == 1e12)
+
+
+def test_transform_leaves_nonfinite_inputs_to_a_scorer_that_checks_them(fitted_pedm, pendulum_data, monkeypatch):
+    """Catches: the safe outcome lost where OODTransform no longer checks the inputs (the numpy scorer's
+    ``checks_inputs``): a NaN observation scores +inf and stays flagged, with no detector error, and the
+    checked ``score_step`` is not needed for it."""
+    detector = ResidualDetector(fitted_pedm).fit(pendulum_data).calibrate(pendulum_data, target=0.2)
+    monkeypatch.setattr(detector, "score_step", lambda *args: pytest.fail("the checked path was taken"))
+    env = TransformedEnv(pendulum(), OODTransform(detector))
+    td = env.rand_action(env.reset())
+    td["observation"] = torch.full_like(td["observation"], math.nan)
+    for _ in range(2):
+        td = env.step(td)
+        assert td["next", "ood_score"].item() == math.inf and td["next", "ood_flag"].item()
+        assert not td["next", "ood_error"].item()
+        td = env.rand_action(step_mdp(td))

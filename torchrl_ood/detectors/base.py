@@ -373,8 +373,10 @@ class OODDetector(TensorDictModuleBase):
         ``score_step`` to float32 rounding for inputs that meet its preconditions: finite, float32, on the
         detector's device, of the fitted dims. ``OODTransform`` checks the dims when attached to an env, builds the
         scorer at reset and checks finiteness on every step (non-finite steps go to ``score_step``), so that
-        per-step work is the arithmetic. The scorer may hold a snapshot of the detector's tensors: build a new one
-        after changing the detector. The scores are not guarded (NaN stays NaN): the caller validates them.
+        per-step work is the arithmetic. A scorer with the attribute ``checks_inputs = True`` takes non-finite
+        inputs too and scores them as ``score_step`` does (``OODTransform`` then skips its check). The scorer may
+        hold a snapshot of the detector's tensors: build a new one after changing the detector. The scores are
+        not guarded (NaN stays NaN): the caller validates them.
 
         The default wraps ``_score_step`` (a subclass that overrides ``score_step`` gets that instead); detectors
         with a faster single-step form override this, and may offer other ``backend`` s than ``"torch"``.

@@ -4,13 +4,14 @@ An env step scores one transition per sub-env, where the cost is the number of o
 (5 members of 4 × 200 are ~0.66 M multiply-adds). The scorers here take plain tensors prepared at build time —
 the first layer of all members, input z-scoring folded in, as one [in, B·H] matrix; the further layers' weights;
 the log-variance bounds; the noise bank — so a step is a fixed sequence of operations, no module calls, no checks
-(the caller, ``OODTransform``, checks once). Two backends compute the same thing:
+(the caller, ``OODTransform``, checks once, or the scorer itself). Two backends compute the same thing:
 
 - ``"numpy"`` (the default on CPU, for the sampling score with min / mean / max aggregation and the variance
   score): about 30 numpy calls (5 more per further hidden layer), each into a buffer allocated at build, on
   layers rewritten so that fewer and cheaper calls remain (:func:`_numpy_layers`: biases folded, SiLU as
   ``tanh``, the target's shift in the head, the log-variance bound in closed form, ‖r‖² inside the particle
-  matmul); no host sync (CPU);
+  matmul); no host sync (CPU). It takes any float32 inputs (``checks_inputs``): a transition with NaN / inf
+  scores +inf, as in ``score_step``, found by two dot products of the inputs with themselves;
 - ``"torch"``: any score, any device, about 30 tensor operations, no host sync.
 
 Why numpy on CPU, measured (tight loop of one scorer call, 1 thread, AMD EPYC 2-core machine shared at load
@@ -46,6 +47,7 @@ Example:
 """
 from __future__ import annotations
 
+import math
 from typing import Callable, NamedTuple
 
 import numpy as np
@@ -202,9 +204,17 @@ def numpy_step_scorer(p: StepTensors, batch: torch.Size, scoring: str, aggregati
         np.add(y, t, out=y)
 
     def step(observation, action, next_observation, state=None):
-        obs = observation.numpy().reshape(n, out_dim)
+        obs, nxt = observation.numpy().reshape(n, out_dim), next_observation.numpy().reshape(n, out_dim)
         x_obs[...] = obs
         x_act[...] = action.detach().numpy().reshape(n, -1)
+        if math.isfinite(np.vdot(x, x) + np.vdot(nxt, nxt)):  # NaN / inf in s, a, s' (or a huge value) fail it
+            return torch.from_numpy(scores_of(obs, nxt).reshape(shape)), state
+        with np.errstate(all="ignore"):  # as score_step: +inf for the transitions with NaN / inf
+            scores = scores_of(obs, nxt)
+        scores[~(np.isfinite(x).all(-1) & np.isfinite(nxt).all(-1))] = np.inf
+        return torch.from_numpy(scores.reshape(shape)), state
+
+    def scores_of(obs, nxt):
         silu(np.dot(x, weights[0], out=first), tanh[0])
         h = first_members
         for weight, bias, y, t in layers:
@@ -219,8 +229,7 @@ def numpy_step_scorer(p: StepTensors, batch: torch.Size, scoring: str, aggregati
         if scoring == "variance":  # predictive_variance
             scores = (var.mean(0) + mean.var(0)).mean(-1)
         else:  # particle_errors + aggregate of scores.py
-            np.multiply(np.subtract(next_observation.numpy().reshape(n, out_dim), obs, out=target), inv_std,
-                        out=target)
+            np.multiply(np.subtract(nxt, obs, out=target), inv_std, out=target)
             np.subtract(target, mean, out=squared)  # the residual r (squared last)
             np.multiply(squared, np.sqrt(var, out=root), out=scaled)
             np.multiply(squared, squared, out=squared)
@@ -230,6 +239,7 @@ def numpy_step_scorer(p: StepTensors, batch: torch.Size, scoring: str, aggregati
             else:  # min and max commute with the clip: clip the [n] result only
                 scores = reduce.reduce(errors, axis=(0, 2))
                 np.maximum(scores, 0.0, out=scores)
-        return torch.from_numpy(scores.reshape(shape)), state
+        return scores
 
+    step.checks_inputs = True  # see OODDetector.step_scorer: OODTransform skips its own check of the inputs
     return step

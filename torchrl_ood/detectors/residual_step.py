@@ -2,7 +2,7 @@
 
 One env step scores one transition per sub-env. The arithmetic is the batched score's (:mod:`.residual`); what
 costs at this size is the number of calls, so every array is prepared once, when the scorer is built, and a step
-is a fixed sequence of about 80 numpy calls on arrays of a few dozen numbers (5 more per further hidden layer),
+is a fixed sequence of about 60 numpy calls on arrays of a few dozen numbers (5 more per further hidden layer),
 most into buffers allocated here:
 
 - **forward**: the rows (s, a) and (s, 0) in one pass through all members, in float64 (the residuals cancel, see
@@ -19,8 +19,11 @@ most into buffers allocated here:
   0/1 matrix; the same product also gives each candidate's attribution (L E per dimension over its nominal
   spread), so attribution costs a selection and a normalisation.
 
-A step the model cannot judge (an input beyond :data:`MAX_INPUT_Z`, a non-finite prediction, a latched state) is
-found by four reductions over all sub-envs, then handled row by row as in the batched path.
+A step the model cannot judge (NaN / inf in s, a or s', an input beyond :data:`MAX_INPUT_Z`, a non-finite
+prediction, a latched state) is found by three reductions over all sub-envs (s and a before the forward, the
+residual with the spread, the features; the state only when it is not the one returned by the last step), then
+computed again row by row as in the batched path, floating-point warnings off. So the scorer takes any float32
+inputs (``checks_inputs``) and ``OODTransform`` checks no input itself.
 
 Equal to :meth:`ResidualDetector.score` within ``SCORE_TOLERANCE``: the float64 part rounds in another order; the
 EWMA state is float32 in both, in the same order of operations; the statistics are evaluated in float64 here and
@@ -59,8 +62,9 @@ _EXP_CAP = 40.0  # -raw is capped at 40 - lo: beyond it 1 / e^-raw is below floa
 
 def numpy_residual_scorer(detector, n: int, batch: torch.Size) -> NumpyResidualStep:
     """``step(observation, action, next_observation, state) -> (score [*batch], state [*batch, F, 1 + A])`` of a
-    fitted CPU :class:`~torchrl_ood.detectors.residual.ResidualDetector`, for finite float32 inputs (the
-    ``OODTransform`` preconditions, see :meth:`~torchrl_ood.detectors.base.OODDetector.step_scorer`)."""
+    fitted CPU :class:`~torchrl_ood.detectors.residual.ResidualDetector`, for float32 inputs: a transition with
+    NaN / inf scores +inf and latches, as in ``score_step`` (``checks_inputs``, see
+    :meth:`~torchrl_ood.detectors.base.OODDetector.step_scorer`)."""
     return NumpyResidualStep(detector, n, batch)
 
 
@@ -76,9 +80,11 @@ class NumpyResidualStep:
 
     Example:
         >>> from torchrl_ood.detectors.residual_step import NumpyResidualStep
-        >>> callable(NumpyResidualStep.__call__)
+        >>> NumpyResidualStep.checks_inputs  # NaN / inf inputs score +inf here, as in score_step
         True
     """
+
+    checks_inputs = True  # see OODDetector.step_scorer: OODTransform skips its own check of the inputs
 
     def __init__(self, detector, n: int, batch: torch.Size):
         self.detector, self.n, self.batch = detector, n, batch
@@ -106,7 +112,7 @@ class NumpyResidualStep:
         self.x = np.zeros((rows, first.shape[0]))  # [s, a, 1] rows, then [s, 0, 1]
         self.x[:, -1] = 1.0
         self.x_obs, self.x_act, self.x_in = self.x[:n, :d], self.x[:n, d:-1], self.x[:n, :-1]
-        self.x_rest_obs = self.x[n:, :d]
+        self.x_states = self.x.reshape(rows // n, n, -1)[..., :d]  # s in both row groups: one copy
         self.h0, self.t0 = np.empty((rows, members * width)), np.empty((rows, members * width))
         layers, h = [], self.h0.reshape(rows, members, width).transpose(1, 0, 2)
         for i, (w, bias) in enumerate([*params[1:-1], (head_w, head_b)]):
@@ -117,9 +123,7 @@ class NumpyResidualStep:
             h = y
         self.layers, self.members = layers, members
         self.mean, self.member_var = h[..., :d], h[:, :n, d:]  # [M, rows, D], [M, n, D]
-        self.mean_a = self.mean[:, :n]
-        self.mixture = np.empty((rows, d))  # the members' mean at every row
-        self.m, self.m0 = self.mixture[:n], self.mixture[n:]  # at (s, a) and at (s, 0)
+        self.mean_a, self.mean_rows = self.mean[:, :n], self.mean.reshape(members, rows // n, n, d)
         self.dev, self.var = np.empty((members, n, d)), np.empty((n, d))
 
     def _prepare_features(self, detector, n: int) -> None:
@@ -130,12 +134,16 @@ class NumpyResidualStep:
         # per sub-env the rows w − mu, predicted motion, predicted action effect (each over sqrt(v)), whitened
         self.blocks, self.whitened, self.gram = np.zeros((n, 3, d)), np.empty((n, 3, d)), np.empty((n, 3, 3))
         self.w, self.motion, self.effect = self.blocks[:, 0], self.blocks[:, 1], self.blocks[:, 2]
+        # the forward writes the members' mean at (s, a) as the motion row, at (s, 0) as the effect row
+        self.mixture, self.m = self.blocks[:, 1:3 if self.action else 2].transpose(1, 0, 2), self.motion
         self.sd_column, self.r, self.whitened_t = self.var[:, None], self.whitened[:, 0], self.whitened.mT
         self.gram_r, self.gram_diagonal = self.gram[:, 0], self.gram.reshape(n, 9)[:, 4::4]  # r·[r, u, u], |u|²
         self.norms = np.full((n, 3), float(d))  # column 0 stays D: |r|² / D; then the direction norms
         self.direction_norms, self.quotients = self.norms[:, 1:], np.empty((n, 3))
         self.scalar_mean = detector.scalar_mean_.double().numpy()
-        self.features = np.empty((n, _R + d), np.float32)
+        # the features are written where the EWMA reads them: column 0 (the newest step) of its step buffer
+        self.steps = np.empty((n, _R + d, 1 + len(detector.smoothing)), np.float32)
+        self.features, self.features_column = self.steps[..., 0], self.steps[..., :1]
         self.z_scalars, self.z_r = self.features[:, :_R], self.features[:, _R:]
         self.in_mean = b.input_mean.double().numpy()
         self.in_scale = 1.0 / (MAX_INPUT_Z * b.input_std.double().numpy())
@@ -146,9 +154,7 @@ class NumpyResidualStep:
         f, c = _R + d, 1 + a
         weights = np.array([1.0, *detector.smoothing], dtype=np.float32)
         self.weights, self.keep, self.clip = weights, (1.0 - weights).astype(np.float32), detector.clip
-        self.steps = np.empty((n, f, c), np.float32)
-        self.steps_raw, self.steps_smoothed = self.steps[..., 0], self.steps[..., 1:]
-        self.features_column = self.features[..., None]
+        self.steps_smoothed, self.zeros = self.steps[..., 1:], np.zeros((n, f, c), np.float32)
         # factor columns: statistic j = |state · factor_j|², summed over its columns by the 0/1 matrix `sums`
         index = np.arange(f * c).reshape(f, c)  # the flat state's index of (feature, column)
         factors, owners = [], []
@@ -193,12 +199,13 @@ class NumpyResidualStep:
         self.candidates = self.projected[:, statistic_columns:].reshape(n, -1, d)
         self.raw = np.empty((n, len(names)))
         self.location, self.scale = (t.double().numpy() for t in detector.gumbel_.unbind(-1))
-        self.width = (f, c)
+        self.width, self.state_shape = (f, c), (*self.batch, f, c)
+        self._returned = self._returned_array = None  # the last state returned, while finite (torch, numpy)
 
     # ----------------------------------------------------------------------------------------- the step
     def _forward(self) -> None:
-        """The members' outputs of the rows in ``x``, then the mixture mean [rows, D] and the total predictive
-        standard deviation [n, D] (``self.var``) of the (s, a) rows."""
+        """The members' outputs of the rows in ``x``, their mean at (s, a) and (s, 0) (in the ``blocks``' motion
+        and effect rows) and the total predictive standard deviation [n, D] (``self.var``) at (s, a)."""
         np.dot(self.x, self.first, out=self.h0)
         _silu_of_double(self.h0, self.t0)
         for h, w, bias, y, t in self.layers:
@@ -207,7 +214,7 @@ class NumpyResidualStep:
             if t is not None:
                 _silu_of_double(y, t)
         scale = 1.0 / self.members
-        np.multiply(np.add.reduce(self.mean, 0, out=self.mixture), scale, out=self.mixture)
+        np.multiply(np.add.reduce(self.mean_rows, 0, out=self.mixture), scale, out=self.mixture)
         dev = np.subtract(self.mean_a, self.m, out=self.dev)
         np.multiply(dev, dev, out=dev)
         if self.bounded:  # member variance e^lo + 1 / (e^-hi + e^-raw), in place of -raw
@@ -219,61 +226,80 @@ class NumpyResidualStep:
         var = np.multiply(np.add.reduce(dev, 0, out=self.var), scale, out=self.var)
         np.maximum(np.sqrt(var, out=var), _TINY, out=var)
 
-    def _features(self, obs: np.ndarray, act: np.ndarray, nxt: np.ndarray) -> tuple[np.ndarray, bool]:
-        """The per-step features [n, 3 + D] (float32, a buffer) and whether every row can be judged so far (no
-        input too far out, a finite predictive spread; a non-finite mean shows as a non-finite feature)."""
-        self.x_obs[...] = obs
-        self.x_act[...] = act
-        if self.action:
-            self.x_rest_obs[...] = self.x_obs
-        self._forward()
-        m, w, sd, norms, z = self.m, self.w, self.var, self.direction_norms, self.features
-        np.subtract(np.multiply(np.subtract(nxt, self.x_obs, out=w), self.inv_std, out=w), m, out=w)
-        self.motion[...] = m  # the predicted motion (s' − s) / σ_Δ
-        if self.action:
-            np.subtract(m, self.m0, out=self.effect)
+    def _near(self) -> bool:
+        """Whether s and a are finite and (a sufficient test) within :data:`MAX_INPUT_Z` training stds."""
+        u = np.multiply(np.subtract(self.x_in, self.in_mean, out=self.input_z), self.in_scale, out=self.input_z)
+        return np.vdot(u, u) <= 1.0  # NaN and inf fail it
+
+    def _residual(self, nxt: np.ndarray) -> bool:
+        """The model-whitened residual's numerator (s' − s) / σ_Δ − m; whether it and the spread are finite."""
+        w = self.w
+        np.subtract(np.multiply(np.subtract(nxt, self.x_obs, out=w), self.inv_std, out=w), self.m, out=w)
+        return math.isfinite(np.vdot(w, self.var))  # the spread is >= _TINY: NaN or inf in either shows
+
+    def _whiten(self) -> np.ndarray:
+        """The per-step features [n, 3 + D] (float32, column 0 of the step buffer) from the blocks."""
+        if self.action:  # the predicted action effect: the mean at (s, a) less the mean at (s, 0)
+            np.subtract(self.m, self.effect, out=self.effect)
         np.divide(self.blocks, self.sd_column, out=self.blocks)
-        np.subtract(w, self.mu, out=w)
+        np.subtract(self.w, self.mu, out=self.w)
         np.matmul(self.blocks, self.inv_l_t, out=self.whitened)  # [r, u_motion, u_effect]
         np.matmul(self.whitened, self.whitened_t, out=self.gram)
+        norms = self.direction_norms
         np.maximum(np.sqrt(self.gram_diagonal, out=norms), _TINY, out=norms)
         np.subtract(np.divide(self.gram_r, self.norms, out=self.quotients), self.scalar_mean, out=self.z_scalars)
         self.z_r[...] = self.r
-        far = np.abs(np.subtract(self.x_in, self.in_mean, out=self.input_z), out=self.input_z)
-        np.multiply(far, self.in_scale, out=far)
-        judged = np.maximum.reduce(far, None) <= 1.0 and math.isfinite(np.add.reduce(sd, None))
-        if not judged:  # row by row, as the batched path
-            z[(far > 1.0).any(-1) | ~np.isfinite(sd).all(-1)] = np.inf
-        return z, judged
+        return self.features
 
     def __call__(self, observation, action, next_observation, state=None):
-        n, (f, c) = self.n, self.width
-        z, judged = self._features(observation.numpy().reshape(n, -1), action.detach().numpy().reshape(n, -1),
-                                   next_observation.numpy().reshape(n, -1))
-        prev = np.zeros((n, f, c), np.float32) if state is None else state.numpy().reshape(n, f, c)
-        if judged and math.isfinite(np.add.reduce(z, None)) and math.isfinite(np.add.reduce(prev, None)):
-            return self._finish(z, prev, None)
-        with np.errstate(invalid="ignore"):  # 0 * inf in the EWMA of a latched state
-            return self._finish(z, prev, ~np.isfinite(z).all(-1) | np.isinf(prev).reshape(n, -1).any(-1))
+        n = self.n
+        self.x_states[...] = observation.numpy().reshape(n, -1)
+        self.x_act[...] = action.detach().numpy().reshape(n, -1)
+        nxt = next_observation.numpy().reshape(n, -1)
+        if state is None:
+            prev, finite = self.zeros, True
+        elif state is self._returned:  # the finite state of the last step
+            prev, finite = self._returned_array, True
+        else:
+            prev = state.numpy().reshape(n, *self.width)
+            finite = math.isfinite(np.add.reduce(prev, None))
+        if finite and self._near():
+            self._forward()
+            if self._residual(nxt) and math.isfinite(np.add.reduce(self._whiten(), None)):
+                return self._finish(prev, None)
+        with np.errstate(all="ignore"):  # inf - inf in the forward, 0 * inf in the EWMA of a latched state
+            return self._checked(nxt, prev)
 
-    def _finish(self, z: np.ndarray, prev: np.ndarray, bad: np.ndarray | None):
+    def _checked(self, nxt: np.ndarray, prev: np.ndarray):
+        """The step of any inputs and state, row by row as the batched path: +inf features where s or a is
+        non-finite or too far out or the spread is not finite, latched rows where a feature or the state is not."""
+        self._forward()
+        self._residual(nxt)
+        z, sd = self._whiten(), self.var
+        far = np.abs(np.subtract(self.x_in, self.in_mean, out=self.input_z), out=self.input_z)
+        z[~(np.multiply(far, self.in_scale, out=far) <= 1.0).all(-1) | ~np.isfinite(sd).all(-1)] = np.inf
+        return self._finish(prev, ~np.isfinite(z).all(-1) | np.isinf(prev).reshape(self.n, -1).any(-1))
+
+    def _finish(self, prev: np.ndarray, bad: np.ndarray | None):
         """The new state, its score and attribution; ``bad``: the rows that latch at +inf (None: no row)."""
-        new = self._advance(z, prev)
+        new = self._advance(prev)
         if bad is not None:
             new[bad] = np.inf
         stats = self._statistics(new)
         if bad is not None:
             stats[bad] = np.inf
         score = torch.from_numpy(np.maximum.reduce(stats, -1).astype(np.float32).reshape(self.batch))
-        state = torch.from_numpy(new.reshape(*self.batch, *self.width))
+        state = torch.from_numpy(new.reshape(self.state_shape))
+        finite = bad is None or not bad.any()
+        self._returned, self._returned_array = (state, new) if finite else (None, None)
         if self.attribution:
             self.detector._last_attribution[:] = state, self._attribute(stats, bad)
         return score, state
 
-    def _advance(self, z: np.ndarray, prev: np.ndarray) -> np.ndarray:
-        """One EWMA step, as ``ResidualDetector._advance`` (same float32 operations, same order)."""
+    def _advance(self, prev: np.ndarray) -> np.ndarray:
+        """One EWMA step of the features in column 0 of the step buffer, as ``ResidualDetector._advance`` (same
+        float32 operations, same order)."""
         steps = self.steps
-        self.steps_raw[...] = z
         if self.clip is None:
             self.steps_smoothed[...] = self.features_column
         else:  # the smoothed statistics see bounded steps; column 0 the raw value

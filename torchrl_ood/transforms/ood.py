@@ -22,7 +22,8 @@ entries with the fitted dims (a ``ValueError`` naming the key otherwise), so a m
 
 Per step the transform runs the detector's :meth:`~torchrl_ood.detectors.base.OODDetector.step_scorer`, built at
 every reset (changes to the detector take effect at the next reset): the model's arithmetic plus one finiteness
-check of the inputs and one of the scores, everything else hoisted to construction and reset.
+check of the scores and, unless the scorer checks its inputs itself (``checks_inputs``), one of the inputs;
+everything else hoisted to construction and reset.
 
 Safety inside a rollout: a transition with NaN/Inf in s, a or s' scores ``+inf`` and is flagged. A detector
 *failure* is an exception from the detector (scoring, ``step_scorer``, ``init_state`` or ``reset_state``) or an
@@ -135,6 +136,7 @@ class OODTransform(Transform):
         self._scorer: StepScorer | None = None  # built at reset (or at the first step without one)
         self._lean = False  # the next step may take the lean path (a scorer, no failed sub-envs; set at reset)
         self._batch, self._flag_shape, self._cpu, self._single = torch.Size(), (1,), True, True
+        self._checks_inputs = False  # the scorer scores non-finite inputs itself (see OODDetector.step_scorer)
         self._device = detector.device  # where the scorer wants its inputs (read at reset)
         self._online = _Online()  # the detector's state of the running episodes
         self._state_ready = False  # init_state succeeded since the last failure
@@ -177,11 +179,12 @@ class OODTransform(Transform):
         """(score [*batch, 1] float32, failure mask [*batch, 1]) of one step, on the observation's device.
 
         The usual step (float32 inputs on the detector's device, finite, a valid score, every sub-env with a
-        state) costs two reductions with one host sync each, the scorer and the two outputs' allocations; every
-        other case takes :meth:`_checked_step`."""
+        state) costs the scorer, one reduction of the score with one host sync and the outputs' allocations, plus
+        one of the inputs with a host sync for a scorer that does not check them itself; every other case takes
+        :meth:`_checked_step`."""
         lean = self._lean and obs.dtype is _F32 and action.dtype is _F32 and next_obs.dtype is _F32 \
             and (obs.is_cpu if self._cpu else obs.device == self._device)
-        if lean and math.isfinite(torch.cat((obs, action, next_obs), -1).sum().item()):
+        if lean and (self._checks_inputs or math.isfinite(torch.cat((obs, action, next_obs), -1).sum().item())):
             try:
                 score, state = self._scorer(obs, action, next_obs, self._online.state)
             except Exception as e:  # noqa: BLE001 - a monitor inside a rollout must not crash the rollout
@@ -202,7 +205,7 @@ class OODTransform(Transform):
             if self._scorer is None:
                 self._build_scorer(obs.shape[:-1])
             inputs = tuple(t.to(self._device, _F32) for t in (obs, action, next_obs))
-            if math.isfinite(torch.cat(inputs, -1).sum().item()):
+            if self._checks_inputs or math.isfinite(torch.cat(inputs, -1).sum().item()):
                 score, state = self._scorer(*inputs, self._online.state)
             else:  # the checked path: +inf for the transitions with NaN/Inf in s, a or s'
                 score, state = self.detector.score_step(*inputs, self._online.state)
@@ -288,6 +291,7 @@ class OODTransform(Transform):
         self._scorer, self._device = self.detector.step_scorer(batch, *backend), self.detector.device
         self._batch, self._flag_shape, self._cpu = torch.Size(batch), (*batch, 1), self._device.type == "cpu"
         self._single = self._batch.numel() == 1
+        self._checks_inputs = getattr(self._scorer, "checks_inputs", False)  # scores NaN/inf inputs as score_step
 
     def _reset_detector(self, batch: torch.Size, mask: torch.Tensor | None) -> None:
         """Build the step scorer and (re)set the detector's state of the sub-envs in ``mask`` (all if None)."""
