@@ -29,6 +29,7 @@ from torchrl_ood.benchmark.visibility import visibility_rows
 
 ROC_KEEP = 21
 FIG1_KEEP = 50  # particle traces of the Fig. 1 artifact kept in a record
+FIG1_TASK = "pusher"  # the paper's Fig. 1 task: the only record that keeps the artifact (dead weight elsewhere)
 _DROP = ("config", "seeds", "policy_sha256", "params", "fit_key")
 
 
@@ -56,7 +57,6 @@ def episode_lengths(data: TensorDictBase) -> list[int]:
 def _spread(n: int, keep: int) -> list[int]:
     """At most ``keep`` indices of ``range(n)``, evenly spread, first and last included."""
     return np.unique(np.linspace(0, n - 1, min(n, keep)).round().astype(int)).tolist()
-
 
 def _thin_roc(roc: dict) -> dict:
     if len(roc.get("fpr", [])) <= ROC_KEEP:
@@ -128,7 +128,7 @@ def export_task(store: RunStore, task: str) -> dict:
     artifact = store.read_json(f"artifacts/fig1-{task}.json")
     return {
         "task": task,
-        **({"fig1": compact_artifact(artifact)} if artifact else {}),
+        **({"fig1": compact_artifact(artifact)} if artifact and task == FIG1_TASK else {}),
         "config": config,
         "config_sha256": hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest(),
         "policy_sha256": cells[0]["policy_sha256"],

@@ -17,6 +17,7 @@ import argparse
 import copy
 import datetime
 import json
+import math
 import os
 import time
 from pathlib import Path
@@ -27,6 +28,7 @@ from scipy import stats
 
 from torchrl_ood.benchmark.config import BenchmarkConfig
 from torchrl_ood.benchmark.store import RunStore
+from torchrl_ood.data import episode_steps, read_transitions
 from torchrl_ood.detectors.base import OODDetector
 from torchrl_ood.detectors.episode_calibration import confident_rank, conformal_rank
 from torchrl_ood.envs import get_task, make_env
@@ -58,6 +60,23 @@ def episodes(task: str, condition: str, count: int, cache: Path, policy) -> torc
     return torch.cat(parts)
 
 
+_FORWARD: dict = {}
+
+
+def held_out_maxima(monitor, test) -> torch.Tensor:
+    """``monitor.episode_maxima(test)`` with the base PEDM's forward pass over ``test`` computed once for every
+    set (it does not depend on the set: only the whitening and the laws that follow it do)."""
+    transitions = read_transitions(test, monitor.keys)
+    if not _FORWARD:
+        _FORWARD["residuals"] = [monitor._residuals(transitions.select(slice(i, i + 8192)))
+                                 for i in range(0, len(transitions), 8192)]
+    z = torch.cat([monitor._whiten(w, d) for w, d in _FORWARD["residuals"]])
+    episode, step = episode_steps(transitions.episode)
+    scores = monitor._score_of(monitor._run(z, episode, step)).double()
+    maxima = torch.full((int(episode.max()) + 1,), -math.inf, dtype=torch.float64)
+    return maxima.scatter_reduce(0, episode, scores, reduce="amax")
+
+
 def judge(part, test, pedm, modes: dict, check: bool) -> dict:
     """Held-out alarms of one calibration set's monitor in each mode. Both modes split a set alike (the threshold
     part is max(required, half) of it), so they share the standardisation and differ only in the order statistic:
@@ -65,7 +84,9 @@ def judge(part, test, pedm, modes: dict, check: bool) -> dict:
     that mode when ``check``)."""
     monitor = fit_monitor(None, part, TARGET, base=pedm)
     threshold_part = split_calibration(part, TARGET)[1]
-    maxima, alarms = monitor.episode_maxima(test), {}
+    maxima, alarms = held_out_maxima(monitor, test), {}
+    if check:  # the cached forward pass gives what the public path gives
+        torch.testing.assert_close(maxima, monitor.episode_maxima(test).double())
     for mode, confidence in modes.items():
         threshold = copy.deepcopy(monitor).calibrate(threshold_part, target=TARGET, confidence=confidence).threshold_
         if check:
@@ -118,7 +139,7 @@ def main() -> None:
                 return
             part = calibration[(ids >= index * args.per_set) & (ids < (index + 1) * args.per_set)]
             began = time.perf_counter()
-            alarms = judge(part, test, pedm, modes, check=index == 0)
+            alarms = judge(part, test, pedm, modes, check=fresh == 0)
             done.write_text(json.dumps({"alarms": alarms, "seconds": round(time.perf_counter() - began, 1),
                                         "load_average": [round(x, 2) for x in os.getloadavg()]}))
             fresh += 1
