@@ -69,6 +69,23 @@ def _mean(values: list[float]) -> str:
     return f"{100 * sum(values) / len(values):.0f} %" if values else "–"
 
 
+def _visibility_index(panel: dict) -> dict | None:
+    """The panel file's oracle rows by (env, policy, cell), each with the file's visibility threshold."""
+    if not panel.get("visibility"):
+        return None
+    threshold = panel["visibility_threshold"]
+    return {(v["env"], v["policy"], v["cell"]): {**v, "threshold": threshold} for v in panel["visibility"]}
+
+
+def _pooled_false_alarms(nominal: list[dict]) -> str:
+    """Held-out nominal false alarms pooled over ``nominal`` rows, with the Clopper-Pearson 95 % interval."""
+    k, n = sum(r["false_alarms"] for r in nominal), sum(r["episodes"] for r in nominal)
+    if not n:
+        return "–"
+    low, high = clopper_pearson(k, n)
+    return f"{k}/{n} ({100 * low:.0f}–{100 * high:.0f} %)"
+
+
 def _summary(rows: list[dict], detectors: list[str], half: str, visibility: dict | None) -> list[str]:
     envs = sorted({r["env"] for r in rows if r.get("half") == half})
     visible_head = "visible cells | " if visibility is not None else ""
@@ -82,12 +99,10 @@ def _summary(rows: list[dict], detectors: list[str], half: str, visibility: dict
             cells = [r for r in rows if r["env"] == env and r["detector"] == d and r.get("half") == half
                      and r.get("episodes")]
             nominal = [r for r in rows if r["env"] == env and r["detector"] == d and r["cell"] == "nominal"]
-            k, n = sum(r["false_alarms"] for r in nominal), sum(r["episodes"] for r in nominal)
-            low, high = clopper_pearson(k, n) if n else (0.0, 0.0)
             parts.append(_mean([r["detected"] for r in cells]))
             if visibility is not None:
                 parts.append(_mean([r["detected"] for r in cells if _is_visible(visibility, r)]))
-            parts.append(f"{k}/{n} ({100 * low:.0f}–{100 * high:.0f} %)" if n else "–")
+            parts.append(_pooled_false_alarms(nominal))
         if visibility is not None:
             measured = [r for r in rows if r["env"] == env and r["detector"] == detectors[0]
                         and r.get("half") == half and r.get("episodes")]
@@ -100,9 +115,7 @@ def render(data: dict) -> str:
     """The panel's generated block: report half (table + per-env summary), then the design half, labelled."""
     rows, detectors = data["rows"], list(data["detectors"])
     c, s = data["config"], data["split"]
-    visible = data.get("visibility_threshold")
-    visibility = ({(v["env"], v["policy"], v["cell"]): {**v, "threshold": visible} for v in data["visibility"]}
-                  if data.get("visibility") else None)
+    visible, visibility = data.get("visibility_threshold"), _visibility_index(data)
     head = [f"Per-episode false-alarm budget {100 * c.get('rate', 0.05):g} % for every detector; a cell reads "
             "detected share (first alarm at or after the onset) · median delay (steps, over detected episodes) · "
             "pooled AUROC. Split seed {seed}: {rule}.".format(**s), ""]
@@ -169,22 +182,17 @@ def render_calibration_size(data: dict) -> str:
     """
     out = ["| half | detector | calibration episodes per pair | cells | mean detected | mean detected, visible cells | "
            "visible cells below 50 % | held-out false alarms |", "|---|---|---|---|---|---|---|---|"]
-    runs = [(run["calibration"], json.loads((Path(data["_data_dir"]) / run["file"]).read_text()))
-            for run in data["runs"]]
+    panels = [(run["calibration"], json.loads((Path(data["_data_dir"]) / run["file"]).read_text()))
+              for run in data["runs"]]
+    runs = [(size, panel, _visibility_index(panel) or {}) for size, panel in panels]
     for half in ("report", "design"):
         for detector in data["detectors"]:
-            for size, panel in runs:
-                threshold = panel["visibility_threshold"]
-                visibility = {(v["env"], v["policy"], v["cell"]): {**v, "threshold": threshold}
-                              for v in panel["visibility"]}
+            for size, panel, visibility in runs:
                 own = [r for r in panel["rows"] if r["detector"] == detector]
                 cells = [r for r in own if r.get("half") == half and r.get("episodes")]
                 visible = [r["detected"] for r in cells if _is_visible(visibility, r)]
-                nominal = [r for r in own if r["cell"] == "nominal"]
-                k, n = sum(r["false_alarms"] for r in nominal), sum(r["episodes"] for r in nominal)
-                low, high = clopper_pearson(k, n)
                 out.append(f"| {half} | {detector} | {size} | {len(cells)} | {_mean([r['detected'] for r in cells])} "
                            f"| {_mean(visible)} | {sum(v < 0.5 for v in visible)} of {len(visible)} | "
-                           f"{k}/{n} ({100 * low:.0f}–{100 * high:.0f} %) |")
+                           f"{_pooled_false_alarms([r for r in own if r['cell'] == 'nominal'])} |")
     return "\n".join(out) + f"\n\n*Generated from `docs/data/{data.get('_name', 'NAME')}.json` and the panel files it " \
                             f"names: {data['command']}.*"
