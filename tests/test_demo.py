@@ -1,16 +1,26 @@
 """``torchrl-ood demo``: the same seed prints the same rows, and ``--record`` writes a complete docs data file."""
 import json
 
+import pytest
+
 from torchrl_ood.apps.docs_pages import REQUIRED_FIELDS, outdated_policies, render_page
 from torchrl_ood.apps.demo import render_record, run_demo
 
 # Seconds: random actions on dm-control cartpole (no early termination, so full 200-step episodes), a tiny fit.
-TINY = dict(task="dm-cartpole", episodes=3, test_episodes=1, scenarios=["action_noise"], policy="random",
-            max_epochs=1)
+TINY = dict(task="dm-cartpole", episodes=3, calibration_episodes=24, test_episodes=1, scenarios=["action_noise"],
+            policy="random", max_epochs=1)
 
 
 def _without_timings(lines):
     return [line for line in lines if "wall time" not in line and "fitted in" not in line]
+
+
+def test_too_few_calibration_episodes_fail_before_any_collection(monkeypatch):
+    """Mutation caught: dropping the check in ``run_demo`` (the episodes are then collected first)."""
+    import torchrl_ood.apps.demo as demo
+    monkeypatch.setattr(demo, "collect_episodes_batched", lambda *a, **k: pytest.fail("collected episodes"))
+    with pytest.raises(ValueError, match="needs at least 24 calibration episodes, got 23"):
+        run_demo(**{**TINY, "calibration_episodes": 23})
 
 
 def test_same_seed_same_output_and_record_is_complete(tmp_path, capsys):

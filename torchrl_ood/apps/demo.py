@@ -49,6 +49,9 @@ from torchrl_ood.provenance import provenance
 from torchrl_ood.trainers.loader import policy_sha256, resolve_policy, shipped_tasks
 
 DEFAULT_SCENARIOS = ("action_offset", "action_factor", "action_noise", "force", "body_mass")
+#: The README's recommendation: with the minimum (24 at 5 %) the threshold is the largest of a few nominal episode
+#: maxima, which one rare nominal episode moves by an order of magnitude (docs/panel.md, "calibration size").
+CALIBRATION_EPISODES = 100
 SCENARIO_SEED_STRIDE = 10_000  # sub-env j of scenario seed k runs with seed k * stride + j: no nominal seed reused
 
 
@@ -116,11 +119,12 @@ def render_record(data: dict) -> str:
 def run_demo(task: str = "halfcheetah", episodes: int = 20, test_episodes: int = 5, scenarios=DEFAULT_SCENARIOS,
              severity: str = "severe", false_alarm_rate: float = 0.05, policy: str = "shipped", seed: int = 0,
              max_epochs: int = 30, out: str | None = None, record: str | None = None,
-             command: str | None = None) -> list[dict]:
+             command: str | None = None, calibration_episodes: int = CALIBRATION_EPISODES) -> list[dict]:
     """Run the demo and return one row of metrics per scenario (see the module docstring).
 
-    ``episodes`` nominal episodes train PEDM, ``episodes`` more are held out for the false alarms, and as many as
-    the budget needs (at least ``episodes``) calibrate: ``fit_monitor``'s threshold and standardisation parts.
+    ``episodes`` nominal episodes train PEDM, ``episodes`` more are held out for the false alarms, and
+    ``calibration_episodes`` (at least what the budget needs) calibrate: ``fit_monitor``'s threshold and
+    standardisation parts.
 
     ``record``: also write the printed output and the run's provenance there (``command`` is what the record
     says was run; default: the ``torchrl-ood demo`` command line of these arguments).
@@ -134,7 +138,11 @@ def run_demo(task: str = "halfcheetah", episodes: int = 20, test_episodes: int =
     torch.manual_seed(seed)
     actor, policy_name = resolve_policy(task, policy)
     started = time.perf_counter()
-    n_calibration = max(episodes, required_episodes(false_alarm_rate) + MIN_STANDARDISATION_EPISODES)
+    needed = required_episodes(false_alarm_rate) + MIN_STANDARDISATION_EPISODES
+    if calibration_episodes < needed:
+        raise ValueError(f"a {false_alarm_rate:.0%} budget needs at least {needed} calibration episodes, got "
+                         f"{calibration_episodes}")
+    n_calibration = calibration_episodes
     nominal_seeds = {"train": seed, "calibration": seed + 1000, "held_out": seed + 2000}
     with _phase("collect nominal episodes", say, total=3, unit="part") as bar:
         nominal = {}
@@ -163,7 +171,8 @@ def run_demo(task: str = "halfcheetah", episodes: int = 20, test_episodes: int =
             bar.update()
     say(format_table(rows))
     say(f"total wall time {time.perf_counter() - started:.0f} s")
-    config = dict(task=task, episodes=episodes, test_episodes=test_episodes, scenarios=list(scenarios),
+    config = dict(task=task, episodes=episodes, calibration_episodes=n_calibration, test_episodes=test_episodes,
+                  scenarios=list(scenarios),
                   severity=severity, false_alarm_rate=false_alarm_rate, policy=policy, seed=seed,
                   max_epochs=max_epochs)
     if out:
@@ -171,7 +180,8 @@ def run_demo(task: str = "halfcheetah", episodes: int = 20, test_episodes: int =
         Path(out).write_text(json.dumps({"config": config, "rows": rows}, indent=2))
     if record:
         command = command or shlex.join(
-            ["torchrl-ood", "demo", "--task", task, "--episodes", str(episodes), "--test-episodes",
+            ["torchrl-ood", "demo", "--task", task, "--episodes", str(episodes), "--calibration-episodes",
+             str(n_calibration), "--test-episodes",
              str(test_episodes), "--scenarios", *scenarios, "--severity", severity, "--false-alarm-rate",
              str(false_alarm_rate), "--policy",
              policy, "--max-epochs", str(max_epochs), "--seed", str(seed), "--threads",
@@ -233,7 +243,8 @@ def _cli(parser: argparse.ArgumentParser, args) -> int:
     torch.set_num_threads(args.threads)
     run_demo(args.task, args.episodes, args.test_episodes, args.scenarios, args.severity, args.false_alarm_rate,
              args.policy,
-             args.seed, args.max_epochs, args.out, args.record, shlex.join(["torchrl-ood", *sys.argv[1:]]))
+             args.seed, args.max_epochs, args.out, args.record, shlex.join(["torchrl-ood", *sys.argv[1:]]),
+             args.calibration_episodes)
     return 0
 
 
@@ -265,7 +276,11 @@ def register_cli(subparsers) -> None:
                    help=f"task of the suite: {', '.join(TASKS)}")
     p.add_argument("--episodes", type=_at_least(3), default=20,
                    help="nominal episodes to train on, and as many held out to measure false alarms (at least 3); "
-                        "the calibration episodes come on top: max(EPISODES, what the budget needs: 24 at 5 %%)")
+                        "the calibration episodes come on top (--calibration-episodes)")
+    p.add_argument("--calibration-episodes", type=_at_least(1), default=CALIBRATION_EPISODES,
+                   help="nominal episodes that standardise and calibrate the monitor (at least what the budget "
+                        "needs: 24 at 5 %%); fewer than 100 leave the threshold at the mercy of a rare nominal "
+                        "episode (docs/panel.md)")
     p.add_argument("--test-episodes", type=_at_least(1), default=5, help="perturbed episodes per scenario")
     names = sorted({key[1] for key in SCENARIOS})
     p.add_argument("--scenarios", nargs="+", default=list(DEFAULT_SCENARIOS), choices=names, metavar="SCENARIO",
