@@ -196,3 +196,41 @@ def render_calibration_size(data: dict) -> str:
                            f"{_pooled_false_alarms([r for r in own if r['cell'] == 'nominal'])} |")
     return "\n".join(out) + f"\n\n*Generated from `docs/data/{data.get('_name', 'NAME')}.json` and the panel files it " \
                             f"names: {data['command']}.*"
+
+
+def render_model_size(data: dict) -> str:
+    """The same panel pairs under two PEDMs (``data["rows"]``, each row with its ``run``; ``data["config"]["runs"]``
+    the sizes of each run): per half, env, detector and run, the PEDM's nominal prediction error (median over the
+    env's policies of ``data["prediction_error"]``), the mean detected share over the visible cells (the source
+    panel's oracle), those below 50 % and the pooled held-out false alarms.
+
+    Example:
+        >>> rows = [dict(env="e", policy="p", detector="m", cell="f", half="report", episodes=10, detected=0.4,
+        ...              run="panel"),
+        ...         dict(env="e", policy="p", detector="m", cell="nominal", false_alarms=1, episodes=20, run="panel")]
+        >>> data = dict(rows=rows, detectors=["m"], command="c", visibility_threshold=0.5,
+        ...             visibility=[dict(env="e", policy="p", cell="f", visibility=0.9)],
+        ...             prediction_error=[dict(env="e", policy="p", run="panel", error=0.61)],
+        ...             config=dict(runs=dict(panel=dict(hidden=[64, 64], members=5, train=20))))
+        >>> render_model_size(data).splitlines()[2]
+        '| report | e | m | 5 × 64×64, 20 episodes | 0.61 | 40 % | 1 of 1 | 1/20 (0–25 %) |'
+    """
+    visibility = _visibility_index(data) or {}
+    out = ["| half | env | detector | PEDM (members × hidden, training episodes) | nominal prediction error | "
+           "mean detected, visible cells | visible cells below 50 % | held-out false alarms |",
+           "|---|---|---|---|---|---|---|---|"]
+    envs = sorted({r["env"] for r in data["rows"]})
+    for half in ("report", "design"):
+        for env in envs:
+            for detector in data["detectors"]:
+                for run, size in data["config"]["runs"].items():
+                    own = [r for r in data["rows"] if (r["env"], r["detector"], r["run"]) == (env, detector, run)]
+                    visible = [r["detected"] for r in own if r.get("half") == half and r.get("episodes")
+                               and _is_visible(visibility, r)]
+                    errors = sorted(e["error"] for e in data["prediction_error"] if (e["env"], e["run"]) == (env, run))
+                    model = f"{size['members']} × {'×'.join(map(str, size['hidden']))}, {size['train']} episodes"
+                    error = f"{errors[len(errors) // 2]:.2f}" if errors else "–"
+                    out.append(f"| {half} | {env} | {detector} | {model} | {error} | {_mean(visible)} | "
+                               f"{sum(v < 0.5 for v in visible)} of {len(visible)} | "
+                               f"{_pooled_false_alarms([r for r in own if r['cell'] == 'nominal'])} |")
+    return "\n".join(out) + f"\n\n*Generated from `docs/data/{data.get('_name', 'NAME')}.json`: {data['command']}.*"
