@@ -234,3 +234,52 @@ def render_model_size(data: dict) -> str:
                                f"{sum(v < 0.5 for v in visible)} of {len(visible)} | "
                                f"{_pooled_false_alarms([r for r in own if r['cell'] == 'nominal'])} |")
     return "\n".join(out) + f"\n\n*Generated from `docs/data/{data.get('_name', 'NAME')}.json`: {data['command']}.*"
+
+
+def render_visibility_rules(data: dict) -> str:
+    """The panel's cells visible under the oracle's two reductions over the dimensions (``data["cells"]``: per
+    cell ``visibility_max`` and ``visibility_rms``), beside the detector rows of the panel file
+    ``data["config"]["panel_file"]``: per half and env, the cells visible by each rule and by both, and the
+    monitor's mean detected share on each set; then, per detector, the same over every env.
+
+    Example:
+        >>> import json, tempfile
+        >>> from pathlib import Path
+        >>> d = Path(tempfile.mkdtemp())
+        >>> rows = [dict(env="e", policy="p", detector="monitor", cell=c, half="report", episodes=10, detected=x)
+        ...         for c, x in (("f", 0.4), ("g", 1.0))]
+        >>> _ = (d / "p.json").write_text(json.dumps(dict(rows=rows, detectors=["monitor"], visibility_threshold=0.5)))
+        >>> cells = [dict(env="e", policy="p", cell="f", visibility_max=0.9, visibility_rms=0.1),
+        ...          dict(env="e", policy="p", cell="g", visibility_max=1.0, visibility_rms=0.8)]
+        >>> text = render_visibility_rules(dict(_data_dir=str(d), cells=cells, config=dict(panel_file="p.json"),
+        ...                                     command="c"))
+        >>> text.splitlines()[2]
+        '| report | e | 2 | 2 | 1 | 1 | 70 % · 1 | 100 % · 0 | 100 % · 0 |'
+    """
+    panel = json.loads((Path(data["_data_dir"]) / data["config"]["panel_file"]).read_text())
+    threshold = panel["visibility_threshold"]
+    rules = {(c["env"], c["policy"], c["cell"]): ((c["visibility_max"] or 0) >= threshold,
+                                                  (c["visibility_rms"] or 0) >= threshold) for c in data["cells"]}
+
+    def line(label: list[str], cells: list[dict]) -> str:
+        sets = [[r for r in cells if rules[r["env"], r["policy"], r["cell"]][i]] for i in (0, 1)]
+        both = [r for r in sets[0] if r in sets[1]]
+        shares = [f"{_mean([r['detected'] for r in s])} · {sum(r['detected'] < 0.5 for r in s)}"
+                  for s in (sets[0], sets[1], both)]
+        return "| " + " | ".join([*label, str(len(cells)), str(len(sets[0])), str(len(sets[1])), str(len(both)),
+                                  *shares]) + " |"
+
+    measured = [r for r in panel["rows"] if r["cell"] != "nominal" and r.get("episodes")
+                and (r["env"], r["policy"], r["cell"]) in rules]
+    out = ["| half | env | cells | visible (max) | visible (rms) | visible (both) | monitor on max-visible: mean "
+           "detected · cells below 50 % | on rms-visible | on both |", "|---|---|---|---|---|---|---|---|---|"]
+    for half in ("report", "design"):
+        own = [r for r in measured if r["detector"] == "monitor" and r["half"] == half]
+        out += [line([half, env], [r for r in own if r["env"] == env]) for env in sorted({r["env"] for r in own})]
+    out += ["", "| half | detector | cells | visible (max) | visible (rms) | visible (both) | mean detected · cells "
+            "below 50 %, max-visible | rms-visible | both |", "|---|---|---|---|---|---|---|---|---|"]
+    for half in ("report", "design"):
+        out += [line([half, d], [r for r in measured if r["detector"] == d and r["half"] == half])
+                for d in panel["detectors"]]
+    return "\n".join(out) + f"\n\n*Generated from `docs/data/{data.get('_name', 'NAME')}.json` and " \
+                            f"`docs/data/{data['config']['panel_file']}`: {data['command']}.*"

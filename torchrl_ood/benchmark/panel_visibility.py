@@ -47,15 +47,18 @@ UNIT = "the (env, policy)'s PEDM residual std per observation dimension on its h
 RULE = (f"a cell is visible when its visibility (median over its first N episodes of the share of post-onset steps "
         f"whose effect, max over dimensions of |effect_d| / sigma_d, exceeds 1) is at least {VISIBLE}")
 
-__all__ = ["EPISODES", "VISIBLE", "RULE", "pair_visibility", "visibility_rows", "visibility_summary"]
+__all__ = ["EPISODES", "VISIBLE", "RULE", "cell_visibility", "pair_visibility", "visibility_rows",
+           "visibility_summary"]
 
 
 def _finite(value: float) -> float | None:
     return None if value is None or math.isnan(value) else round(float(value), 4)
 
 
-def _cell(pair: _Pair, fault: str, seeds: list[int], obs_std: list[float], spread: torch.Tensor, copy) -> dict:
-    """The oracle of one (env, policy, fault) on the episodes of ``seeds``."""
+def cell_visibility(pair: _Pair, fault: str, seeds: list[int], obs_std: list[float], spread: torch.Tensor, copy,
+                    reduce: str = REDUCE) -> dict:
+    """The oracle record of one (env, policy, fault) on the episodes of ``seeds`` (see :func:`visibility_summary`),
+    its per-step effects reduced over the dimensions by ``reduce``."""
     env, runs = pair.nominal_env(), []
     for seed in seeds:
         policy, _ = make_policy(pair.env_name, pair.policy_name, env)
@@ -64,12 +67,12 @@ def _cell(pair: _Pair, fault: str, seeds: list[int], obs_std: list[float], sprea
         with torch.no_grad():
             runs.append(oracle_rollout(perturbed, policy, pair.steps, nominal=copy))
         perturbed.reset()  # restores the nominal model before the next episode's fault binds to it
-    return visibility_summary(runs, spread, seeds)
+    return visibility_summary(runs, spread, seeds, reduce)
 
 
-def visibility_summary(runs: list, spread: torch.Tensor, seeds: list[int]) -> dict:
+def visibility_summary(runs: list, spread: torch.Tensor, seeds: list[int], reduce: str = REDUCE) -> dict:
     """A cell's stored oracle record from its episodes' :class:`~torchrl_ood.oracle.OracleRollout` and seeds."""
-    summary = scenario_visibility(runs, spread, REDUCE)
+    summary = scenario_visibility(runs, spread, reduce)
     return {"visibility": _finite(summary["visibility"]), "scaled_effect": _finite(summary["scaled_effect"]),
             "pre_onset_max": _finite(summary["pre_onset_max"]), "seeds": seeds,
             "per_episode": [_finite(v) for v in summary["episodes"]],
@@ -104,7 +107,7 @@ def pair_visibility(config_json: str, out: str, env: str, policy: str, faults: l
     for fault in missing:
         started = time.time()
         seeds = pair.load(fault)["seeds"][:episodes]
-        record["faults"][fault] = {**_cell(pair, fault, seeds, obs_std, spread, copy),
+        record["faults"][fault] = {**cell_visibility(pair, fault, seeds, obs_std, spread, copy),
                                    "seconds": round(time.time() - started, 1)}
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(record, indent=1) + "\n")
