@@ -9,7 +9,9 @@ the whole residual vector can see. The root mean square (``reduce="rms"``: the e
 per-step score) is the lower bound. Each stored cell's first oracle episodes (the same seeds, spreads and nominal
 copies as the stored rows) are rolled again and reduced both ways; FILE (``docs/data/panel-visibility-rules.json``,
 rendered into docs/panel.md by ``torchrl-ood docs-pages`` beside the detector rows of the panel file it names)
-holds both per cell.
+holds both per cell, and per pair the PEDM's **nominal prediction error**: the median over observation dimensions of
+its residual spread over the spread of the step change s' - s, on the pair's held-out nominal episodes (1: the
+model explains none of the nominal motion).
 Resumable: cells already in FILE are kept.
 """
 import datetime
@@ -25,7 +27,7 @@ import torch  # noqa: E402
 from torchrl_ood.benchmark.panel_cells import PanelConfig, _Pair  # noqa: E402
 from torchrl_ood.benchmark.panel_visibility import EPISODES, cell_visibility, visibility_rows  # noqa: E402
 from torchrl_ood.detectors.pedm import PEDM  # noqa: E402
-from torchrl_ood.oracle import nominal_copy, residual_spread  # noqa: E402
+from torchrl_ood.oracle import nominal_copy, residual_spread, step_change_spread  # noqa: E402
 from torchrl_ood.provenance import provenance  # noqa: E402
 
 PANEL_FILE = "panel-100.json"  # in docs/data: the panel data file whose detector rows the page shows
@@ -35,7 +37,7 @@ torch.set_num_threads(1)
 def main(run: str, target: str, envs: list[str]) -> None:
     run, path = Path(run), Path(target)
     config = PanelConfig(**json.loads((run / "config.json").read_text()))
-    stored = json.loads(path.read_text()) if path.exists() else {"cells": []}
+    stored = json.loads(path.read_text()) if path.exists() else {"cells": [], "prediction_error": []}
     done = {(c["env"], c["policy"], c["cell"]) for c in stored["cells"]}
     pairs = sorted((p.parent.name, p.stem) for p in (run / "visibility").glob("*/*.json")
                    if not envs or p.parent.name in envs)
@@ -45,7 +47,10 @@ def main(run: str, target: str, envs: list[str]) -> None:
         if not rows:
             continue
         pair = _Pair(config, str(run), env, policy)
-        spread = residual_spread(PEDM.load(pair.model), pair.load("nominal-test")["data"])
+        test = pair.load("nominal-test")["data"]
+        spread = residual_spread(PEDM.load(pair.model), test)
+        ratio = spread / step_change_spread(test).clamp_min(1e-12)
+        stored["prediction_error"].append({"env": env, "policy": policy, "error": round(float(ratio.median()), 4)})
         obs_std, copy = pair.observation_std(), nominal_copy(pair.nominal_env())
         for row in rows:
             seeds = pair.load(row["cell"])["seeds"][:EPISODES]
