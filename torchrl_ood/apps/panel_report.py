@@ -240,7 +240,8 @@ def render_visibility_rules(data: dict) -> str:
     """The panel's cells visible under the oracle's two reductions over the dimensions (``data["cells"]``: per
     cell ``visibility_max`` and ``visibility_rms``), beside the detector rows of the panel file
     ``data["config"]["panel_file"]``: per half and env, the cells visible by each rule and by both, and the
-    monitor's mean detected share on each set; then, per detector, the same over every env.
+    monitor's mean detected share on each set, with the env's nominal prediction error (median over its policies of
+    ``data["prediction_error"]``); then, per detector, the same over every env.
 
     Example:
         >>> import json, tempfile
@@ -254,7 +255,7 @@ def render_visibility_rules(data: dict) -> str:
         >>> text = render_visibility_rules(dict(_data_dir=str(d), cells=cells, config=dict(panel_file="p.json"),
         ...                                     command="c"))
         >>> text.splitlines()[2]
-        '| report | e | 2 | 2 | 1 | 1 | 70 % · 1 | 100 % · 0 | 100 % · 0 |'
+        '| report | e | – | 2 | 2 | 1 | 1 | 70 % · 1 | 100 % · 0 | 100 % · 0 |'
     """
     panel = json.loads((Path(data["_data_dir"]) / data["config"]["panel_file"]).read_text())
     threshold = panel["visibility_threshold"]
@@ -271,11 +272,21 @@ def render_visibility_rules(data: dict) -> str:
 
     measured = [r for r in panel["rows"] if r["cell"] != "nominal" and r.get("episodes")
                 and (r["env"], r["policy"], r["cell"]) in rules]
-    out = ["| half | env | cells | visible (max) | visible (rms) | visible (both) | monitor on max-visible: mean "
-           "detected · cells below 50 % | on rms-visible | on both |", "|---|---|---|---|---|---|---|---|---|"]
+    errors = {}
+    for e in data.get("prediction_error", []):
+        errors.setdefault(e["env"], []).append(e["error"])
+
+    def error(env: str) -> str:
+        values = sorted(errors.get(env, []))
+        return f"{values[len(values) // 2]:.2f}" if values else "–"
+
+    out = ["| half | env | nominal prediction error | cells | visible (max) | visible (rms) | visible (both) | monitor "
+           "on max-visible: mean detected · cells below 50 % | on rms-visible | on both |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
     for half in ("report", "design"):
         own = [r for r in measured if r["detector"] == "monitor" and r["half"] == half]
-        out += [line([half, env], [r for r in own if r["env"] == env]) for env in sorted({r["env"] for r in own})]
+        out += [line([half, env, error(env)], [r for r in own if r["env"] == env])
+                for env in sorted({r["env"] for r in own})]
     out += ["", "| half | detector | cells | visible (max) | visible (rms) | visible (both) | mean detected · cells "
             "below 50 %, max-visible | rms-visible | both |", "|---|---|---|---|---|---|---|---|---|"]
     for half in ("report", "design"):
