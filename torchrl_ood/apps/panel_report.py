@@ -145,18 +145,26 @@ def render_design_choice(data: dict) -> str:
         ...            false_alarms=[1, 40], worst_pair=["pusher/random-0", 1, 20])
         >>> render_design_choice({"rows": [row], "default": "v2 all", "config": {"pairs": 3}}).splitlines()[2]
         '| **v2 all** (the default) | – | 2 | 75 % | 1 | 2 | 1/40 (0–13 %) | 1/20 (pusher/random-0) |'
+        >>> row.update(visible_cells=1, visible_mean_detected=0.5, visible_below_half=0)
+        >>> render_design_choice({"rows": [row], "default": "v2 all", "config": {"pairs": 3}}).splitlines()[2]
+        '| **v2 all** (the default) | – | 2 | 75 % | 1 | 50.0 % | 0 of 1 | 2 | 1/40 (0–13 %) | 1/20 (pusher/random-0) |'
     """
-    lines = ["| detector | options | cells | mean detected | cells below 50 % | median delay | held-out false alarms "
-             "| worst pair |", "|---|---|---|---|---|---|---|---|"]
+    visible = "visible_mean_detected" in data["rows"][0]
+    extra = (" mean detected, visible cells | visible cells below 50 % |", "---|---|") if visible else ("", "")
+    lines = ["| detector | options | cells | mean detected | cells below 50 % |" + extra[0] + " median delay | "
+             "held-out false alarms | worst pair |", "|---|---|---|---|---|" + extra[1] + "---|---|---|"]
     for row in data["rows"]:
-        name = f"**{row['detector']}** (the default)" if row["detector"] == data["default"] else row["detector"]
+        label = data.get("default_label", "the default")
+        name = f"**{row['detector']}** ({label})" if row["detector"] == data["default"] else row["detector"]
         options = ", ".join(f"{k}={'+'.join(str(x) for x in v)}" for k, v in row["options"].items()) or "–"
         k, n = row["false_alarms"]
         lo, hi = clopper_pearson(k, n)
         delay = "–" if row["median_delay"] is None else f"{row['median_delay']:g}"
         pair, worst, episodes = row["worst_pair"]
+        shown = (f" {100 * row['visible_mean_detected']:.1f} % | {row['visible_below_half']} of "
+                 f"{row['visible_cells']} |") if visible else ""
         lines.append(f"| {name} | {options} | {row['cells']} | {100 * row['mean_detected']:.0f} % | "
-                     f"{row['below_half']} | {delay} | {k}/{n} ({100 * lo:.0f}–{100 * hi:.0f} %) | "
+                     f"{row['below_half']} |{shown} {delay} | {k}/{n} ({100 * lo:.0f}–{100 * hi:.0f} %) | "
                      f"{worst}/{episodes} ({pair}) |")
     return "\n".join(lines) + f"\n\n{data['config']['pairs']} (env, policy) pairs of the design half."
 
@@ -239,8 +247,8 @@ def render_model_size(data: dict) -> str:
 def render_visibility_rules(data: dict) -> str:
     """The panel's cells visible under the oracle's two reductions over the dimensions (``data["cells"]``: per
     cell ``visibility_max`` and ``visibility_rms``), beside the detector rows of the panel file
-    ``data["config"]["panel_file"]``: per half and env, the cells visible by each rule and by both, and the
-    monitor's mean detected share on each set, with the env's nominal prediction error (median over its policies of
+    ``data["config"]["panel_file"]``: per half and env, the cells visible by each rule (an rms-visible cell is
+    max-visible too), and the monitor's mean detected share on each set, with the env's nominal prediction error (median over its policies of
     ``data["prediction_error"]``); then, per detector, the same over every env.
 
     Example:
@@ -255,7 +263,7 @@ def render_visibility_rules(data: dict) -> str:
         >>> text = render_visibility_rules(dict(_data_dir=str(d), cells=cells, config=dict(panel_file="p.json"),
         ...                                     command="c"))
         >>> text.splitlines()[2]
-        '| report | e | – | 2 | 2 | 1 | 1 | 70 % · 1 | 100 % · 0 | 100 % · 0 |'
+        '| report | e | – | 2 | 2 | 1 | 70 % · 1 | 100 % · 0 |'
     """
     panel = json.loads((Path(data["_data_dir"]) / data["config"]["panel_file"]).read_text())
     threshold = panel["visibility_threshold"]
@@ -264,11 +272,8 @@ def render_visibility_rules(data: dict) -> str:
 
     def line(label: list[str], cells: list[dict]) -> str:
         sets = [[r for r in cells if rules[r["env"], r["policy"], r["cell"]][i]] for i in (0, 1)]
-        both = [r for r in sets[0] if r in sets[1]]
-        shares = [f"{_mean([r['detected'] for r in s])} · {sum(r['detected'] < 0.5 for r in s)}"
-                  for s in (sets[0], sets[1], both)]
-        return "| " + " | ".join([*label, str(len(cells)), str(len(sets[0])), str(len(sets[1])), str(len(both)),
-                                  *shares]) + " |"
+        shares = [f"{_mean([r['detected'] for r in s])} · {sum(r['detected'] < 0.5 for r in s)}" for s in sets]
+        return "| " + " | ".join([*label, str(len(cells)), str(len(sets[0])), str(len(sets[1])), *shares]) + " |"
 
     measured = [r for r in panel["rows"] if r["cell"] != "nominal" and r.get("episodes")
                 and (r["env"], r["policy"], r["cell"]) in rules]
@@ -280,15 +285,14 @@ def render_visibility_rules(data: dict) -> str:
         values = sorted(errors.get(env, []))
         return f"{values[len(values) // 2]:.2f}" if values else "–"
 
-    out = ["| half | env | nominal prediction error | cells | visible (max) | visible (rms) | visible (both) | monitor "
-           "on max-visible: mean detected · cells below 50 % | on rms-visible | on both |",
-           "|---|---|---|---|---|---|---|---|---|---|"]
+    out = ["| half | env | nominal prediction error | cells | visible (max) | visible (rms) | monitor on max-visible: "
+           "mean detected · cells below 50 % | on rms-visible |", "|---|---|---|---|---|---|---|---|"]
     for half in ("report", "design"):
         own = [r for r in measured if r["detector"] == "monitor" and r["half"] == half]
         out += [line([half, env, error(env)], [r for r in own if r["env"] == env])
                 for env in sorted({r["env"] for r in own})]
-    out += ["", "| half | detector | cells | visible (max) | visible (rms) | visible (both) | mean detected · cells "
-            "below 50 %, max-visible | rms-visible | both |", "|---|---|---|---|---|---|---|---|---|"]
+    out += ["", "| half | detector | cells | visible (max) | visible (rms) | mean detected · cells below 50 %, "
+            "max-visible | rms-visible |", "|---|---|---|---|---|---|---|"]
     for half in ("report", "design"):
         out += [line([half, d], [r for r in measured if r["detector"] == d and r["half"] == half])
                 for d in panel["detectors"]]

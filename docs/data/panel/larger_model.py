@@ -27,8 +27,9 @@ import torch  # noqa: E402
 from torchrl_ood.benchmark.panel_cells import NOMINAL, PanelConfig, _Pair, check_run_dir, pair_job, result_rows  # noqa: E402,E501
 from torchrl_ood.oracle import residual_spread, step_change_spread  # noqa: E402
 from torchrl_ood.provenance import provenance  # noqa: E402
+from visibility_rules import prediction_error  # noqa: E402  (docs/data/panel/, next to this script)
 
-DETECTORS = ["monitor", "PEDM per-step", "PEDM + CUSUM", "KNN+"]
+DETECTORS = ["monitor", "monitor v3 (MEWMA)", "PEDM per-step", "PEDM + CUSUM", "KNN+"]
 torch.set_num_threads(1)
 
 
@@ -52,12 +53,11 @@ def main(source: str, out: str, train: int, hidden: list[int], envs: list[str]) 
         pair_job(config.to_json(), str(out), env, policy, DETECTORS, verbose=True)
 
 
-def prediction_error(run: Path, env: str, policy: str) -> float:
-    """Median over dims of the pair's PEDM residual std over its step-change std, on held-out nominal episodes."""
+def pair_prediction_error(run: Path, env: str, policy: str) -> float:
+    """The pair's PEDM prediction error on its held-out nominal episodes (see ``visibility_rules.prediction_error``)."""
     pair = _Pair(PanelConfig(**json.loads((run / "config.json").read_text())), str(run), env, policy)
     test = pair.load(NOMINAL[2])["data"]
-    ratio = residual_spread(pair.pedm(None), test) / step_change_spread(test).clamp_min(1e-12)
-    return round(float(ratio.median()), 4)
+    return prediction_error(residual_spread(pair.pedm(None), test), step_change_spread(test))
 
 
 def export(target: str, source: str, out: str, envs: list[str], panel_file: str = "docs/data/panel-100.json") -> None:
@@ -77,7 +77,7 @@ def export(target: str, source: str, out: str, envs: list[str], panel_file: str 
             "rows": [{**row, "run": label} for label, run in runs.items() for env, policy in pairs
                      for row in result_rows(str(run), env, policy, DETECTORS)],
             "prediction_error": [{"env": env, "policy": policy, "run": label,
-                                  "error": prediction_error(run, env, policy)}
+                                  "error": pair_prediction_error(run, env, policy)}
                                  for label, run in runs.items() for env, policy in pairs],
             "visibility": [v for v in panel["visibility"] if v["env"] in envs],
             "visibility_threshold": panel["visibility_threshold"], "visibility_source": panel_file}

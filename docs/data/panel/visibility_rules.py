@@ -42,15 +42,15 @@ def main(run: str, target: str, envs: list[str]) -> None:
     pairs = sorted((p.parent.name, p.stem) for p in (run / "visibility").glob("*/*.json")
                    if not envs or p.parent.name in envs)
     started = time.time()
+    errors = []
     for env, policy in pairs:
-        rows = [r for r in visibility_rows(str(run), env, policy) if (env, policy, r["cell"]) not in done]
-        if not rows:
-            continue
         pair = _Pair(config, str(run), env, policy)
         test = pair.load("nominal-test")["data"]
         spread = residual_spread(PEDM.load(pair.model), test)
-        ratio = spread / step_change_spread(test).clamp_min(1e-12)
-        stored["prediction_error"].append({"env": env, "policy": policy, "error": round(float(ratio.median()), 4)})
+        errors.append({"env": env, "policy": policy, "error": prediction_error(spread, step_change_spread(test))})
+        rows = [r for r in visibility_rows(str(run), env, policy) if (env, policy, r["cell"]) not in done]
+        if not rows:
+            continue
         obs_std, copy = pair.observation_std(), nominal_copy(pair.nominal_env())
         for row in rows:
             seeds = pair.load(row["cell"])["seeds"][:EPISODES]
@@ -59,14 +59,32 @@ def main(run: str, target: str, envs: list[str]) -> None:
                                     "visibility_max": row["visibility"], "visibility_rms": rms["visibility"],
                                     "scaled_effect_rms": rms["scaled_effect"]})
         print(f"{env}/{policy}: {len(rows)} cells, {time.time() - started:.0f} s so far", flush=True)
-        stored.update({
-            "command": f"python docs/data/panel/visibility_rules.py {run} {target} {' '.join(envs)}",
-            "machine": "2-core AMD EPYC, 1 torch thread", "date": datetime.date.today().isoformat(),
-            "config": {**config.sizes(), "episodes": EPISODES, "panel_file": PANEL_FILE},
-            "seeds": "the stored oracle cells' (the first episodes' seeds of each panel cell)", "policies": {},
-            "renderer": "torchrl_ood.apps.panel_report:render_visibility_rules", "provenance": provenance(),
-        })
-        path.write_text(json.dumps(stored, indent=1) + "\n")
+        write(stored, path, run, target, envs, config)
+    stored["prediction_error"] = errors
+    write(stored, path, run, target, envs, config)
+
+
+def prediction_error(residual: torch.Tensor, motion: torch.Tensor) -> float:
+    """Median over the dimensions that move in nominal data (step-change spread above 1e-9) of the residual
+    spread over the step-change spread; a dimension that never moves (a contact force that stays 0) has none.
+
+    Example:
+        >>> prediction_error(torch.tensor([0.1, 0.4, 0.2, 0.0]), torch.tensor([1.0, 1.0, 1.0, 0.0]))
+        0.2
+    """
+    moving = motion > 1e-9
+    return round(float((residual[moving] / motion[moving]).median()), 4) if moving.any() else float("nan")
+
+
+def write(stored: dict, path: Path, run: Path, target: str, envs: list[str], config: PanelConfig) -> None:
+    stored.update({
+        "command": f"python docs/data/panel/visibility_rules.py {run} {target} {' '.join(envs)}",
+        "machine": "2-core AMD EPYC, 1 torch thread", "date": datetime.date.today().isoformat(),
+        "config": {**config.sizes(), "episodes": EPISODES, "panel_file": PANEL_FILE},
+        "seeds": "the stored oracle cells' (the first episodes' seeds of each panel cell)", "policies": {},
+        "renderer": "torchrl_ood.apps.panel_report:render_visibility_rules", "provenance": provenance(),
+    })
+    path.write_text(json.dumps(stored, indent=1) + "\n")
 
 
 if __name__ == "__main__":
