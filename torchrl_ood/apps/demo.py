@@ -142,17 +142,16 @@ def run_demo(task: str = "halfcheetah", episodes: int = 20, test_episodes: int =
     if calibration_episodes < needed:
         raise ValueError(f"a {false_alarm_rate:.0%} budget needs at least {needed} calibration episodes, got "
                          f"{calibration_episodes}")
-    n_calibration = calibration_episodes
     nominal_seeds = {"train": seed, "calibration": seed + 1000, "held_out": seed + 2000}
     with _phase("collect nominal episodes", say, total=3, unit="part") as bar:
         nominal = {}
-        for part, n in (("train", episodes), ("calibration", n_calibration), ("held_out", episodes)):
+        for part, n in (("train", episodes), ("calibration", calibration_episodes), ("held_out", episodes)):
             first = nominal_seeds[part]
             nominal[part] = collect_episodes_batched(task, list(range(first, first + n)), actor)
             bar.update()
     train, calibration, held_out = nominal["train"], nominal["calibration"], nominal["held_out"]
-    say(f"{task}: {policy_name}; nominal episodes: {episodes} train, {n_calibration} calibrate, {episodes} held "
-        f"out; return {train['next', 'reward'].sum().item() / episodes:.1f} per episode")
+    say(f"{task}: {policy_name}; nominal episodes: {episodes} train, {calibration_episodes} calibrate, "
+        f"{episodes} held out; return {train['next', 'reward'].sum().item() / episodes:.1f} per episode")
     with _phase("fit the monitor", say, total=None, unit="", disable=True):  # PEDM's own bar shows its epochs
         monitor = fit_monitor(train, calibration, false_alarm_rate, task=task, seed=seed, max_epochs=max_epochs,
                               progress=True)
@@ -171,8 +170,8 @@ def run_demo(task: str = "halfcheetah", episodes: int = 20, test_episodes: int =
             bar.update()
     say(format_table(rows))
     say(f"total wall time {time.perf_counter() - started:.0f} s")
-    config = dict(task=task, episodes=episodes, calibration_episodes=n_calibration, test_episodes=test_episodes,
-                  scenarios=list(scenarios),
+    config = dict(task=task, episodes=episodes, calibration_episodes=calibration_episodes,
+                  test_episodes=test_episodes, scenarios=list(scenarios),
                   severity=severity, false_alarm_rate=false_alarm_rate, policy=policy, seed=seed,
                   max_epochs=max_epochs)
     if out:
@@ -181,7 +180,7 @@ def run_demo(task: str = "halfcheetah", episodes: int = 20, test_episodes: int =
     if record:
         command = command or shlex.join(
             ["torchrl-ood", "demo", "--task", task, "--episodes", str(episodes), "--calibration-episodes",
-             str(n_calibration), "--test-episodes",
+             str(calibration_episodes), "--test-episodes",
              str(test_episodes), "--scenarios", *scenarios, "--severity", severity, "--false-alarm-rate",
              str(false_alarm_rate), "--policy",
              policy, "--max-epochs", str(max_epochs), "--seed", str(seed), "--threads",

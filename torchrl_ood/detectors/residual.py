@@ -27,10 +27,8 @@ residual cannot set a slow statistic's level):
   spread, autocorrelation included, measured on the standardisation episodes) — two-sided, so a weaker and a
   stronger actuator alike;
 - ``"mewma"`` (not in the default set): the multivariate EWMA of r, E^T S^-1 E / D with S the empirical
-  covariance of E on the standardisation episodes (Hotelling's T^2 of a MEWMA chart) — persistent biases, sensor
-  offsets and stuck values on any dimension. On the panel's design half its nominal maxima were heavy-tailed
-  enough that leaving it out detected more (weaker actuators, joint damping) and lost no sensor fault
-  (docs/design.md).
+  covariance of E on the standardisation episodes (Hotelling's T^2 of a MEWMA chart) — persistent biases on any
+  dimension; its heavy-tailed nominal maxima cost the other statistics more than it adds (docs/design.md).
 
 **One false-alarm budget for all of them.** Each statistic is put on the scale of its own nominal *episode
 maxima*: a Gumbel law (the law of a maximum) fitted by its moments to the per-episode maxima of log(1 + x) on the
@@ -44,15 +42,13 @@ the maximum over the K statistics spends about 1/K of the budget on each, whatev
 threshold on that maximum is the conformal order statistic of *other* nominal episodes' maxima
 (:class:`~torchrl_ood.detectors.episode_calibration.EpisodeCalibration`), which makes the per-episode false-alarm
 rate exact whatever the dependence between the statistics. Few statistics, because each one added raises the
-threshold of all the others (the alarm issue measured a max over dozens of statistics lose a calm fault's signal).
-
-The reasons and the measurements that chose this set are in docs/design.md ("The residual monitor").
+threshold of all the others: the measurements that chose this set are in docs/design.md ("The residual monitor").
 
 Attribution (:meth:`ResidualDetector.attribute`, and ``OODTransform`` online as ``("next", "ood_attribution")``):
-each state dimension's share (summing to 1) of the residual at the time scale of the largest statistic (the
-newest step's for ``"step"``, the EWMA of r at weight lambda for a statistic at lambda), mapped back from r to w (L E) and standardised per dimension: the dimensions of the state
-*change* that the model mispredicts, not the input that caused it. A sensor fault on s_k shows at s_k at its
-onset (the reported s_k jumps), then at the dimensions whose predicted motion depends on s_k.
+each state dimension's share (summing to 1) of the residual at the time scale of the largest statistic (the newest
+step's for ``"step"``, the EWMA of r at lambda for a statistic at lambda), as w (L E) per dimension over its
+spread: the dimensions of the state *change* that the model mispredicts, not the input that caused it (a sensor
+fault on s_k shows at s_k at its onset, then at the dimensions whose predicted motion depends on s_k).
 
 Online use in ``OODTransform`` keeps one EWMA state [features, time scales] per sub-env, reset with the episode
 (partial resets included); offline ``score(td)`` runs each episode in time order and equals the online values
@@ -96,8 +92,7 @@ from torchrl_ood.detectors.residual_step import _R, _SCALARS, _TINY, MAX_INPUT_Z
 from torchrl_ood.detectors.wrapped import BaseWrapper, base_spec, resolve_base
 
 STATISTICS = ("step", "magnitude", "motion", "action", "mewma")
-#: The default set: the MEWMA left out (docs/design.md, "v4": on the panel's design half at 100 calibration
-#: episodes its heavy-tailed maxima raised the threshold of every statistic more than it detected on its own).
+#: The default: the MEWMA left out (v4, chosen on the panel's design half: docs/design.md).
 DEFAULT_STATISTICS = ("step", "magnitude", "motion", "action")
 SMOOTHING = (0.2, 0.03)
 _CHUNK = 8192
@@ -113,8 +108,7 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
     Args:
         base: the fitted :class:`PEDM` whose ensemble predicts (its mean and variance only: no particles). The
             dict form is what ``get_params`` returns and checkpoints store.
-        statistics: any of ``"step"``, ``"magnitude"``, ``"motion"``, ``"action"``, ``"mewma"`` (in that order);
-            default all but ``"mewma"`` (:data:`DEFAULT_STATISTICS`).
+        statistics: any of ``"step"``, ``"magnitude"``, ``"motion"``, ``"action"``, ``"mewma"``; default all but it.
         smoothing: EWMA weights of the newest step for the smoothed statistics, each in (0, 1).
         clip: bound on the whitened per-step values that enter the smoothed statistics; None: none.
 
@@ -181,8 +175,7 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
 
     @property
     def statistic_columns(self) -> list[int]:
-        """The EWMA state column (time scale) of each statistic, in ``statistic_names`` order: 0 for ``"step"``,
-        1 + k for a statistic at the k-th ``smoothing`` weight."""
+        """Each statistic's EWMA state column (time scale): 0 for ``"step"``, 1 + k at the k-th smoothing weight."""
         steps = [0] if "step" in self.statistics else []
         return steps + [1 + k for s in self.statistics if s != "step" for k in range(len(self.smoothing))]
 
