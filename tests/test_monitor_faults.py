@@ -156,7 +156,7 @@ def test_fit_monitor_refuses_calibration_of_other_dims_than_its_base(pedm):
 @pytest.mark.parametrize("edit, match", [
     (lambda meta: meta["params"].update(statistics=["step"]), "'gumbel' has shape"),
     (lambda meta: meta["params"].update(smoothing=[0.2]), "'scalar_scale' has shape"),
-    (lambda meta: meta["params"].update(statistics=["step", "motion", "action"]), r"shape \[7, 2\].*need \[5, 2\]"),
+    (lambda meta: meta["params"].update(statistics=["step", "motion", "action"]), r"shape \[9, 2\].*need \[5, 2\]"),
     (lambda meta: meta.update(observation_dim=3), "differ from the monitor's 3"),
 ])
 def test_checkpoint_whose_header_disagrees_with_its_tensors_is_refused(monitor, tmp_path, edit, match):
@@ -244,10 +244,8 @@ def test_attribution_names_the_mispredicted_dimension_not_the_corrupted_input(co
 
 
 def test_attribution_names_the_dimension_a_physics_fault_moves(coupled_monitor):
-    """A stronger actuator, which moves s_1 only: the flagged steps after the onset point at s_1 (89 % of them
-    with the default statistics, whose slow EWMA of the residual still holds pre-onset noise for a few steps;
-    a wrong dimension or slice would give about a third)."""
+    """A stronger actuator, which moves s_1 only: the flagged steps after the onset point at s_1."""
     onset, episodes = 30, coupled_episodes(6, seed=3, gain=3.0)
     shares, flags = coupled_monitor.attribute(episodes), coupled_monitor.predict(episodes)
     later = shares[:, onset:][flags[:, onset:]]
-    assert len(later) > 50 and (later.argmax(-1) == 1).float().mean() > 0.8
+    assert len(later) > 50 and (later.argmax(-1) == 1).float().mean() > 0.9

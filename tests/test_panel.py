@@ -88,7 +88,7 @@ def test_quick_panel_end_to_end_resumes_and_exports(tmp_path, capsys):
     out, export = tmp_path / "run", tmp_path / "panel.json"
     assert main(["panel", "--quick", "--out", str(out), "--export", str(export)]) == 0
     first = capsys.readouterr().out
-    assert "measured monitor, monitor v3 (MEWMA), PEDM per-step, PEDM + CUSUM, KNN+" in first
+    assert "measured monitor, monitor v4 (no MEWMA), PEDM per-step, PEDM + CUSUM, KNN+" in first
     assert main(["panel", "--quick", "--out", str(out)]) == 0
     assert capsys.readouterr().out.count("nothing (stored)") == first.count("measured")
     data = json.loads(export.read_text())

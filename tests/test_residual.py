@@ -168,17 +168,14 @@ def test_attribution_online_in_transform_is_declared_and_equals_offline(fitted_p
 
 
 def test_attribution_entry_only_for_detectors_that_support_it(fitted_pedm, pendulum_data):
-    """Catches: declaring ood_attribution in the spec of a detector that cannot fill it (PEDM), or a smoothed-only
-    monitor whose attribution reads a time scale none of its statistics has (its statistic_columns)."""
+    """Catches: declaring ood_attribution in the spec of a detector that cannot fill it."""
     plain = TransformedEnv(pendulum(), OODTransform(fitted_pedm))
     assert "ood_attribution" not in plain.observation_spec.keys()
-    assert "ood_attribution" not in plain.rollout(3)["next"].keys()
-    smoothed = ResidualDetector(fitted_pedm, statistics=("motion", "action"), smoothing=(0.2, 0.05))
-    smoothed.fit(pendulum_data).calibrate(pendulum_data, target=0.2)
-    assert smoothed.statistic_columns == [1, 2, 1, 2]
-    env = TransformedEnv(pendulum(), OODTransform(smoothed))
-    td = env.rollout(20, break_when_any_done=False)
-    torch.testing.assert_close(td["next", "ood_attribution"], smoothed.attribute(td), **SCORE_TOLERANCE)
+    no_offset = ResidualDetector(fitted_pedm, statistics=("motion", "action")).fit(pendulum_data)
+    no_offset.calibrate(pendulum_data, target=0.2)
+    env = TransformedEnv(pendulum(), OODTransform(no_offset))
+    assert "ood_attribution" not in env.observation_spec.keys() and not no_offset.supports_attribution
+    assert "ood_attribution" not in env.rollout(3)["next"].keys()
 
 
 # ----------------------------------------------------------------------------- persistence

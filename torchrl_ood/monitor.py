@@ -55,7 +55,7 @@ from torchrl_ood.data import episode_ids, read_fit_transitions
 from torchrl_ood.detectors import PEDM, ResidualDetector
 from torchrl_ood.detectors.base import check_options, init_param_names
 from torchrl_ood.detectors.episode_calibration import EPISODE_RULE, probability, required_episodes
-from torchrl_ood.detectors.residual import DEFAULT_STATISTICS, SMOOTHING
+from torchrl_ood.detectors.residual import SMOOTHING, STATISTICS
 from torchrl_ood.envs import get_task
 
 #: Nominal calibration episodes that standardise the residuals, beyond those that set the threshold.
@@ -64,7 +64,7 @@ MIN_STANDARDISATION_EPISODES = 5
 
 def fit_monitor(nominal_train: TensorDictBase | None, nominal_calibration: TensorDictBase,
                 false_alarm_rate: float = 0.05, *, confidence: float | None = None, base: PEDM | None = None,
-                task: str | None = None, statistics: Sequence[str] = DEFAULT_STATISTICS,
+                task: str | None = None, statistics: Sequence[str] = STATISTICS,
                 smoothing: Sequence[float] = SMOOTHING, seed: int = 0, progress: bool = False,
                 **pedm_options) -> ResidualDetector:
     """Fit the project's monitor on nominal episodes and calibrate it to ``false_alarm_rate`` per episode.

@@ -154,8 +154,7 @@ def render_design_choice(data: dict) -> str:
     lines = ["| detector | options | cells | mean detected | cells below 50 % |" + extra[0] + " median delay | "
              "held-out false alarms | worst pair |", "|---|---|---|---|---|" + extra[1] + "---|---|---|"]
     for row in data["rows"]:
-        label = data.get("default_label", "the default")
-        name = f"**{row['detector']}** ({label})" if row["detector"] == data["default"] else row["detector"]
+        name = f"**{row['detector']}** (the default)" if row["detector"] == data["default"] else row["detector"]
         options = ", ".join(f"{k}={'+'.join(str(x) for x in v)}" for k, v in row["options"].items()) or "–"
         k, n = row["false_alarms"]
         lo, hi = clopper_pearson(k, n)

@@ -8,7 +8,7 @@ with ``torchrl-ood panel --detectors NAME``: it reuses the stored episodes and P
 
 - ``monitor``: :func:`~torchrl_ood.monitor.fit_monitor` on the calibration episodes with the PEDM as base;
   ``monitor (1464233)`` is the previous ``fit_monitor`` (before the alarm redesign), whose stored results a run
-  keeps: it cannot be measured again; ``monitor v3 (MEWMA)`` is the default before v4, with the MEWMA statistic.
+  keeps: it cannot be measured again; ``monitor v4 (no MEWMA)`` the v4 candidate, without the MEWMA statistic.
 - ``PEDM per-step`` and ``PEDM + CUSUM``: a 1-step window, and CUSUM with per-step standardisation, over PEDM's
   log-scores.
 - ``KNN+``: the paper's KNN+ (1-NN distance of the z-scored transition (s, a, s') to the training transitions),
@@ -17,13 +17,13 @@ with ``torchrl-ood panel --detectors NAME``: it reuses the stored episodes and P
 Example:
     >>> from torchrl_ood.benchmark.panel_detectors import detector_names, get_panel_detector
     >>> detector_names()
-    ['monitor', 'monitor v3 (MEWMA)', 'PEDM per-step', 'PEDM + CUSUM', 'KNN+']
+    ['monitor', 'monitor v4 (no MEWMA)', 'PEDM per-step', 'PEDM + CUSUM', 'KNN+']
     >>> detector_names(stored=True)[:3]
-    ['monitor', 'monitor v3 (MEWMA)', 'monitor (1464233)']
+    ['monitor', 'monitor v4 (no MEWMA)', 'monitor (1464233)']
     >>> get_panel_detector("nope")
     Traceback (most recent call last):
     ...
-    ValueError: unknown panel detector 'nope'; registered: monitor, monitor v3 (MEWMA), monitor (1464233), PEDM per-step, PEDM + CUSUM, KNN+
+    ValueError: unknown panel detector 'nope'; registered: monitor, monitor v4 (no MEWMA), monitor (1464233), PEDM per-step, PEDM + CUSUM, KNN+
 """
 from __future__ import annotations
 
@@ -85,9 +85,9 @@ def _per_step(base, inputs: DetectorInputs, **options) -> SequentialDetector:
 
 
 register_panel_detector("monitor", lambda i: fit_monitor(None, i.calibration, i.rate, base=i.pedm, seed=i.seed))
-#: fit_monitor's default before v4 (main at 9923aa6): the same statistics and the MEWMA (docs/design.md).
-MONITOR_V3 = register_panel_detector("monitor v3 (MEWMA)", lambda i: fit_monitor(
-    None, i.calibration, i.rate, base=i.pedm, seed=i.seed, statistics=STATISTICS))
+#: The v4 candidate (docs/design.md): fit_monitor's statistics less the MEWMA.
+MONITOR_V4 = register_panel_detector("monitor v4 (no MEWMA)", lambda i: fit_monitor(
+    None, i.calibration, i.rate, base=i.pedm, seed=i.seed, statistics=[s for s in STATISTICS if s != "mewma"]))
 
 
 def _stored_only(name: str, version: str) -> Factory:

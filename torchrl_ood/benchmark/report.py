@@ -136,3 +136,37 @@ def render_recalibration(data: dict) -> str:
         "statistic's Beta law and the held-out count is Binomial on top of it (so a figure within sampling of it "
         f"is what the guarantee promises).\n\n*Generated from `docs/data/{data['_name']}.json`: {data['command']} "
         f"({data['machine']}, {data['date']}).*")
+
+
+def render_candidate(data: dict) -> str:
+    """A monitor candidate's calibrated-alarm cells beside the default's on the same stored episodes (``data["rows"]``:
+    per task and condition a ``v3`` and a ``v4`` dict of detected, median_delay, auroc, and for ``nominal``
+    false_alarms of episodes): the cells where the detected share moves by 5 points or more, then per task the mean
+    detected share over its cells and the held-out false alarms of each.
+
+    Example:
+        >>> rows = [dict(task="t", condition="force-minor", v3=dict(detected=0.9, auroc=0.99),
+        ...              v4=dict(detected=0.7, auroc=0.98)),
+        ...         dict(task="t", condition="nominal", v3=dict(false_alarms=2, episodes=100),
+        ...              v4=dict(false_alarms=3, episodes=100))]
+        >>> render_candidate(dict(rows=rows, command="c")).splitlines()[2]
+        '| t | force-minor | 90 % | 70 % | −20 | 0.99 | 0.98 |'
+    """
+    cells = [r for r in data["rows"] if r["condition"] != "nominal" and r["v3"].get("detected") is not None]
+    moved = [r for r in cells if abs(r["v4"]["detected"] - r["v3"]["detected"]) >= 0.05]
+    out = ["| task | scenario | detected, v3 (default) | detected, v4 | points | AUROC, v3 | AUROC, v4 |",
+           "|---|---|---|---|---|---|---|"]
+    for r in moved:
+        a, b = r["v3"], r["v4"]
+        points = f"{round(100 * (b['detected'] - a['detected'])):+d}".replace("-", "−")
+        out.append(f"| {r['task']} | {r['condition']} | {100 * a['detected']:.0f} % | {100 * b['detected']:.0f} % | "
+                   f"{points} | {a['auroc']:.2f} | {b['auroc']:.2f} |")
+    out += ["", "| task | cells | mean detected, v3 | mean detected, v4 | held-out false alarms, v3 | v4 |",
+            "|---|---|---|---|---|---|"]
+    for task in dict.fromkeys(r["task"] for r in data["rows"]):
+        own = [r for r in cells if r["task"] == task]
+        nominal = next((r for r in data["rows"] if r["task"] == task and r["condition"] == "nominal"), None)
+        alarms = [f"{nominal[v]['false_alarms']}/{nominal[v]['episodes']}" if nominal else "–" for v in ("v3", "v4")]
+        means = [f"{100 * sum(r[v]['detected'] for r in own) / len(own):.0f} %" for v in ("v3", "v4")]
+        out.append(f"| {task} | {len(own)} | {means[0]} | {means[1]} | {alarms[0]} | {alarms[1]} |")
+    return "\n".join(out) + f"\n\n*Generated from `docs/data/{data.get('_name', 'NAME')}.json`: {data['command']}.*"

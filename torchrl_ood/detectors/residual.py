@@ -26,9 +26,9 @@ residual cannot set a slow statistic's level):
   direction has one, which a fault can remove), squared over its nominal spread (the EWMA's long-run
   spread, autocorrelation included, measured on the standardisation episodes) — two-sided, so a weaker and a
   stronger actuator alike;
-- ``"mewma"`` (not in the default set): the multivariate EWMA of r, E^T S^-1 E / D with S the empirical
-  covariance of E on the standardisation episodes (Hotelling's T^2 of a MEWMA chart) — persistent biases on any
-  dimension; its heavy-tailed nominal maxima cost the other statistics more than it adds (docs/design.md).
+- ``"mewma"``: the multivariate EWMA of r, E^T S^-1 E / D with S the empirical covariance of E on the
+  standardisation episodes (Hotelling's T^2 of a MEWMA chart) — persistent biases, sensor offsets and stuck
+  values on any dimension.
 
 **One false-alarm budget for all of them.** Each statistic is put on the scale of its own nominal *episode
 maxima*: a Gumbel law (the law of a maximum) fitted by its moments to the per-episode maxima of log(1 + x) on the
@@ -42,13 +42,15 @@ the maximum over the K statistics spends about 1/K of the budget on each, whatev
 threshold on that maximum is the conformal order statistic of *other* nominal episodes' maxima
 (:class:`~torchrl_ood.detectors.episode_calibration.EpisodeCalibration`), which makes the per-episode false-alarm
 rate exact whatever the dependence between the statistics. Few statistics, because each one added raises the
-threshold of all the others: the measurements that chose this set are in docs/design.md ("The residual monitor").
+threshold of all the others (the alarm issue measured a max over dozens of statistics lose a calm fault's signal).
+
+The reasons and the measurements that chose this set are in docs/design.md ("The residual monitor").
 
 Attribution (:meth:`ResidualDetector.attribute`, and ``OODTransform`` online as ``("next", "ood_attribution")``):
-each state dimension's share (summing to 1) of the residual at the time scale of the largest statistic (the newest
-step's for ``"step"``, the EWMA of r at lambda for a statistic at lambda), as w (L E) per dimension over its
-spread: the dimensions of the state *change* that the model mispredicts, not the input that caused it (a sensor
-fault on s_k shows at s_k at its onset, then at the dimensions whose predicted motion depends on s_k).
+each state dimension's share (summing to 1) of the residual at the time scale whose ``"step"`` / ``"mewma"``
+statistic is largest, mapped back from r to w (L E) and standardised per dimension: the dimensions of the state
+*change* that the model mispredicts, not the input that caused it. A sensor fault on s_k shows at s_k at its
+onset (the reported s_k jumps), then at the dimensions whose predicted motion depends on s_k.
 
 Online use in ``OODTransform`` keeps one EWMA state [features, time scales] per sub-env, reset with the episode
 (partial resets included); offline ``score(td)`` runs each episode in time order and equals the online values
@@ -71,7 +73,7 @@ Example:
     >>> pedm = PEDM.fit(episodes(8, 0), hidden=(32,), max_epochs=200, progress=False)
     >>> monitor = ResidualDetector(pedm).fit(episodes(10, 1)).calibrate(episodes(20, 2), target=0.05)
     >>> len(monitor.statistic_names), monitor.statistic_names[:3]
-    (7, ['step', 'magnitude@0.2', 'magnitude@0.03'])
+    (9, ['step', 'magnitude@0.2', 'magnitude@0.03'])
     >>> bool(monitor.predict(episodes(4, 3, gain=0.5)).any(-1).all())  # the actuator lost half its gain
     True
 """
@@ -92,8 +94,6 @@ from torchrl_ood.detectors.residual_step import _R, _SCALARS, _TINY, MAX_INPUT_Z
 from torchrl_ood.detectors.wrapped import BaseWrapper, base_spec, resolve_base
 
 STATISTICS = ("step", "magnitude", "motion", "action", "mewma")
-#: The default: the MEWMA left out (v4, chosen on the panel's design half: docs/design.md).
-DEFAULT_STATISTICS = ("step", "magnitude", "motion", "action")
 SMOOTHING = (0.2, 0.03)
 _CHUNK = 8192
 #: Covariance shrinkage towards its diagonal (and a floor of this share of the mean variance): a state dimension
@@ -108,7 +108,7 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
     Args:
         base: the fitted :class:`PEDM` whose ensemble predicts (its mean and variance only: no particles). The
             dict form is what ``get_params`` returns and checkpoints store.
-        statistics: any of ``"step"``, ``"magnitude"``, ``"motion"``, ``"action"``, ``"mewma"``; default all but it.
+        statistics: any of ``"step"``, ``"magnitude"``, ``"motion"``, ``"action"``, ``"mewma"`` (in that order).
         smoothing: EWMA weights of the newest step for the smoothed statistics, each in (0, 1).
         clip: bound on the whitened per-step values that enter the smoothed statistics; None: none.
 
@@ -126,7 +126,7 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
 
     sequential = True
 
-    def __init__(self, base: PEDM | dict, statistics: Sequence[str] = DEFAULT_STATISTICS,
+    def __init__(self, base: PEDM | dict, statistics: Sequence[str] = STATISTICS,
                  smoothing: Sequence[float] = SMOOTHING, clip: float | None = 3.0):
         base, pending_dims = resolve_base(base, PEDM, "a fitted PEDM (its ensemble predicts the residual)")
         super().__init__(base.observation_key, base.action_key, base.next_observation_key, base.score_key)
@@ -171,13 +171,7 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
 
     @property
     def supports_attribution(self) -> bool:
-        return True  # the EWMA state always holds the residual vector at every time scale
-
-    @property
-    def statistic_columns(self) -> list[int]:
-        """Each statistic's EWMA state column (time scale): 0 for ``"step"``, 1 + k at the k-th smoothing weight."""
-        steps = [0] if "step" in self.statistics else []
-        return steps + [1 + k for s in self.statistics if s != "step" for k in range(len(self.smoothing))]
+        return "step" in self.statistics or "mewma" in self.statistics
 
     def _require_fitted(self):
         super()._require_fitted()
@@ -390,12 +384,18 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
 
     def state_attribution(self, state: torch.Tensor) -> torch.Tensor:
         """Attribution [*batch, observation_dim] from an online state [*batch, F, 1 + A] (see the module docstring):
-        the residual at the time scale of the largest statistic, as L E, per dimension over its nominal spread;
-        uniform on a latched (+inf) state."""
+        the residual of the time scale whose ``"step"`` / ``"mewma"`` statistic is largest, as L E, per dimension
+        over its nominal spread; uniform on a latched (+inf) state."""
+        if not self.supports_attribution:
+            raise ValueError("attribution needs the 'step' or 'mewma' statistic (the residual vector)")
         if self._last_attribution[0] is state:
             return self._last_attribution[1]  # the numpy step scorer's, computed with the state it returned
-        best = self._statistics(state).nan_to_num(posinf=0.0).argmax(-1, keepdim=True)  # [*b, 1]
-        column = torch.tensor(self.statistic_columns)[best]
+        names, stats = self.statistic_names, self._statistics(state)
+        columns = [(0, names.index("step"))] if "step" in names else []
+        if "mewma" in self.statistics:
+            columns += [(1 + a, names.index(f"mewma@{w:g}")) for a, w in enumerate(self.smoothing)]
+        best = stats[..., [s for _, s in columns]].nan_to_num(posinf=0.0).argmax(-1, keepdim=True)  # [*b, 1]
+        column = torch.tensor([c for c, _ in columns])[best]
         r = state[..., _R:, :].gather(-1, column.unsqueeze(-2).expand(*state.shape[:-2], self.observation_dim_, 1))
         scale = self.residual_cholesky_.square().sum(-1).sqrt()  # the nominal spread of each w_i
         per_dim = ((self.residual_cholesky_.float() @ r).squeeze(-1) / scale.float()).square()

@@ -184,9 +184,12 @@ class NumpyResidualStep:
         if self.attribution:  # each candidate residual E as L E per dimension over its nominal spread
             chol = detector.residual_cholesky_.double()
             per_dim = (chol / chol.square().sum(-1, keepdim=True).sqrt()).T.numpy()  # [D(in), D(out)]
-            for column in range(c):  # the residual at every time scale; a statistic picks its own
+            candidates = ([(0, "step")] if "step" in detector.statistics else []) + (
+                [(1 + k, f"mewma@{w:g}") for k, w in enumerate(detector.smoothing)]
+                if "mewma" in detector.statistics else [])
+            for column, _ in candidates:
                 add(index[_R:, column], per_dim, None)
-            self.statistic_column = np.array(detector.statistic_columns)
+            self.candidate_stats = np.array([names.index(name) for _, name in candidates])
             self.rows = np.arange(n)
         self.factor = np.concatenate(factors, -1)
         self.sums = np.zeros((statistic_columns, len(names)))
@@ -317,9 +320,10 @@ class NumpyResidualStep:
 
     def _attribute(self, stats: np.ndarray, bad: np.ndarray | None) -> torch.Tensor:
         """:meth:`ResidualDetector.state_attribution` of the state just advanced, from its statistics."""
+        candidates = stats[:, self.candidate_stats]
         if bad is not None:
-            stats = np.nan_to_num(stats, nan=0.0, posinf=0.0)
-        per_dim = self.candidates[self.rows, self.statistic_column[stats.argmax(-1)]]
+            candidates = np.nan_to_num(candidates, nan=0.0, posinf=0.0)
+        per_dim = self.candidates[self.rows, candidates.argmax(-1)]
         if bad is not None:
             per_dim[bad | ~np.isfinite(per_dim).all(-1)] = 1.0
         total = np.add.reduce(per_dim, -1, keepdims=True)

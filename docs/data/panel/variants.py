@@ -15,8 +15,8 @@ the v2 default with cross-fitted laws, the default since. ``worst_pair`` is the 
 episodes with a false alarm of any one (env, policy): what the cross-fitting was chosen on.
 
 The ``v4`` set was measured on the panel run with 100 calibration episodes per pair (``torchrl-ood panel
---calibration 100``), beside ``monitor`` (today's default, v4: the v3 statistics less the MEWMA) and ``monitor v3
-(MEWMA)``; each ``v4`` candidate changes one thing of the v4 default. Its summaries add the mean detected share over
+--calibration 100``), beside ``monitor`` (the default, v3) and ``monitor v4 (no MEWMA)`` (the v3 statistics less
+the MEWMA); each other ``v4`` candidate changes one more thing of that v4 candidate. Its summaries add the mean detected share over
 the cells the panel's visibility oracle calls visible (``--visibility FILE``: a panel data file with oracle rows;
 default docs/data/panel-100.json), the quantity the alarm issue's aim is stated on.
 """
@@ -32,9 +32,9 @@ import torch  # noqa: E402
 
 from torchrl_ood.benchmark.panel import get_env, split  # noqa: E402
 from torchrl_ood.benchmark.panel_cells import PanelConfig, pair_job, result_rows  # noqa: E402
-from torchrl_ood.benchmark.panel_detectors import MONITOR_V3, PREVIOUS_MONITOR, register_panel_detector  # noqa: E402
+from torchrl_ood.benchmark.panel_detectors import MONITOR_V4, PREVIOUS_MONITOR, register_panel_detector  # noqa: E402
 from torchrl_ood.detectors.episode_calibration import EPISODE_RULE  # noqa: E402
-from torchrl_ood.detectors.residual import DEFAULT_STATISTICS, STATISTICS, ResidualDetector  # noqa: E402
+from torchrl_ood.detectors.residual import STATISTICS, ResidualDetector  # noqa: E402
 from torchrl_ood.monitor import fit_monitor  # noqa: E402
 from torchrl_ood.provenance import provenance  # noqa: E402
 from torchrl_ood.trainers.loader import policy_sha256  # noqa: E402
@@ -51,7 +51,8 @@ V3 = {
     "v2 no step 0.2+0.03": dict(statistics=("magnitude", "motion", "action", "mewma"), smoothing=(0.2, 0.03)),
     "v3 crossfit 0.2+0.03": dict(statistics=STATISTICS, smoothing=(0.2, 0.03)),
 }
-V4 = {  # each: the v4 default (DEFAULT_STATISTICS, smoothing 0.2 + 0.03, clip 3) with one change
+NO_MEWMA = tuple(s for s in STATISTICS if s != "mewma")
+V4 = {  # each: the v4 candidate (NO_MEWMA, smoothing 0.2 + 0.03, clip 3) with one change
     "v4 step motion action": dict(statistics=("step", "motion", "action")),
     "v4 clip 2": dict(clip=2.0),
     "v4 clip 5": dict(clip=5.0),
@@ -59,7 +60,7 @@ V4 = {  # each: the v4 default (DEFAULT_STATISTICS, smoothing 0.2 + 0.03, clip 3
     "v4 0.3+0.05+0.01": dict(smoothing=(0.3, 0.05, 0.01)),
 }
 SETS = {"v3": (V3, "v3 crossfit 0.2+0.03", [PREVIOUS_MONITOR, "PEDM per-step", "PEDM + CUSUM", "KNN+"]),
-        "v4": (V4, "monitor", ["monitor", MONITOR_V3, "PEDM per-step", "PEDM + CUSUM", "KNN+"])}
+        "v4": (V4, "monitor", ["monitor", MONITOR_V4, "PEDM per-step", "PEDM + CUSUM", "KNN+"])}
 for name, options in V3.items():
     register_panel_detector(name, lambda i, o=options: fit_monitor(None, i.calibration, i.rate, base=i.pedm,
                                                                    seed=i.seed, **o))
@@ -68,7 +69,7 @@ for name, options in V3.items():
 def _v4(inputs, options: dict) -> ResidualDetector:
     """fit_monitor's detector with ``options`` on the inputs' own standardisation / threshold split (the same
     split as fit_monitor's), so that ``clip`` can change too."""
-    detector = ResidualDetector(inputs.pedm, **{"statistics": DEFAULT_STATISTICS, **options})
+    detector = ResidualDetector(inputs.pedm, **{"statistics": NO_MEWMA, **options})
     return detector.fit(inputs.standardise).calibrate(inputs.threshold, rule=EPISODE_RULE, target=inputs.rate)
 
 
