@@ -29,7 +29,7 @@ from torchrl_ood.oracle import residual_spread, step_change_spread  # noqa: E402
 from torchrl_ood.provenance import provenance  # noqa: E402
 from visibility_rules import prediction_error  # noqa: E402  (docs/data/panel/, next to this script)
 
-DETECTORS = ["monitor", "monitor v4 (no MEWMA)", "PEDM per-step", "PEDM + CUSUM", "KNN+"]
+DETECTORS = ["monitor", "PEDM per-step", "PEDM + CUSUM", "KNN+"]
 torch.set_num_threads(1)
 
 
