@@ -162,3 +162,34 @@ def test_loader_refuses_wrong_shapes_unknown_task_and_truncation(tmp_path):
         load_policy("cartpole", path=tmp_path / "flipped.safetensors")
     with pytest.raises(ValueError, match="needs a task name or a path"):
         load_policy()
+
+
+def test_init_actor_fine_tunes_from_the_file_and_the_warmup_freezes_it(tmp_path):
+    torch.manual_seed(123)
+    actor, path, _ = _export_cartpole(tmp_path)
+    cfg = _tiny(tmp_path / "run", hidden_sizes=(16, 16), init_actor=str(path), init_random_frames=0,
+                critic_warmup_updates=10_000)
+    run = td3_mod._build(cfg, 0)
+    target = run.loss.target_actor_network_params.flatten_keys(".")
+    for k, v in actor.state_dict().items():
+        assert torch.equal(run.actor.state_dict()[k], v), k  # the actor starts from the file...
+        if k.endswith(("weight", "bias")):
+            assert torch.equal(target[k], v), k  # ...and so does its target
+    res = train(cfg)
+    assert res.updates > 0
+    final = load_policy(path=tmp_path / "run" / "final_actor.safetensors", env=make_env("cartpole"))
+    assert all(torch.equal(final.state_dict()[k], v) for k, v in actor.state_dict().items())  # frozen in warm-up
+
+    moved = train(_tiny(tmp_path / "run2", hidden_sizes=(16, 16), init_actor=str(path), init_random_frames=0))
+    final = load_policy(path=Path(moved.run_dir) / "final_actor.safetensors", env=make_env("cartpole"))
+    assert not all(torch.equal(final.state_dict()[k], v) for k, v in actor.state_dict().items())
+
+
+def test_init_actor_errors(tmp_path):
+    _, path, _ = _export_cartpole(tmp_path)
+    with pytest.raises(ValueError, match="neither a file nor a shipped policy"):
+        td3_mod._build(_tiny(tmp_path, init_actor="no-such-policy"), 0)
+    with pytest.raises(ValueError, match="hidden_sizes \\[8\\]"):
+        td3_mod._build(_tiny(tmp_path, init_actor=str(path)), 0)
+    with pytest.raises(ValueError, match="critic_warmup_updates must be >= 0"):
+        _tiny(tmp_path, critic_warmup_updates=-1)

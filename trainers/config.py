@@ -105,6 +105,14 @@ class TD3Config:
     evaluation episode, from the suite's ranges with the severe test magnitudes held out; empty (default) = off."""
     randomise_probability: float = 0.5
     """With ``randomise``: the chance that a scenario is perturbed in an episode (independently per scenario)."""
+    init_actor: str | None = None
+    """Fine-tuning: start the actor (and its target) from this policy, a shipped stem (``"dm-cartpole"``) or a
+    ``.safetensors`` actor file, instead of a random init; its hidden sizes must be ``hidden_sizes``. The critics
+    start from scratch: pair it with ``critic_warmup_updates`` and ``init_random_frames=0`` (the collector then acts
+    with the loaded actor plus exploration noise from the first frame). None (default): random init."""
+    critic_warmup_updates: int = 0
+    """Gradient steps that train the critics only (the actor is frozen; the target networks still follow), so that
+    a loaded ``init_actor`` is not pushed by an untrained critic. 0 (default): the actor trains from the start."""
     tags: dict[str, Any] = field(default_factory=dict)
     """Free-form notes stored with the config."""
 
@@ -159,8 +167,9 @@ class TD3Config:
                      "eval_every", "checkpoint_every", "eval_episodes", "num_threads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.init_random_frames < 0:
-            raise ValueError(f"init_random_frames must be >= 0, got {self.init_random_frames}")
+        if self.init_random_frames < 0 or self.critic_warmup_updates < 0:
+            raise ValueError(f"init_random_frames and critic_warmup_updates must be >= 0, got "
+                             f"{self.init_random_frames}, {self.critic_warmup_updates}")
         if self.ood_eval_every < 0:
             raise ValueError(f"ood_eval_every must be >= 0 (0 = off), got {self.ood_eval_every}")
         if self.ood_eval_episodes < 1 or (self.ood_eval_onset is not None and self.ood_eval_onset < 0):

@@ -48,6 +48,7 @@ from torchrl_ood.envs import get_task
 from torchrl_ood.hooks import OODEvalHook, pedm_refitter
 from torchrl_ood.trainers.config import TD3Config
 from torchrl_ood.trainers.evaluation import evaluate, export_actor
+from torchrl_ood.trainers.loader import POLICY_DIR, load_policy, shipped_policies
 from torchrl_ood.trainers.networks import build_actor, build_critic
 from torchrl_ood.trainers.resume import find_checkpoint, load_checkpoint, restore, save_checkpoint
 
@@ -146,6 +147,8 @@ def _build(cfg: TD3Config, frames: int) -> _Run:
     low, high = act_spec.space.low.float(), act_spec.space.high.float()
     bound = float(((high - low) / 2).max())
     actor = build_actor(obs_dim, act_dim, cfg.hidden_sizes, low, high)
+    if cfg.init_actor is not None:  # before TD3Loss, which copies the actor into its target
+        _load_init_actor(actor, cfg, env)
     critic = build_critic(obs_dim, act_dim, cfg.hidden_sizes)
     loss = TD3Loss(actor, critic, action_spec=act_spec, num_qvalue_nets=2, policy_noise=cfg.policy_noise * bound,
                    noise_clip=cfg.noise_clip * bound, loss_function=cfg.loss_function, delay_actor=True,
@@ -203,10 +206,11 @@ def _step(run: _Run, batch: TensorDict) -> None:
         run.critic_opt.step()
         run.updates += 1
         if run.updates % cfg.policy_delay == 0:
-            a_loss, _ = run.loss.actor_loss(sample)
-            run.actor_opt.zero_grad(set_to_none=True)
-            a_loss.backward()
-            run.actor_opt.step()
+            if run.updates > cfg.critic_warmup_updates:
+                a_loss, _ = run.loss.actor_loss(sample)
+                run.actor_opt.zero_grad(set_to_none=True)
+                a_loss.backward()
+                run.actor_opt.step()
             run.target_updater.step()
     run.update_time += time.monotonic() - t_u
     run.update_cpu += time.thread_time() - t_uc
@@ -345,6 +349,22 @@ def train(config: TD3Config, resume: bool = False) -> TD3Result:
                                    injection=cfg.ood_eval_onset, logger=run.logger, seed=cfg.seed + 20_000,
                                    start_frames=run.frames)
     return _finish(run, _loop(run))
+
+
+def _load_init_actor(actor, cfg: TD3Config, env) -> None:
+    """Copy the weights of ``cfg.init_actor`` (a shipped stem or a file, checked against ``env``) into ``actor``."""
+    path = Path(cfg.init_actor)
+    if not path.is_file():
+        if cfg.init_actor not in shipped_policies():
+            raise ValueError(f"init_actor {cfg.init_actor!r} is neither a file nor a shipped policy "
+                             f"({', '.join(shipped_policies())})")
+        path = POLICY_DIR / f"{cfg.init_actor}.safetensors"
+    state = load_policy(path=path, env=env).state_dict()
+    shapes = {k: tuple(v.shape) for k, v in actor.state_dict().items()}
+    if shapes != {k: tuple(v.shape) for k, v in state.items()}:
+        raise ValueError(f"init_actor {cfg.init_actor!r}: its layer shapes differ from an actor with hidden_sizes "
+                         f"{list(cfg.hidden_sizes)}; pass the hidden sizes it was trained with")
+    actor.load_state_dict(state)
 
 
 def _adam(params, lr: float) -> torch.optim.Optimizer:

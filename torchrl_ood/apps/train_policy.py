@@ -25,7 +25,9 @@ def _cmd_train(args) -> int:
                  "ood_eval_episodes": args.ood_eval_episodes, "ood_eval_onset": args.ood_eval_onset,
                  "hidden_sizes": tuple(args.hidden) if args.hidden else None,
                  "randomise": _randomised_scenarios(args.randomise),
-                 "randomise_probability": args.randomise_probability}
+                 "randomise_probability": args.randomise_probability, "init_actor": args.init_actor,
+                 "critic_warmup_updates": args.critic_warmup_updates,
+                 "init_random_frames": args.init_random_frames}
     out = args.out or f"runs/td3-{args.task}-s{args.seed if args.seed is not None else 0}"
     saved = Path(out) / "config.json"
     if args.resume and saved.is_file():
@@ -55,6 +57,8 @@ def register_cli(subparsers) -> None:
         $ torchrl-ood train-policy --task cartpole --max-minutes 8 --out runs/td3-cartpole
         $ torchrl-ood train-policy --task cartpole --out runs/td3-cartpole --resume
         $ torchrl-ood train-policy --task cartpole --randomise --out runs/td3-cartpole-robust
+        $ torchrl-ood train-policy --task cartpole --randomise --init-actor cartpole --init-random-frames 0 \
+            --critic-warmup-updates 5000 --out runs/td3-cartpole-robust-ft
     """
     p = subparsers.add_parser("train-policy", help="train a TD3 policy on a task of the suite")
     p.add_argument("--task", required=True, help="task name (see torchrl_ood.envs.TASKS)")
@@ -80,4 +84,11 @@ def register_cli(subparsers) -> None:
                         "at every episode from the suite's ranges (torchrl_ood.envs.randomisation)")
     p.add_argument("--randomise-probability", type=float, default=None,
                    help="chance that a randomised scenario is perturbed in an episode (default 0.5)")
+    p.add_argument("--init-actor", default=None, metavar="POLICY",
+                   help="fine-tune: start the actor from a shipped policy stem (e.g. dm-cartpole) or an actor file")
+    p.add_argument("--critic-warmup-updates", type=int, default=None,
+                   help="gradient steps that train the critics only, the actor frozen (default 0)")
+    p.add_argument("--init-random-frames", type=int, default=None,
+                   help="frames of uniform random actions before the policy acts (default: per-task config; "
+                        "0 with --init-actor)")
     p.set_defaults(func=_cmd_train)
