@@ -21,7 +21,8 @@ from torchrl_ood.checkpoint import load_tensors, save_tensors
 from torchrl_ood.envs import get_task, make_env
 from torchrl_ood.envs.randomisation import make_randomised_env
 from torchrl_ood.trainers.evaluation import evaluate
-from torchrl_ood.trainers.loader import ACTOR_KIND, POLICY_DIR, load_policy
+from torchrl_ood.provenance import provenance
+from torchrl_ood.trainers.loader import ACTOR_KIND, POLICY_DIR, load_policy, policy_sha256
 
 DOCS = Path(__file__).resolve().parents[2] / "docs" / "policies.md"
 EVAL_SEED = 20_000
@@ -126,6 +127,18 @@ def ship(task: str, run_dir: str | Path, policy_dir: Path = POLICY_DIR, variant:
         card["randomised_eval"] = {"return_mean": round(r_mean, 3), "return_std": round(r_std, 3),
                                    "episodes": EVAL_EPISODES, "seed": EVAL_SEED, "scenarios": config["randomise"],
                                    "probability": config.get("randomise_probability", 0.5)}
+        primary = policy_dir / f"{task}.safetensors"
+        if variant is not None and primary.is_file():  # the primary under the same randomisation, for comparison
+            p_mean, p_std, _ = _evaluate_randomised(task, primary, config)
+            card["randomised_eval"].update(primary_return_mean=round(p_mean, 3), primary_return_std=round(p_std, 3),
+                                           primary_sha256=policy_sha256(path=primary))
+    if config.get("init_actor"):
+        init = Path(config["init_actor"])
+        init = init if init.is_file() else policy_dir / f"{config['init_actor']}.safetensors"
+        card["fine_tuned_from"] = {"policy": config["init_actor"], "critic_warmup_updates":
+                                   config.get("critic_warmup_updates", 0),
+                                   "sha256": policy_sha256(path=init) if init.is_file() else None}
+    card["provenance"] = provenance()
     meta = dict(meta)
     meta.update({"eval_return_mean": mean, "eval_return_std": std, "eval_episodes": EVAL_EPISODES,
                  "frames": card["frames"]})
@@ -185,8 +198,14 @@ def write_docs(policy_dir: Path = POLICY_DIR, out: Path = DOCS) -> None:
                      f"(each perturbed with probability {robust['probability']} per episode, magnitudes from "
                      "`torchrl_ood.envs.randomisation`, the severe test magnitudes held out); return under that "
                      f"randomisation {robust['return_mean']:.2f} ± {robust['return_std']:.2f} over "
-                     f"{robust['episodes']} episodes (seed {robust['seed']}). Measured as a fallback in "
-                     "[Fallback results](fallback-results.md)."] if robust else []),
+                     f"{robust['episodes']} episodes (seed {robust['seed']})"
+                     + ("" if "primary_return_mean" not in robust else
+                        f"; the primary's under the same draws {robust['primary_return_mean']:.2f} ± "
+                        f"{robust['primary_return_std']:.2f}")
+                     + ". Measured as a fallback in [Fallback results](fallback-results.md)."] if robust else []),
+                  *([f"- Fine-tuned from `{c['fine_tuned_from']['policy']}` (its actor, fresh critics trained "
+                     f"alone for {c['fine_tuned_from']['critic_warmup_updates']:,} gradient steps first): frames and "
+                     "wall time below are the fine-tuning's."] if c.get("fine_tuned_from") else []),
                   f"- Frames: {c['frames']:,} (the shipped actor is the `{c['actor']}` of a run of "
                   f"{c['total_frames_trained']:,} frames, {c['gradient_steps']:,} gradient steps; stopped by "
                   f"{c['stopped']})",

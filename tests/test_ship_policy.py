@@ -1,0 +1,37 @@
+"""Shipping a fine-tuned robust run: its card records the init policy, the randomised returns and the primary's."""
+from __future__ import annotations
+
+import shutil
+
+from torchrl_ood.apps.ship_policy import ship, write_docs
+from torchrl_ood.envs import make_env
+from torchrl_ood.trainers import TD3Config
+from torchrl_ood.trainers.evaluation import export_actor
+from torchrl_ood.trainers.loader import policy_sha256
+from torchrl_ood.trainers.networks import build_actor
+from torchrl_ood.trainers.td3 import train
+
+
+def test_ship_fine_tuned_robust_variant(tmp_path):
+    spec = make_env("cartpole").action_spec.space
+    policies = tmp_path / "policies"
+    policies.mkdir()
+    primary = policies / "cartpole.safetensors"
+    export_actor(primary, build_actor(4, 1, (8,), spec.low, spec.high).state_dict(),
+                 TD3Config(task="cartpole", hidden_sizes=(8,)), 4, 1)
+    init = tmp_path / "init.safetensors"
+    shutil.copy(primary, init)
+    cfg = TD3Config.for_task("cartpole", total_frames=100, init_random_frames=0, frames_per_batch=50, batch_size=16,
+                             hidden_sizes=(8,), eval_episodes=1, progress=False, logger="none",
+                             randomise=("force",), init_actor=str(init), critic_warmup_updates=20,
+                             out_dir=str(tmp_path / "run"))
+    train(cfg)
+    card = ship("cartpole", tmp_path / "run", policy_dir=policies, variant="robust")
+    assert card["fine_tuned_from"] == {"policy": str(init), "critic_warmup_updates": 20,
+                                       "sha256": policy_sha256(path=init)}
+    robust = card["randomised_eval"]
+    assert robust["scenarios"] == ["force"] and robust["primary_sha256"] == policy_sha256(path=primary)
+    assert {"return_mean", "primary_return_mean"} <= set(robust) and "load_average" in card["provenance"]
+    write_docs(policies, tmp_path / "policies.md")
+    page = (tmp_path / "policies.md").read_text()
+    assert f"Fine-tuned from `{init}`" in page and "the primary's under the same draws" in page
