@@ -176,7 +176,11 @@ def write_docs(policy_dir: Path = POLICY_DIR, out: Path = DOCS) -> None:
              "(or `python -m torchrl_ood.cli train-policy ...`, or `torchrl_ood.trainers.train(TD3Config"
              ".for_task(...))`); `--resume` continues a stopped or killed run from `runs/hc/checkpoint.safetensors`; "
              "`python -m torchrl_ood.apps.ship_policy --task halfcheetah --run runs/hc` evaluates it and writes the "
-             "policy file and card. Benchmark: `torchrl-ood bench-trainer --task halfcheetah`.", "",
+             "policy file and card. Benchmark: `torchrl-ood bench-trainer --task halfcheetah`. Fine-tune a shipped "
+             "policy instead of starting from scratch: `--init-actor dm-cartpole --init-random-frames 0 "
+             "--critic-warmup-updates 5000` starts the actor (and its target) from that policy and trains fresh "
+             "critics alone for the first 5,000 gradient steps (how the fine-tuned robust fallbacks below were "
+             "made, with `--randomise`); ship it with `--variant robust`.", "",
              "| task | env | horizon | frames | wall time | eval return (10 ep.) | solved (threshold) | published TD3 "
              "| gap |",
              "|---|---|---|---|---|---|---|---|---|"]
