@@ -2,14 +2,19 @@
 
 Semantic scenarios follow the paper's Table 6 (five disturbances x minor / severe) on the gymnasium tasks and their
 dm-control counterparts; sensor scenarios follow the sensor-noise benchmark (paper Table 3, one level, listed as
-``"severe"``) on InvertedPendulum-v5, HalfCheetah-v5, Hopper-v5, Walker2d-v5 and Ant-v5. Adaptations to our envs:
+``"severe"``) on InvertedPendulum-v5, HalfCheetah-v5, Hopper-v5, Walker2d-v5, Ant-v5 and Reacher3D. Adaptations to
+our envs:
 
 - Bodies: the paper's "front foot" is ``ffoot`` (both cheetahs), "forearm" is ``r_forearm_link`` (Pusher-v5),
-  ``body1`` (Reacher-v5) and ``hand`` (dm reacher), "pole" is ``pole`` / ``pole_1`` (dm cartpole).
+  ``body1`` (Reacher-v5), ``forearm`` (Reacher3D) and ``hand`` (dm reacher), "pole" is ``pole`` / ``pole_1``
+  (dm cartpole).
 - Reacher force: the paper pushes Reacher3D's forearm along z. Reacher-v5 and dm reacher are planar (two hinges
   about z), so a z force cannot move them (a silent no-op). We keep the paper's magnitudes (0.5 / 5 N) and turn the
   force into the arm's plane along -y: perpendicular to the arm at its rest pose (the arm starts along +x), so it
   torques both joints from the first perturbed step, like the paper's pull does on the 3-D arm.
+- Reacher3D (``reacher3d``, our seven-joint arm, :mod:`torchrl_ood.envs.reacher3d`): Reacher's magnitudes and the
+  paper's force as published, on ``forearm`` along -z (0.5 / 5 N; the forearm weighs 0.9 kg). Its sensor scenarios
+  (not in the benchmark) take HalfCheetah's noise (0, 0.12) and calibration 1.25 and CartPole's drift t / 5000.
 - Reacher action offset: minor +0.01 (appendix and code agree), severe -0.5 (the authors' code, which produced the
   published numbers; the appendix prints 0.5).
 - Sensor parameters for InvertedPendulum-v5 are the benchmark's CartPole ones.
@@ -111,6 +116,10 @@ _SEMANTIC = {
                    body="r_forearm_link", force=(_force(-0.5), _force(-1.5))),
     "reacher": dict(mass=(1.01, 1.5), factor=(1.01, 1.5), offset=(0.01, -0.5), std=(0.01, 1.0), body="body1",
                     force=(_force(0, -0.5), _force(0, -5))),
+    # The paper's Reacher3D magnitudes, its forearm force along -z as published: the arm is 3-D and holds itself
+    # up against gravity, so a z force acts.
+    "reacher3d": dict(mass=(1.01, 1.5), factor=(1.01, 1.5), offset=(0.01, -0.5), std=(0.01, 1.0), body="forearm",
+                      force=(_force(0, 0, -0.5), _force(0, 0, -5))),
 }
 _SEMANTIC["hopper"] = {**_SEMANTIC["halfcheetah"], "body": "torso"}
 _SEMANTIC["dm-cartpole"] = {**_SEMANTIC["cartpole"], "body": "pole_1"}
@@ -124,6 +133,9 @@ _SENSOR = {
     "hopper": ((0.0, 1.0), 1.25, 50000.0),
     "walker2d": ((0.0, 0.12), 1.25, 50000.0),
     "ant": ((0.0, 1.0), 2.0, 10000.0),
+    # Not in the benchmark: HalfCheetah's noise and calibration (angles and velocities of a similar scale), CartPole's
+    # drift constant (a short episode: +0.03 after 150 steps).
+    "reacher3d": ((0.0, 0.12), 1.25, 5000.0),
 }
 
 

@@ -1,7 +1,8 @@
 """The tasks of the suite: env id, backend, horizon and PEDM size of each (:func:`torchrl_ood.envs.make_env`
 builds them).
 
-Every task is a gymnasium-MuJoCo v5 id or a dm-control (domain, task) pair, run at the paper's horizon.
+Every task is a gymnasium-MuJoCo v5 id, our 3-D arm ``torchrl_ood/Reacher3D-v0`` (:mod:`torchrl_ood.envs.reacher3d`,
+registered with gymnasium) or a dm-control (domain, task) pair, run at the paper's horizon.
 
 Example:
     >>> from torchrl_ood.envs import get_task
@@ -57,6 +58,8 @@ TASKS: dict[str, Task] = {
         Task("halfcheetah", "HalfCheetah-v5", "gym", 1000, **_LOCOMOTION, tags=("semantic", "sensor")),
         Task("pusher", "Pusher-v5", "gym", 150, **_ARM, tags=("semantic",)),
         Task("reacher", "Reacher-v5", "gym", 150, **_ARM, tags=("semantic",)),
+        # The paper's Reacher as it was: a seven-joint 3-D arm (observation 17, action 7), our own MJCF.
+        Task("reacher3d", "torchrl_ood/Reacher3D-v0", "gym", 150, **_ARM, tags=("semantic", "sensor")),
         # dm-control counterparts.
         Task("dm-cartpole", "cartpole/balance", "dm_control", 200, **_CARTPOLE, tags=("semantic",)),
         Task("dm-cheetah", "cheetah/run", "dm_control", 1000, **_LOCOMOTION, tags=("semantic",)),
