@@ -1,5 +1,4 @@
 """The task suite: tasks, horizons and perturbation scenarios (installed as ``torchrl_ood.envs``)."""
-from torchrl_ood.envs import reacher3d  # registers torchrl_ood/Reacher3D-v0 with gymnasium
 from torchrl_ood.envs.make import make_env
 from torchrl_ood.envs.observation import observation_vector
 from torchrl_ood.envs.scenarios import SCENARIOS, ARNoiseScenario, Scenario, get_ar_scenario, get_scenario, list_scenarios

@@ -11,6 +11,8 @@ Example:
 """
 from __future__ import annotations
 
+import importlib
+
 import torch
 from torchrl.envs import Compose, DMControlEnv, DoubleToFloat, EnvBase, GymEnv, StepCounter, TransformedEnv
 
@@ -114,6 +116,8 @@ def make_nominal(task: Task, device: str, **env_kwargs) -> EnvBase:
         >>> make_nominal(get_task("cartpole"), "cpu").rollout(3)["next", "observation"].shape
         torch.Size([3, 4])
     """
+    if task.module is not None:
+        importlib.import_module(task.module)  # registers the task's own gymnasium env
     with quiet_upstream_warnings():  # two upstream messages, once per env built: see torchrl_ood.envs.quiet
         if task.backend == "gym":
             base = GymEnv(task.env_id, max_episode_steps=task.horizon, device=device, **env_kwargs)

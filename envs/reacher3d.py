@@ -15,9 +15,10 @@ action moves it; the links do not collide.
 - Dynamics: MuJoCo steps of 5 ms, 4 per env step (``dt`` 0.02 s). The goal is a mocap body, so its position is
   part of MuJoCo's state (``mj_getState``), which the visibility oracle (:mod:`torchrl_ood.oracle`) copies.
 
-Importing :mod:`torchrl_ood.envs` registers it with gymnasium as :data:`ENV_ID`.
+Importing this module registers the env with gymnasium as :data:`ENV_ID` (``make_env("reacher3d")`` imports it).
 
 Example:
+    >>> import torchrl_ood.envs.reacher3d
     >>> from torchrl.envs import GymEnv
     >>> env = GymEnv(ENV_ID)
     >>> env.observation_spec["observation"].shape, env.action_spec.shape

@@ -25,6 +25,9 @@ class Task:
         horizon: episode length used everywhere (the paper's horizon where the paper has the task).
         pedm_hidden: hidden layer widths of PEDM's members for this task (docs/paper-parameters.md).
         pedm_weight_decay: L2 coefficients from the first to the last layer (docs/paper-parameters.md).
+        tags: the benchmarks the task belongs to (``"semantic"``, ``"sensor"``).
+        module: for our own gymnasium envs, the module that registers ``env_id`` (imported by ``make_env``, so
+            that importing the suite loads neither gymnasium nor MuJoCo).
 
     Example:
         >>> from torchrl_ood.envs import get_task
@@ -40,6 +43,7 @@ class Task:
     pedm_hidden: tuple[int, ...] = (200, 200, 200, 200)
     pedm_weight_decay: tuple[float, float] = (2.5e-5, 1e-4)
     tags: tuple[str, ...] = field(default=())
+    module: str | None = None
 
     def pedm_kwargs(self) -> dict:
         """The PEDM constructor arguments the paper used for this kind of task."""
@@ -59,7 +63,8 @@ TASKS: dict[str, Task] = {
         Task("pusher", "Pusher-v5", "gym", 150, **_ARM, tags=("semantic",)),
         Task("reacher", "Reacher-v5", "gym", 150, **_ARM, tags=("semantic",)),
         # The paper's Reacher as it was: a seven-joint 3-D arm (observation 17, action 7), our own MJCF.
-        Task("reacher3d", "torchrl_ood/Reacher3D-v0", "gym", 150, **_ARM, tags=("semantic", "sensor")),
+        Task("reacher3d", "torchrl_ood/Reacher3D-v0", "gym", 150, **_ARM, tags=("semantic", "sensor"),
+             module="torchrl_ood.envs.reacher3d"),
         # dm-control counterparts.
         Task("dm-cartpole", "cartpole/balance", "dm_control", 200, **_CARTPOLE, tags=("semantic",)),
         Task("dm-cheetah", "cheetah/run", "dm_control", 1000, **_LOCOMOTION, tags=("semantic",)),
