@@ -20,7 +20,7 @@ MIN_DEVIATION = 1e-5  # smallest measured: reacher body_mass minor, 3e-5 (docs/p
 
 
 _ACTION_DIM = {"cartpole": 1, "halfcheetah": 6, "pusher": 7, "reacher": 2, "dm-cartpole": 1, "dm-cheetah": 6,
-               "dm-reacher": 2, "hopper": 3, "walker2d": 6, "ant": 8}
+               "dm-reacher": 2, "hopper": 3, "walker2d": 6, "ant": 8, "reacher3d": 7}
 
 
 def actions_for(task, n=STEPS):
@@ -58,15 +58,15 @@ def test_tables_complete():
     semantic = [t for t, task in TASKS.items() if "semantic" in task.tags]
     sensor = [t for t, task in TASKS.items() if "sensor" in task.tags]
     assert set(semantic) == {"cartpole", "halfcheetah", "pusher", "reacher", "dm-cartpole", "dm-cheetah",
-                             "dm-reacher", "hopper"}
-    assert set(sensor) == {"cartpole", "halfcheetah", "hopper", "walker2d", "ant"}
+                             "dm-reacher", "hopper", "reacher3d"}
+    assert set(sensor) == {"cartpole", "halfcheetah", "hopper", "walker2d", "ant", "reacher3d"}
     for t in semantic:
         for s in SEMANTIC_SCENARIOS:
             assert {x.severity for x in list_scenarios(t, s)} == {"minor", "severe"}
     for t in sensor:
         for s in SENSOR_SCENARIOS:
             assert [x.severity for x in list_scenarios(t, s)] == ["severe"]
-    assert len(list_scenarios()) == 8 * 5 * 2 + 5 * 4
+    assert len(list_scenarios()) == 9 * 5 * 2 + 6 * 4
     assert get_scenario("halfcheetah", "force", "severe").parameters == {"body": "ffoot",
                                                                           "force": (-15.0, 0, 0, 0, 0, 0)}
     assert get_scenario("pusher", "body_mass", "severe").parameters == {"factor": 2.0}
