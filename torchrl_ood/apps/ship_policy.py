@@ -49,6 +49,13 @@ REFERENCES: dict[str, dict] = {
                 "solved_threshold": -6.0,
                 "threshold_source": "gymnasium reward_threshold -3.75 at 50 steps plus ~100 near-target steps "
                                     "(our estimate)"},
+    "reacher3d": {"return": -45.0, "source": "PEDM paper Table 7 nominal TD3 policy, PETS Reacher3D, 150 steps "
+                  "(another arm and goal region: indicative only)", "comparable": None,
+                  "note": "our own seven-joint arm (torchrl_ood/Reacher3D-v0): over 10 episodes (seed 20000) random "
+                          "actions score -80, no action -94 (the arm falls), a gravity-compensating policy that "
+                          "holds the rest pose -29; a policy that reaches the goal within ~0.3 s and holds it "
+                          "should land around -2 to -5 (our estimate).",
+                  "solved_threshold": -5.0, "threshold_source": "our estimate (no published number for this env)"},
     "pusher": {"return": -58.0, "source": "PEDM paper Table 7 nominal TD3 policy, PETS Pusher variant, 150 steps "
                "(different env version and reward scale: indicative only)", "comparable": None,
                "note": "no published TD3 number for gymnasium Pusher-v5 that we know of; random actions score "
