@@ -10,7 +10,7 @@ from torchrl_ood.trainers.loader import POLICY_DIR, shipped_policies
 from torchrl_ood.trainers.evaluation import evaluate
 
 SHIPPED = shipped_tasks()
-FAST = {"cartpole", "dm-cartpole", "reacher", "pusher"}  # short horizons: a few episodes take ~1 s
+FAST = {"cartpole", "dm-cartpole", "reacher", "pusher", "reacher3d"}  # short horizons: a few episodes take ~1 s
 
 
 def test_every_shipped_policy_has_a_card():
