@@ -96,7 +96,7 @@ def load_policy(task: str | None = None, *, path: str | os.PathLike | None = Non
         >>> load_policy("no-such-task")
         Traceback (most recent call last):
         ...
-        ValueError: unknown task 'no-such-task'; valid tasks: cartpole, halfcheetah, pusher, reacher, dm-cartpole, dm-cheetah, dm-reacher, hopper, walker2d, ant
+        ValueError: unknown task 'no-such-task'; valid tasks: cartpole, halfcheetah, pusher, reacher, reacher3d, dm-cartpole, dm-cheetah, dm-reacher, hopper, walker2d, ant
     """
     if task is None and path is None:
         raise ValueError("load_policy needs a task name or a path")
