@@ -39,7 +39,7 @@ def test_help_shows_every_option_with_its_default_and_plain_text(parser, capsys)
     for option, default in [("--task", "halfcheetah"), ("--scenarios", "['action_offset'"), ("--seed", "0"),
                             ("--threads", "1")]:
         assert option in text and f"(default: {default}" in text.split(option, 2)[-1], option
-    assert "dm-reacher" in text
+    assert "dm-reacher" in text.replace("dm- ", "dm-")  # argparse may wrap the task list after a hyphen
     assert "``" not in parser.description
 
 
