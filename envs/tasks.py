@@ -1,7 +1,8 @@
 """The tasks of the suite: env id, backend, horizon and PEDM size of each (:func:`torchrl_ood.envs.make_env`
 builds them).
 
-Every task is a gymnasium-MuJoCo v5 id or a dm-control (domain, task) pair, run at the paper's horizon.
+Every task is a gymnasium-MuJoCo v5 id, our 3-D arm ``torchrl_ood/Reacher3D-v0`` (:mod:`torchrl_ood.envs.reacher3d`,
+registered with gymnasium) or a dm-control (domain, task) pair, run at the paper's horizon.
 
 Example:
     >>> from torchrl_ood.envs import get_task
@@ -24,6 +25,9 @@ class Task:
         horizon: episode length used everywhere (the paper's horizon where the paper has the task).
         pedm_hidden: hidden layer widths of PEDM's members for this task (docs/paper-parameters.md).
         pedm_weight_decay: L2 coefficients from the first to the last layer (docs/paper-parameters.md).
+        tags: the benchmarks the task belongs to (``"semantic"``, ``"sensor"``).
+        module: for our own gymnasium envs, the module that registers ``env_id`` (imported by ``make_env``, so
+            that importing the suite loads neither gymnasium nor MuJoCo).
 
     Example:
         >>> from torchrl_ood.envs import get_task
@@ -39,6 +43,7 @@ class Task:
     pedm_hidden: tuple[int, ...] = (200, 200, 200, 200)
     pedm_weight_decay: tuple[float, float] = (2.5e-5, 1e-4)
     tags: tuple[str, ...] = field(default=())
+    module: str | None = None
 
     def pedm_kwargs(self) -> dict:
         """The PEDM constructor arguments the paper used for this kind of task."""
@@ -57,6 +62,9 @@ TASKS: dict[str, Task] = {
         Task("halfcheetah", "HalfCheetah-v5", "gym", 1000, **_LOCOMOTION, tags=("semantic", "sensor")),
         Task("pusher", "Pusher-v5", "gym", 150, **_ARM, tags=("semantic",)),
         Task("reacher", "Reacher-v5", "gym", 150, **_ARM, tags=("semantic",)),
+        # The paper's Reacher as it was: a seven-joint 3-D arm (observation 17, action 7), our own MJCF.
+        Task("reacher3d", "torchrl_ood/Reacher3D-v0", "gym", 150, **_ARM, tags=("semantic", "sensor"),
+             module="torchrl_ood.envs.reacher3d"),
         # dm-control counterparts.
         Task("dm-cartpole", "cartpole/balance", "dm_control", 200, **_CARTPOLE, tags=("semantic",)),
         Task("dm-cheetah", "cheetah/run", "dm_control", 1000, **_LOCOMOTION, tags=("semantic",)),
