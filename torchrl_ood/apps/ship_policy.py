@@ -148,6 +148,25 @@ def ship(task: str, run_dir: str | Path, policy_dir: Path = POLICY_DIR, variant:
     return card
 
 
+def _variant_lines(c: dict) -> list[str]:
+    """The card's robust-fallback and fine-tuning bullets of ``docs/policies.md`` (none for a plain policy)."""
+    robust = c.get("randomised_eval")
+    return [
+        *([f"- Robust fallback: trained with domain randomisation over {', '.join(robust['scenarios'])} "
+           f"(each perturbed with probability {robust['probability']} per episode, magnitudes from "
+           "`torchrl_ood.envs.randomisation`, the severe test magnitudes held out); return under that "
+           f"randomisation {robust['return_mean']:.2f} ± {robust['return_std']:.2f} over "
+           f"{robust['episodes']} episodes (seed {robust['seed']})"
+           + ("" if "primary_return_mean" not in robust else
+              f"; the primary's under the same draws {robust['primary_return_mean']:.2f} ± "
+              f"{robust['primary_return_std']:.2f}")
+           + ". Measured as a fallback in [Fallback results](fallback-results.md)."] if robust else []),
+        *([f"- Fine-tuned from `{c['fine_tuned_from']['policy']}` (its actor, fresh critics trained "
+           f"alone for {c['fine_tuned_from']['critic_warmup_updates']:,} gradient steps first): frames and "
+           "wall time below are the fine-tuning's."] if c.get("fine_tuned_from") else []),
+    ]
+
+
 def write_docs(policy_dir: Path = POLICY_DIR, out: Path = DOCS) -> None:
     """Rebuild ``docs/policies.md`` from all model cards in ``policy_dir``.
 
@@ -196,20 +215,8 @@ def write_docs(policy_dir: Path = POLICY_DIR, out: Path = DOCS) -> None:
     for c in cards:
         ref = c.get("reference") or {}
         cfg = c["config"]
-        robust = c.get("randomised_eval")
         lines += [f"## {c.get('policy', c['task'])} ({c['env_id']}, horizon {c['horizon']})", "",
-                  *([f"- Robust fallback: trained with domain randomisation over {', '.join(robust['scenarios'])} "
-                     f"(each perturbed with probability {robust['probability']} per episode, magnitudes from "
-                     "`torchrl_ood.envs.randomisation`, the severe test magnitudes held out); return under that "
-                     f"randomisation {robust['return_mean']:.2f} ± {robust['return_std']:.2f} over "
-                     f"{robust['episodes']} episodes (seed {robust['seed']})"
-                     + ("" if "primary_return_mean" not in robust else
-                        f"; the primary's under the same draws {robust['primary_return_mean']:.2f} ± "
-                        f"{robust['primary_return_std']:.2f}")
-                     + ". Measured as a fallback in [Fallback results](fallback-results.md)."] if robust else []),
-                  *([f"- Fine-tuned from `{c['fine_tuned_from']['policy']}` (its actor, fresh critics trained "
-                     f"alone for {c['fine_tuned_from']['critic_warmup_updates']:,} gradient steps first): frames and "
-                     "wall time below are the fine-tuning's."] if c.get("fine_tuned_from") else []),
+                  *_variant_lines(c),
                   f"- Frames: {c['frames']:,} (the shipped actor is the `{c['actor']}` of a run of "
                   f"{c['total_frames_trained']:,} frames, {c['gradient_steps']:,} gradient steps; stopped by "
                   f"{c['stopped']})",
