@@ -88,7 +88,7 @@ def test_quick_panel_end_to_end_resumes_and_exports(tmp_path, capsys):
     out, export = tmp_path / "run", tmp_path / "panel.json"
     assert main(["panel", "--quick", "--out", str(out), "--export", str(export)]) == 0
     first = capsys.readouterr().out
-    assert "measured monitor, monitor v4 (no MEWMA), PEDM per-step, PEDM + CUSUM, KNN+" in first
+    assert "measured monitor, PEDM per-step, PEDM + CUSUM, KNN+" in first
     assert main(["panel", "--quick", "--out", str(out)]) == 0
     assert capsys.readouterr().out.count("nothing (stored)") == first.count("measured")
     data = json.loads(export.read_text())
@@ -96,7 +96,7 @@ def test_quick_panel_end_to_end_resumes_and_exports(tmp_path, capsys):
     assert set(data["policies"]) == {"reacher", "dm-cartpole"}
     faults = [r for r in data["rows"] if r["cell"] != "nominal"]
     nominal = [r for r in data["rows"] if r["cell"] == "nominal"]
-    assert len(nominal) == 5 * 4 and len(faults) == 5 * 4 * 3
+    assert len(nominal) == 4 * 4 and len(faults) == 4 * 4 * 3
     assert all({"half", "episodes", "detected", "median_delay", "auroc"} <= set(r) for r in faults)
     assert all(r["half"] == split()[r["env"], r["cell"]] for r in faults)
     assert all({"false_alarms", "episodes", "ci"} <= set(r) for r in nominal)

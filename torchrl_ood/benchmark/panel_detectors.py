@@ -8,7 +8,7 @@ with ``torchrl-ood panel --detectors NAME``: it reuses the stored episodes and P
 
 - ``monitor``: :func:`~torchrl_ood.monitor.fit_monitor` on the calibration episodes with the PEDM as base;
   ``monitor (1464233)`` is the previous ``fit_monitor`` (before the alarm redesign), whose stored results a run
-  keeps: it cannot be measured again; ``monitor v4 (no MEWMA)`` the v4 candidate, without the MEWMA statistic.
+  keeps: it cannot be measured again; ``monitor v4 (no MEWMA)`` the v4 candidate, without the MEWMA statistic, measured only when named.
 - ``PEDM per-step`` and ``PEDM + CUSUM``: a 1-step window, and CUSUM with per-step standardisation, over PEDM's
   log-scores.
 - ``KNN+``: the paper's KNN+ (1-NN distance of the z-scored transition (s, a, s') to the training transitions),
@@ -17,7 +17,7 @@ with ``torchrl-ood panel --detectors NAME``: it reuses the stored episodes and P
 Example:
     >>> from torchrl_ood.benchmark.panel_detectors import detector_names, get_panel_detector
     >>> detector_names()
-    ['monitor', 'monitor v4 (no MEWMA)', 'PEDM per-step', 'PEDM + CUSUM', 'KNN+']
+    ['monitor', 'PEDM per-step', 'PEDM + CUSUM', 'KNN+']
     >>> detector_names(stored=True)[:3]
     ['monitor', 'monitor v4 (no MEWMA)', 'monitor (1464233)']
     >>> get_panel_detector("nope")
@@ -53,12 +53,14 @@ class DetectorInputs(NamedTuple):
 
 Factory = Callable[[DetectorInputs], object]
 _REGISTRY: dict[str, Factory] = {}
-_STORED_ONLY: set[str] = set()
+_OPT_IN: set[str] = set()  # measured only when named (--detectors); their stored results are exported
 
 
-def register_panel_detector(name: str, factory: Factory) -> str:
-    """Add (or replace) the panel detector ``name``; returns the name."""
+def register_panel_detector(name: str, factory: Factory, default: bool = True) -> str:
+    """Add (or replace) the panel detector ``name``; ``default=False``: a run measures it only when asked by name.
+    Returns the name."""
     _REGISTRY[name] = factory
+    (_OPT_IN.discard if default else _OPT_IN.add)(name)
     return name
 
 
@@ -70,9 +72,10 @@ def get_panel_detector(name: str) -> Factory:
 
 
 def detector_names(stored: bool = False) -> list[str]:
-    """Names of the registered panel detectors that a run measures, in registration order; with ``stored``, also
-    those whose stored results a run keeps but cannot measure again (see :data:`PREVIOUS_MONITOR`)."""
-    return [name for name in _REGISTRY if stored or name not in _STORED_ONLY]
+    """Names of the registered panel detectors that a run measures by default, in registration order; with
+    ``stored``, also the opt-in ones whose stored results a run keeps (a candidate, or :data:`PREVIOUS_MONITOR`,
+    which cannot be measured again)."""
+    return [name for name in _REGISTRY if stored or name not in _OPT_IN]
 
 
 def slug(name: str) -> str:
@@ -87,12 +90,11 @@ def _per_step(base, inputs: DetectorInputs, **options) -> SequentialDetector:
 register_panel_detector("monitor", lambda i: fit_monitor(None, i.calibration, i.rate, base=i.pedm, seed=i.seed))
 #: The v4 candidate (docs/design.md): fit_monitor's statistics less the MEWMA.
 MONITOR_V4 = register_panel_detector("monitor v4 (no MEWMA)", lambda i: fit_monitor(
-    None, i.calibration, i.rate, base=i.pedm, seed=i.seed, statistics=[s for s in STATISTICS if s != "mewma"]))
+    None, i.calibration, i.rate, base=i.pedm, seed=i.seed, statistics=[s for s in STATISTICS if s != "mewma"]),
+    default=False)
 
 
 def _stored_only(name: str, version: str) -> Factory:
-    _STORED_ONLY.add(name)
-
     def factory(inputs: DetectorInputs):
         raise ValueError(f"panel detector {name!r} was measured by {version}; this version keeps its stored "
                          "results but cannot measure it again")
@@ -101,7 +103,8 @@ def _stored_only(name: str, version: str) -> Factory:
 
 #: fit_monitor before the alarm redesign (main at 1464233: the max over dozens of EWMA statistics, each scaled by
 #: the median of its nominal episode maxima), kept as the baseline its stored results give.
-PREVIOUS_MONITOR = register_panel_detector("monitor (1464233)", _stored_only("monitor (1464233)", "main at 1464233"))
+PREVIOUS_MONITOR = register_panel_detector("monitor (1464233)", _stored_only("monitor (1464233)", "main at 1464233"),
+                                           default=False)
 register_panel_detector("PEDM per-step", lambda i: _per_step(i.pedm, i, statistic="window", window=1))
 register_panel_detector("PEDM + CUSUM", lambda i: _per_step(i.pedm, i, statistic="cusum", standardise="step"))
 register_panel_detector("KNN+", lambda i: _per_step(KNNDetector(features="transition").fit(i.train), i,
