@@ -112,7 +112,7 @@ def test_trainer_option_round_trips_and_builds_the_randomised_env():
 
 def test_train_policy_randomise_runs_and_resumes(tmp_path):
     """A tiny ``train-policy --randomise`` run writes its config with the scenarios and resumes from its
-    checkpoint. Catches: the CLI flag dropped, a resume that loses the randomisation."""
+    checkpoint. Catches: the CLI flag (or ``--actor-lr``) dropped, a resume that loses the randomisation."""
     import argparse
     import json
 
@@ -120,10 +120,11 @@ def test_train_policy_randomise_runs_and_resumes(tmp_path):
     register_cli(parser.add_subparsers(dest="command"))
     base = ["train-policy", "--task", "cartpole", "--randomise", "force", "action_noise", "--hidden", "8",
             "--logger", "none", "--no-progress", "--out", str(tmp_path)]
-    args = parser.parse_args(base + ["--frames", "1100"])
+    args = parser.parse_args(base + ["--frames", "1100", "--actor-lr", "3e-5"])
     assert _cmd_train(args) == 0
     saved = json.loads((tmp_path / "config.json").read_text())
     assert saved["randomise"] == ["force", "action_noise"] and saved["randomise_probability"] == 0.5
+    assert saved["actor_lr"] == 3e-5  # --actor-lr reaches the config
     args = parser.parse_args(base[:3] + base[6:] + ["--frames", "1200", "--resume"])  # no --randomise
     assert _cmd_train(args) == 0
     assert json.loads((tmp_path / "config.json").read_text())["randomise"] == ["force", "action_noise"]

@@ -27,7 +27,7 @@ def _cmd_train(args) -> int:
                  "randomise": _randomised_scenarios(args.randomise),
                  "randomise_probability": args.randomise_probability, "init_actor": args.init_actor,
                  "critic_warmup_updates": args.critic_warmup_updates,
-                 "init_random_frames": args.init_random_frames}
+                 "init_random_frames": args.init_random_frames, "actor_lr": args.actor_lr}
     out = args.out or f"runs/td3-{args.task}-s{args.seed if args.seed is not None else 0}"
     saved = Path(out) / "config.json"
     if args.resume and saved.is_file():
@@ -91,4 +91,6 @@ def register_cli(subparsers) -> None:
     p.add_argument("--init-random-frames", type=int, default=None,
                    help="frames of uniform random actions before the policy acts (default: per-task config; "
                         "0 with --init-actor)")
+    p.add_argument("--actor-lr", type=float, default=None,
+                   help="actor learning rate (default: per-task config; a fine-tune may want a smaller one)")
     p.set_defaults(func=_cmd_train)
