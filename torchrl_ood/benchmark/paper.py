@@ -23,8 +23,9 @@ import functools
 from pathlib import Path
 
 #: our task -> the paper's semantic-suite environment (Tables 1, 2, 4, 5, 7)
+#: (reacher3d is our seven-joint 3-D arm, the paper's Reacher as it was; reacher is gymnasium's planar two-link arm)
 SEMANTIC_ENV = {"cartpole": "Cartpole", "halfcheetah": "HalfCheetah", "pusher": "Pusher", "reacher": "Reacher",
-                "dm-cartpole": "Cartpole", "dm-cheetah": "HalfCheetah", "dm-reacher": "Reacher"}
+                "reacher3d": "Reacher", "dm-cartpole": "Cartpole", "dm-cheetah": "HalfCheetah", "dm-reacher": "Reacher"}
 #: our task -> the sensor benchmark's environment (Table 3)
 SENSOR_ENV = {"cartpole": "CartPole", "halfcheetah": "HalfCheetah", "hopper": "Hopper", "walker2d": "Walker",
               "ant": "Ant"}

@@ -5,7 +5,7 @@ with its `fig1` artifact: `torchrl-ood benchmark --out RUN --export DATA_DIR`)."
 import json, sys
 from pathlib import Path
 data = Path(sys.argv[1])
-figures = {"1": "pusher", "2": "halfcheetah", "3": "reacher", "4": "reacher"}
+figures = {"1": "pusher", "2": "halfcheetah", "3": "reacher3d", "4": "reacher3d"}  # reacher3d: the paper's own arm
 records = {t: json.loads((data / "benchmark" / f"{t}.json").read_text()) for t in dict.fromkeys(figures.values())}
 paper = {
     "1": "one Pusher episode with a force on the arm from step 50: each particle's prediction error. The paper "
@@ -33,7 +33,7 @@ out = {
                "(draws docs/img/results-figN-TASK.svg)",
     "machine": "the records': AMD EPYC, 2 cores, one run per core, 1 torch thread, nice 10 (each record's runs carry "
                "their load); the SVGs drawn by matplotlib (its version in each SVG's metadata)",
-    "date": "2026-12-20",
+    "date": "2026-12-21",
     "config": {"records": [f"docs/data/benchmark/{t}.json" for t in records], "episodes_per_cell": 100,
                "nominal_episodes": 50, "fig1": {k: records["pusher"]["fig1"][k] for k in ("condition", "seed",
                                                                                              "onset")}},
