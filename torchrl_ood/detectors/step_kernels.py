@@ -1,0 +1,228 @@
+"""The compiled per-step kernels of the CPU step scorers (numba, ``cache=True``): one call scores one env step.
+
+An env step scores one transition per sub-env, where a numpy call on a few dozen numbers costs more than its
+arithmetic; here the whole step of :class:`~torchrl_ood.detectors.residual_step.NumpyResidualStep` is one compiled
+function over arrays prepared when the scorer is built. The matrix products go to BLAS (``np.dot``, SciPy's
+binding), the SiLU runs on :func:`silu`, whose exponential vectorises (numba's ``math.exp`` is a scalar libm call,
+eight times slower than numpy's on a layer of 1000 units); everything else is loops over the sub-envs. No
+floating-point contraction or reassociation: the EWMA state is float32 and rounds as the batched path's
+``keep * state + weights * z``.
+
+This module imports numba: the step scorers import it when they are built, never ``import torchrl_ood``. The
+first build on a machine compiles the kernels (seconds) and caches them beside this file (or in numba's user cache
+when that is not writable); a later process loads them (:data:`torchrl_ood.detectors.residual_step` gives the
+measured figures).
+
+Example:
+    >>> import numpy as np
+    >>> from torchrl_ood.detectors.step_kernels import silu
+    >>> y = np.array([-1.0, 0.0, 2.0]); silu(y, np.empty(3, np.int64), np.empty(3))
+    >>> np.allclose(y, [-1 / (1 + np.e), 0.0, 2 / (1 + np.exp(-2.0))], rtol=1e-15)
+    True
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+__all__ = ["residual_step", "silu"]
+
+_LOG2E, _LN2_HI, _LN2_LO = 1.4426950408889634, 6.93147180369123816490e-01, 1.90821492927058770002e-10
+_TAYLOR = tuple(1.0 / math.factorial(k) for k in range(13, -1, -1))  # exp on |r| <= ln(2) / 2: error < 1e-17
+
+
+@njit(cache=True)
+def silu(y, bits, poly):
+    """y <- y / (1 + e^-y), in place on a contiguous float64 array; ``bits`` (int64) and ``poly`` (float64), of
+    its size, are work buffers. e^-y = 2^k e^r (k = round(-y / ln 2), a degree-13 Taylor polynomial of e^r, 2^k
+    written as the bits of a float64), in two loops that vectorise; -y is clamped to [-700, 700] (silu(-700) is
+    -700 e^-700, below every rounding of the layer's other units)."""
+    flat, scale = y.reshape(-1), bits.view(np.float64)
+    for i in range(flat.size):
+        v = min(max(-flat[i], -700.0), 700.0)
+        k = math.floor(v * _LOG2E + 0.5)
+        r = (v - k * _LN2_HI) - k * _LN2_LO
+        q = _TAYLOR[0]
+        for c in _TAYLOR[1:]:
+            q = q * r + c
+        poly[i] = q
+        bits[i] = (np.int64(k) + 1023) << 52
+    for i in range(flat.size):
+        flat[i] = flat[i] / (1.0 + poly[i] * scale[i])
+
+
+@njit(cache=True)
+def _forward(x, first, hidden, hidden_bias, head, head_bias, h0, hs, out, bits, poly):
+    """The members' outputs ``out`` [M, R, 2D] of the rows ``x`` [R, in + 1] (last column 1: ``first``'s last row
+    is the first layer's bias); ``hidden`` [L, M, H, H], ``head`` [M, H, 2D]; ``h0``, ``hs`` are work buffers."""
+    np.dot(x, first, h0)
+    silu(h0, bits[:h0.size], poly[:h0.size])
+    members, width = head.shape[0], head.shape[1]
+    for m in range(members):
+        hs[0, m] = h0[:, m * width:(m + 1) * width]
+    for layer in range(hidden.shape[0]):
+        for m in range(members):
+            np.dot(hs[layer, m], hidden[layer, m], hs[layer + 1, m])
+            hs[layer + 1, m] += hidden_bias[layer, m]
+        silu(hs[layer + 1], bits[:hs[layer + 1].size], poly[:hs[layer + 1].size])
+    for m in range(members):
+        np.dot(hs[hidden.shape[0], m], head[m], out[m])
+        out[m] += head_bias[m]
+
+
+@njit(cache=True)
+def _load(observation, action, x, input_mean, input_scale, bad):
+    """The rows (s, a, 1) and, below them when ``x`` has twice as many rows, (s, 0, 1); ``bad[i]`` where s or a is
+    not finite or farther than ``1 / input_scale`` from ``input_mean``; such a row is loaded as zeros (the forward
+    stays finite; its result is not used)."""
+    n, d = observation.shape
+    for i in range(n):
+        bad[i] = False
+        for j in range(input_mean.size):
+            v = observation[i, j] if j < d else action[i, j - d]
+            bad[i] = bad[i] or not abs((v - input_mean[j]) * input_scale[j]) <= 1.0  # NaN fails it too
+        for j in range(input_mean.size):
+            v = 0.0 if bad[i] else (observation[i, j] if j < d else action[i, j - d])
+            x[i, j] = v
+            if x.shape[0] > n and j < d:
+                x[n + i, j] = v
+
+
+@njit(cache=True)
+def _features(nxt, x, out, bad, bounds, inv_std, mu, inv_l_t, scalar_mean, z):
+    """The per-step features ``z`` [n, 3 + D] (float32; +inf on a row the model cannot judge) from the members'
+    outputs: the whitened residual, its projections on the predicted motion and action effect (see
+    :mod:`~torchrl_ood.detectors.residual`), as ``ResidualDetector._whiten``. ``bounds`` [3, M, D]: e^-hi, e^lo
+    and the cap of -raw of the closed-form log-variance bound (rows of NaN: deterministic members)."""
+    members, n, d = out.shape[0], nxt.shape[0], nxt.shape[1]
+    blocks, white = np.empty((3, d)), np.empty((3, d))
+    for i in range(n):
+        for j in range(d):
+            m, m0, var = 0.0, 0.0, 0.0
+            for k in range(members):
+                m += out[k, i, j]
+                m0 += out[k, n + i, j] if out.shape[1] > n else 0.0
+                if bounds[0, k, j] == bounds[0, k, j]:  # e^lo + 1 / (e^-hi + e^-raw)
+                    var += bounds[1, k, j] + 1.0 / (bounds[0, k, j] + math.exp(min(-out[k, i, d + j],
+                                                                                    bounds[2, k, j])))
+            m, m0 = m / members, m0 / members
+            for k in range(members):
+                var += (out[k, i, j] - m) ** 2
+            sd = max(math.sqrt(var / members), 1e-6)
+            blocks[0, j] = ((nxt[i, j] - x[i, j]) * inv_std[j] - m) / sd - mu[j]
+            blocks[1, j] = m / sd
+            blocks[2, j] = (m - m0) / sd if out.shape[1] > n else 0.0
+        white[:] = 0.0
+        for a in range(3):  # [r, u_motion, u_effect] = blocks L^-T (the inner loop over columns vectorises)
+            for k in range(d):
+                for j in range(d):
+                    white[a, j] += blocks[a, k] * inv_l_t[k, j]
+        r2, ru1, ru2, u1, u2 = 0.0, 0.0, 0.0, 0.0, 0.0
+        for j in range(d):
+            r2 += white[0, j] * white[0, j]
+            ru1 += white[0, j] * white[1, j]
+            ru2 += white[0, j] * white[2, j]
+            u1 += white[1, j] * white[1, j]
+            u2 += white[2, j] * white[2, j]
+        z[i, 0] = r2 / d - scalar_mean[0]
+        z[i, 1] = ru1 / max(math.sqrt(u1), 1e-6) - scalar_mean[1]
+        z[i, 2] = ru2 / max(math.sqrt(u2), 1e-6) - scalar_mean[2]
+        for j in range(d):
+            z[i, 3 + j] = white[0, j]
+        finite = not bad[i]
+        for j in range(z.shape[1]):
+            finite = finite and math.isfinite(z[i, j])
+        if not finite:
+            z[i, :] = np.inf
+
+
+@njit(cache=True)
+def _advance(prev, z, weights, keep, clip, state):
+    """One EWMA step of the float32 state, as ``ResidualDetector._advance`` (the same float32 operations in the
+    same order); a row with a non-finite feature or an infinite entry in ``prev`` latches at +inf. Returns the
+    latched rows."""
+    n, features, columns = state.shape
+    latched = np.zeros(n, np.bool_)
+    for i in range(n):
+        bad = False
+        for f in range(features):
+            bad = bad or not math.isfinite(z[i, f])
+            for c in range(columns):
+                bad = bad or math.isinf(prev[i, f, c])
+        latched[i] = bad
+        for f in range(features):
+            for c in range(columns):
+                step = z[i, f] if c == 0 else min(max(z[i, f], -clip), clip)  # float32, as clip
+                if bad:
+                    state[i, f, c] = np.inf
+                else:
+                    state[i, f, c] = keep[c] * prev[i, f, c] + weights[c] * step
+    return latched
+
+
+@njit(cache=True)
+def _statistics(state, latched, factor, owners, gumbel, score, projected, stats):
+    """Every statistic [n, S] in reduced Gumbel units (``gumbel`` [2, S]: location, scale) as the squared norm of
+    the flat state's product with its ``factor`` columns (``owners``: each column's statistic, -1 for an
+    attribution column), and the score, their maximum (NaN if one is NaN); +inf on a latched row."""
+    n = state.shape[0]
+    flat = state.reshape((n, state.shape[1] * state.shape[2]))
+    for i in range(n):
+        projected[i, :] = 0.0
+        for k in range(flat.shape[1]):  # the inner loop over the columns vectorises
+            for p in range(factor.shape[1]):
+                projected[i, p] += flat[i, k] * factor[k, p]
+        stats[i, :] = 0.0
+        for p in range(factor.shape[1]):
+            projected[i, p] *= projected[i, p]
+            if owners[p] >= 0:
+                stats[i, owners[p]] += projected[i, p]
+        best = -np.inf
+        for s in range(stats.shape[1]):
+            v = np.inf if latched[i] else (math.log1p(stats[i, s]) - gumbel[0, s]) / gumbel[1, s]
+            stats[i, s] = v
+            if v != v or v > best:  # once NaN, no value compares greater
+                best = v
+        score[i] = best
+
+
+@njit(cache=True)
+def _attribute(stats, projected, latched, candidates, offset, shares):
+    """Each dimension's share [n, D] of the candidate residual whose statistic is largest (``candidates``: their
+    statistics; their squared per-dimension columns start at ``offset`` in ``projected``), as
+    ``ResidualDetector.state_attribution``: equal shares on a latched row or a zero total."""
+    n, d = shares.shape
+    for i in range(n):
+        best, value = 0, -np.inf
+        for c in range(candidates.size):
+            v = stats[i, candidates[c]]
+            v = 0.0 if (v != v or v == np.inf) else v
+            if v > value:
+                best, value = c, v
+        total, finite = 0.0, not latched[i]
+        for j in range(d):
+            finite = finite and math.isfinite(projected[i, offset + best * d + j])
+        for j in range(d):
+            total += projected[i, offset + best * d + j] if finite else 1.0
+        for j in range(d):
+            per_dim = projected[i, offset + best * d + j] if finite else 1.0
+            shares[i, j] = per_dim / max(total, 1e-30) if total > 0 else 1.0 / d
+
+
+@njit(cache=True)
+def residual_step(observation, action, nxt, prev, c, state, score, shares):
+    """One step of :class:`~torchrl_ood.detectors.residual_step.NumpyResidualStep`: ``c`` is its tuple of
+    prepared arrays and buffers; writes the new ``state`` [n, F, 1 + A], ``score`` [n] and attribution ``shares``
+    [n, D] (when ``c``'s candidate list is not empty)."""
+    (x, first, hidden, hidden_bias, head, head_bias, h0, hs, out, bits, poly, input_mean, input_scale, bad, bounds,
+     inv_std, mu, inv_l_t, scalar_mean, z, weights, keep, clip, factor, owners, gumbel, projected, stats,
+     candidates, offset) = c
+    _load(observation, action, x, input_mean, input_scale, bad)
+    _forward(x, first, hidden, hidden_bias, head, head_bias, h0, hs, out, bits, poly)
+    _features(nxt, x, out, bad, bounds, inv_std, mu, inv_l_t, scalar_mean, z)
+    latched = _advance(prev, z, weights, keep, clip, state)
+    _statistics(state, latched, factor, owners, gumbel, score, projected, stats)
+    if candidates.size:
+        _attribute(stats, projected, latched, candidates, offset, shares)
