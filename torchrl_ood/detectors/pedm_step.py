@@ -47,7 +47,6 @@ Example:
 """
 from __future__ import annotations
 
-import math
 from typing import Callable, NamedTuple
 
 import numpy as np
@@ -59,7 +58,7 @@ from torchrl_ood.detectors.ensemble import GaussianEnsemble, gaussian_output
 __all__ = ["BACKENDS", "StepTensors", "numpy_backend_error", "numpy_step_scorer", "torch_step_scorer"]
 
 BACKENDS = ("torch", "numpy")
-NUMPY_AGGREGATIONS = {"min": np.minimum, "mean": np.add, "max": np.maximum}  # their reductions aggregate
+_AGGREGATIONS = ("min", "mean", "max")  # the sampling score's aggregations of the numpy backend
 
 
 class StepTensors(NamedTuple):
@@ -135,7 +134,7 @@ def torch_step_scorer(p: StepTensors, score: Callable[[torch.Tensor, torch.Tenso
 def numpy_backend_error(scoring: str, aggregation: str, device: torch.device) -> str | None:
     """Why the ``"numpy"`` backend cannot compute this score (``None`` when it can: CPU, sampling with min / mean /
     max aggregation, or variance)."""
-    if device.type != "cpu" or not (scoring == "sampling" and aggregation in NUMPY_AGGREGATIONS
+    if device.type != "cpu" or not (scoring == "sampling" and aggregation in _AGGREGATIONS
                                     or scoring == "variance"):
         return ("the numpy step scorer needs a CPU PEDM with scoring='sampling' (aggregation min, mean "
                 f"or max) or 'variance'; got scoring={scoring!r}, aggregation={aggregation!r} "
@@ -143,103 +142,32 @@ def numpy_backend_error(scoring: str, aggregation: str, device: torch.device) ->
     return None
 
 
-def _numpy_layers(p: StepTensors, shift_mean: bool) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray | None]:
-    """The ensemble's layers rewritten for :func:`numpy_step_scorer` (each rewrite exact or within rounding):
-
-    - the first layer takes ``[s, a, 1]``: its bias is its weight's last row, one [in + 1, B·H] matrix;
-    - every layer before a SiLU is halved, since silu(2y) = y + y·tanh(y) (``tanh`` is several times faster
-      than the logistic function on small arrays; halving is exact in binary floating point);
-    - with ``shift_mean``, the head's mean columns predict (s' − s) / σ_Δ: their bias gains μ_Δ / σ_Δ, so the
-      target needs no shift;
-    - the head's log-variance columns are negated, for the bound of :func:`gaussian_output` in closed form:
-      exp(lo + softplus(hi − softplus(hi − raw) − lo)) = e^lo + 1 / (e^−hi + e^−raw).
-
-    Returns the weights (the first one [in + 1, B·H], the others [B, in, out]), the biases of all but the first,
-    and ``(e^−hi, e^lo, cap)`` as [3, B, 1, D] (``cap`` = 30 − lo bounds −raw, so that e^−raw cannot overflow:
-    below lo − 30 the term is under e^−30 of e^lo), or ``None`` for deterministic members.
-    """
-    out_dim, members = p.out_dim, p.members
-    with torch.no_grad():
-        weights = [torch.cat([p.flat_weight, p.flat_bias[None]]) * 0.5] + [w * 0.5 for w, _ in p.rest[:-1]]
-        biases = [b * 0.5 for _, b in p.rest[:-1]]
-        weight, bias = p.rest[-1][0].clone(), p.rest[-1][1].clone()
-        if shift_mean:
-            bias[..., :out_dim] += p.delta_mean / p.delta_std
-        weight[..., out_dim:], bias[..., out_dim:] = -weight[..., out_dim:], -bias[..., out_dim:]
-        bounds = None if p.bounds is None else torch.stack(
-            [(-p.bounds[0]).exp(), p.bounds[1].exp(), 30.0 - p.bounds[1]]).expand(3, members, 1, out_dim)
-    as_array = lambda t: t.contiguous().numpy()  # noqa: E731
-    return ([as_array(w) for w in [*weights, weight]], [as_array(b) for b in [*biases, bias]],
-            None if bounds is None else as_array(bounds))
-
-
 def numpy_step_scorer(p: StepTensors, batch: torch.Size, scoring: str, aggregation: str):
-    """The ``"numpy"`` backend (see the module docstring), for a score :func:`numpy_backend_error` accepts: a
-    fixed sequence of numpy calls (about 30 with one hidden layer, 5 more per further layer), each writing into a
-    buffer allocated here, except the score's last two."""
+    """The ``"numpy"`` backend (see the module docstring), for a score :func:`numpy_backend_error` accepts: one
+    call of the compiled :func:`~torchrl_ood.detectors.step_kernels.pedm_step` per step, on arrays prepared
+    here."""
+    from torchrl_ood.detectors import step_kernels  # numba: imported when a scorer is built, not with the package
+
     n, members, out_dim, shape = batch.numel(), p.members, p.out_dim, tuple(batch)
     width = p.flat_bias.numel() // members
-    weights, biases, bounds = _numpy_layers(p, shift_mean=scoring == "sampling")
-    x = np.ones((n, weights[0].shape[0]), np.float32)  # [s, a, 1]
-    x_obs, x_act = x[:, :out_dim], x[:, out_dim:-1]
-    first = np.empty((n, members * width), np.float32)
-    hidden = [np.empty((members, n, w.shape[-1]), np.float32) for w in weights[1:]]
-    tanh = [np.empty_like(h) for h in [first, *hidden[:-1]]]
-    out = hidden[-1]
-    mean, neg_raw = out[..., :out_dim], out[..., out_dim:]
-    # [var, r·sqrt(var), r²] per member: one matmul with the bank [e², −2e, 1] / D gives all K particles' errors
-    terms = np.zeros((members, n, 3 * out_dim), np.float32)
-    var, scaled, squared = terms[..., :out_dim], terms[..., out_dim:2 * out_dim], terms[..., 2 * out_dim:]
-    bank = np.concatenate([p.bank.numpy(), np.ones((members, out_dim, p.bank.shape[-1]), np.float32)], 1)
-    bank /= np.float32(out_dim)
-    errors = np.empty((members, n, bank.shape[-1]), np.float32)
-    target, root = np.empty((n, out_dim), np.float32), np.empty((members, n, out_dim), np.float32)
-    inv_std, first_members = (1.0 / p.delta_std).numpy(), first.reshape(n, members, width).transpose(1, 0, 2)
-    reduce, layers = NUMPY_AGGREGATIONS.get(aggregation), list(zip(weights[1:], biases, hidden, tanh[1:] + [None]))
-    particles = members * bank.shape[-1]
-
-    def silu(y, t):  # of 2y (the layer is halved): y + y tanh(y)
-        np.tanh(y, out=t)
-        np.multiply(t, y, out=t)
-        np.add(y, t, out=y)
+    first = (p.flat_weight.reshape(-1, members, width).transpose(0, 1), p.flat_bias.reshape(members, 1, width))
+    layers = step_kernels.ensemble_arrays([first, *p.rest], n, np.float32)
+    if scoring == "sampling":  # the head's mean predicts (s' - s) / sd_delta: the target needs no shift
+        layers[4][:, :out_dim] += (p.delta_mean / p.delta_std).numpy()
+    x = np.zeros((n, layers[0].shape[0]), np.float32)
+    x[:, -1] = 1.0
+    how = 3 if scoring == "variance" else _AGGREGATIONS.index(aggregation)
+    arrays = (x, *layers, step_kernels.variance_terms(p.bounds, members, out_dim), (1.0 / p.delta_std).numpy(),
+              p.bank.contiguous().numpy(), np.empty((n, 2 * out_dim), np.float32), np.empty(n, np.float32),
+              np.empty((n, p.bank.shape[-1]), np.float32), np.empty((n, out_dim), np.float32),
+              np.empty(n, np.bool_), how)
+    kernel = step_kernels.pedm_step
 
     def step(observation, action, next_observation, state=None):
-        obs, nxt = observation.numpy().reshape(n, out_dim), next_observation.numpy().reshape(n, out_dim)
-        x_obs[...] = obs
-        x_act[...] = action.detach().numpy().reshape(n, -1)
-        if math.isfinite(np.vdot(x, x) + np.vdot(nxt, nxt)):  # NaN / inf in s, a, s' (or a huge value) fail it
-            return torch.from_numpy(scores_of(obs, nxt).reshape(shape)), state
-        with np.errstate(all="ignore"):  # as score_step: +inf for the transitions with NaN / inf
-            scores = scores_of(obs, nxt)
-        scores[~(np.isfinite(x).all(-1) & np.isfinite(nxt).all(-1))] = np.inf
-        return torch.from_numpy(scores.reshape(shape)), state
-
-    def scores_of(obs, nxt):
-        silu(np.dot(x, weights[0], out=first), tanh[0])
-        h = first_members
-        for weight, bias, y, t in layers:
-            np.add(np.matmul(h, weight, out=y), bias, out=y)
-            if t is not None:
-                silu(y, t)
-            h = y
-        if bounds is not None:
-            np.minimum(neg_raw, bounds[2], out=neg_raw)
-            np.add(np.exp(neg_raw, out=neg_raw), bounds[0], out=neg_raw)
-            np.add(np.reciprocal(neg_raw, out=neg_raw), bounds[1], out=var)
-        if scoring == "variance":  # predictive_variance
-            scores = (var.mean(0) + mean.var(0)).mean(-1)
-        else:  # particle_errors + aggregate of scores.py
-            np.multiply(np.subtract(nxt, obs, out=target), inv_std, out=target)
-            np.subtract(target, mean, out=squared)  # the residual r (squared last)
-            np.multiply(squared, np.sqrt(var, out=root), out=scaled)
-            np.multiply(squared, squared, out=squared)
-            np.matmul(terms, bank, out=errors)
-            if reduce is np.add:  # errors are >= 0 by definition (rounding aside): clip, then average
-                scores = np.add.reduce(np.maximum(errors, 0.0, out=errors), axis=(0, 2)) / np.float32(particles)
-            else:  # min and max commute with the clip: clip the [n] result only
-                scores = reduce.reduce(errors, axis=(0, 2))
-                np.maximum(scores, 0.0, out=scores)
-        return scores
+        score = np.empty(n, np.float32)
+        kernel(observation.numpy().reshape(n, -1), action.detach().numpy().reshape(n, -1),
+               next_observation.numpy().reshape(n, -1), arrays, score)
+        return torch.from_numpy(score.reshape(shape)), state
 
     step.checks_inputs = True  # see OODDetector.step_scorer: OODTransform skips its own check of the inputs
     return step

@@ -154,8 +154,6 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
         self.gumbel_: torch.Tensor | None = None
         self._pending_base_dims = pending_dims
         self._cache64 = None
-        # [state, its attribution] of the numpy step scorer's last step, filled in place (a module setattr is slow)
-        self._last_attribution: list[torch.Tensor | None] = [None, None]
 
     # ----------------------------------------------------------------------------------------- parameters
     def get_params(self) -> dict[str, Any]:
@@ -388,8 +386,6 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
         over its nominal spread; uniform on a latched (+inf) state."""
         if not self.supports_attribution:
             raise ValueError("attribution needs the 'step' or 'mewma' statistic (the residual vector)")
-        if self._last_attribution[0] is state:
-            return self._last_attribution[1]  # the numpy step scorer's, computed with the state it returned
         names, stats = self.statistic_names, self._statistics(state)
         columns = [(0, names.index("step"))] if "step" in names else []
         if "mewma" in self.statistics:

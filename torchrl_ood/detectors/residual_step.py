@@ -57,7 +57,6 @@ _TINY = 1e-6
 #: An input (s or a) farther than this many training standard deviations from the training mean scores +inf:
 #: the model cannot judge it (no sensor or actuator reading is nominal a million standard deviations out).
 MAX_INPUT_Z = 1e6
-_EXP_CAP = 40.0  # -raw is capped at 40 - lo: beyond it 1 / e^-raw is below float64 rounding of e^lo
 
 
 def numpy_residual_scorer(detector, n: int, batch: torch.Size) -> NumpyResidualStep:
@@ -66,13 +65,6 @@ def numpy_residual_scorer(detector, n: int, batch: torch.Size) -> NumpyResidualS
     NaN / inf scores +inf and latches, as in ``score_step`` (``checks_inputs``, see
     :meth:`~torchrl_ood.detectors.base.OODDetector.step_scorer`)."""
     return NumpyResidualStep(detector, n, batch)
-
-
-def _padded(t: torch.Tensor, *shape: int) -> np.ndarray:
-    """``t`` zero-padded at the end of every dimension to ``shape``."""
-    out = np.zeros(shape)
-    out[tuple(slice(0, s) for s in t.shape)] = t.numpy()
-    return out
 
 
 class NumpyResidualStep:
@@ -87,39 +79,27 @@ class NumpyResidualStep:
     checks_inputs = True  # see OODDetector.step_scorer: OODTransform skips its own check of the inputs
 
     def __init__(self, detector, n: int, batch: torch.Size):
-        from torchrl_ood.detectors.step_kernels import residual_step  # numba: loaded when a scorer is built
+        from torchrl_ood.detectors import step_kernels  # numba: imported when a scorer is built, not with the package
 
-        self.detector, self.n, self.batch, self._kernel = detector, n, batch, residual_step
-        self.arrays = (*self._forward_arrays(detector, n), *self._feature_arrays(detector, n),
+        self.detector, self.n, self.batch, self._kernel = detector, n, batch, step_kernels.residual_step
+        self.arrays = (*self._forward_arrays(detector, n, step_kernels), *self._feature_arrays(detector, n),
                        *self._statistic_arrays(detector, n))
+        if self._attributes:  # (state, attribution) of the last step, computed with its score (OODTransform reads it)
+            self.attribution: tuple[torch.Tensor | None, torch.Tensor | None] = (None, None)
 
-    def _forward_arrays(self, detector, n: int) -> tuple:
-        """The ensemble's layers in float64 as the kernel takes them (every hidden layer zero-padded to the widest:
-        a padded unit is silu(0) = 0 with zero weights out), the rows' buffer and the log-variance bound's terms."""
+    def _forward_arrays(self, detector, n: int, step_kernels) -> tuple:
+        """The ensemble's layers in float64 as the kernel takes them (:func:`~.step_kernels.ensemble_arrays`,
+        the head's mean predicting (s' - s) / sd_delta), the rows' buffer and the log-variance bound's terms."""
         b = detector.base
         (params, bounds), d = detector._ensemble64(), b.observation_dim_
         rows = 2 * n if "action" in detector.statistics else n  # (s, a), then (s, 0)
-        (weight, bias), hidden, (head_w, head_b) = params[0], params[1:-1], params[-1]
-        members, width = weight.shape[0], max(w.shape[-1] for w, _ in params[:-1])
-        first = _padded(torch.cat([weight, bias], 1), members, weight.shape[1] + 1, width)  # [M, in + 1, H]
-        first = np.ascontiguousarray(first.transpose(1, 0, 2).reshape(-1, members * width))  # [in + 1, M·H]
-        hidden_w = np.stack([_padded(w, members, width, width) for w, _ in hidden]) if hidden else \
-            np.zeros((0, members, width, width))
-        hidden_b = np.stack([_padded(c[:, 0], members, width) for _, c in hidden]) if hidden else np.zeros((0, members, width))
-        head_b = head_b[:, 0].clone()
-        head_b[:, :d] += (b.delta_mean / b.delta_std).double()  # the mean predicts (s' - s) / sd_delta
-        terms = np.full((3, members, d), np.nan)  # deterministic members: no variance of their own
-        if bounds is not None:
-            hi, lo = (t[:, 0].numpy() for t in bounds)
-            terms[:] = np.exp(-hi), np.exp(lo), np.minimum(_EXP_CAP - lo, 700.0)
-        x = np.zeros((rows, first.shape[0]))
+        layers = step_kernels.ensemble_arrays(params, rows, np.float64)
+        layers[4][:, :d] += (b.delta_mean / b.delta_std).double().numpy()  # the head's bias
+        x = np.zeros((rows, layers[0].shape[0]))
         x[:, -1] = 1.0
         self.d = d
-        return (x, first, hidden_w, hidden_b, _padded(head_w, members, width, 2 * d), head_b.numpy(),
-                np.empty((rows, members * width)), np.empty((len(hidden) + 1, members, rows, width)),
-                np.empty((members, rows, 2 * d)), np.empty(rows * members * width, np.int64),
-                np.empty(rows * members * width), b.input_mean.double().numpy(),
-                1.0 / (MAX_INPUT_Z * b.input_std.double().numpy()), np.empty(n, np.bool_), terms)
+        return (x, *layers, b.input_mean.double().numpy(), 1.0 / (MAX_INPUT_Z * b.input_std.double().numpy()),
+                np.empty(n, np.bool_), step_kernels.variance_terms(bounds, params[0][0].shape[0], d))
 
     def _feature_arrays(self, detector, n: int) -> tuple:
         """The whitening (mu, L^-T), the target's scale and the scalars' nominal means; the features' buffer."""
@@ -158,8 +138,8 @@ class NumpyResidualStep:
                 add(index[_R:, 1 + k], (vectors * values.clamp_min(0.0).sqrt()).numpy() / math.sqrt(d),
                     names.index(f"mewma@{w:g}"))
         offset, candidates = len(owners), []
-        self.attribution = detector.supports_attribution
-        if self.attribution:  # each candidate residual E as L E per dimension over its nominal spread
+        self._attributes = detector.supports_attribution
+        if self._attributes:  # each candidate residual E as L E per dimension over its nominal spread
             chol = detector.residual_cholesky_.double()
             per_dim = (chol / chol.square().sum(-1, keepdim=True).sqrt()).T.numpy()  # [D(in), D(out)]
             columns = ([(0, "step")] if "step" in detector.statistics else []) + (
@@ -178,10 +158,10 @@ class NumpyResidualStep:
         n = self.n
         prev = self.zeros if state is None else state.numpy().reshape(n, *self.width)
         new, score = np.empty((n, *self.width), np.float32), np.empty(n, np.float32)
-        shares = np.empty((n, self.d), np.float32) if self.attribution else self.no_shares
+        shares = np.empty((n, self.d), np.float32) if self._attributes else self.no_shares
         self._kernel(observation.numpy().reshape(n, -1), action.detach().numpy().reshape(n, -1),
                      next_observation.numpy().reshape(n, -1), prev, self.arrays, new, score, shares)
         state = torch.from_numpy(new.reshape(self.state_shape))
-        if self.attribution:
-            self.detector._last_attribution[:] = state, torch.from_numpy(shares.reshape(*self.batch, self.d))
+        if self._attributes:
+            self.attribution = state, torch.from_numpy(shares.reshape(*self.batch, self.d))
         return torch.from_numpy(score.reshape(self.batch)), state

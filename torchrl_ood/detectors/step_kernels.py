@@ -27,10 +27,49 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["residual_step", "silu"]
+__all__ = ["ensemble_arrays", "pedm_step", "residual_step", "silu", "variance_terms"]
 
 _LOG2E, _LN2_HI, _LN2_LO = 1.4426950408889634, 6.93147180369123816490e-01, 1.90821492927058770002e-10
+_EXP_CAP = 40.0  # -raw is capped at 40 - lo: beyond it 1 / e^-raw is below float64 rounding of e^lo
 _TAYLOR = tuple(1.0 / math.factorial(k) for k in range(13, -1, -1))  # exp on |r| <= ln(2) / 2: error < 1e-17
+
+
+def ensemble_arrays(params, rows: int, dtype) -> tuple:
+    """The operands of :func:`_forward` for ``rows`` rows, in ``dtype``, from the layers ``params`` ((weight
+    [M, in, out], bias [M, 1, out]) tensors, the first to the head): first [in + 1, M·H] (its bias the last row),
+    hidden [L, M, H, H], their biases [L, M, H], head [M, H, out], its bias [M, out], every hidden layer
+    zero-padded to the widest (a padded unit is silu(0) = 0, with zero weights out); then the work buffers
+    (h0, hs, out, bits, poly)."""
+    params = [(w.detach().cpu().numpy(), b.detach().cpu().numpy()[:, 0]) for w, b in params]
+    (weight, bias), hidden, (head, head_bias) = params[0], params[1:-1], params[-1]
+    members, width = weight.shape[0], max(w.shape[-1] for w, _ in params[:-1])
+
+    def padded(a, *shape):
+        out = np.zeros(shape, dtype)
+        out[tuple(slice(0, n) for n in a.shape)] = a
+        return out
+
+    first = padded(np.concatenate([weight, bias[:, None]], 1), members, weight.shape[1] + 1, width)
+    first = np.ascontiguousarray(first.transpose(1, 0, 2).reshape(-1, members * width))
+    hidden_w = np.zeros((len(hidden), members, width, width), dtype)
+    hidden_b = np.zeros((len(hidden), members, width), dtype)
+    for layer, (w, b) in enumerate(hidden):
+        hidden_w[layer], hidden_b[layer] = padded(w, members, width, width), padded(b, members, width)
+    units, out = rows * members * width, head.shape[-1]
+    return (first, hidden_w, hidden_b, padded(head, members, width, out), head_bias.astype(dtype),
+            np.empty((rows, members * width), dtype), np.empty((len(hidden) + 1, members, rows, width), dtype),
+            np.empty((members, rows, out), dtype), np.empty(units, np.int64), np.empty(units))
+
+
+def variance_terms(bounds, members: int, out_dim: int) -> np.ndarray:
+    """The log-variance bound (max_logvar, min_logvar) [M, 1, D] each, or None, as [3, M, D] float64: e^-hi, e^lo
+    and the cap of -raw, for the closed form exp(lo + softplus(hi - softplus(hi - raw) - lo)) = e^lo + 1 / (e^-hi
+    + e^-raw) of :func:`_features` and :func:`_particle_score`; NaN for deterministic members (no variance)."""
+    terms = np.full((3, members, out_dim), np.nan)
+    if bounds is not None:
+        hi, lo = (t.detach().double().cpu().numpy()[:, 0] for t in bounds)
+        terms[:] = np.exp(-hi), np.exp(lo), np.minimum(_EXP_CAP - lo, 700.0)
+    return terms
 
 
 @njit(cache=True)
@@ -226,3 +265,79 @@ def residual_step(observation, action, nxt, prev, c, state, score, shares):
     _statistics(state, latched, factor, owners, gumbel, score, projected, stats)
     if candidates.size:
         _attribute(stats, projected, latched, candidates, offset, shares)
+
+
+@njit(cache=True)
+def _particle_score(out, target, bounds, bank, terms, squares, errors, how, score):
+    """PEDM's score [n] from the members' outputs ``out`` [M, n, 2D] and the standardised ``target`` [n, D]:
+    ``how`` 0, 1, 2 the min, mean or max over members and particles of the particles' mean squared error
+    (|r|² + [v, r·sqrt(v)] · bank) / D clipped at 0 (``bank`` [M, 2D, K]: :func:`~torchrl_ood.scores.particle_bank`),
+    NaN if one is NaN; 3 the predictive variance. ``bounds`` as in :func:`_features`."""
+    members, n, d = out.shape[0], target.shape[0], target.shape[1]
+    particles = bank.shape[-1]
+    score[:] = np.inf if how == 0 else (-np.inf if how == 2 else 0.0)
+    for m in range(members):
+        for i in range(n):
+            squares[i] = 0.0
+            for j in range(d):
+                v = 0.0
+                if bounds[0, m, j] == bounds[0, m, j]:  # e^lo + 1 / (e^-hi + e^-raw)
+                    v = bounds[1, m, j] + 1.0 / (bounds[0, m, j] + math.exp(min(-out[m, i, d + j], bounds[2, m, j])))
+                r = target[i, j] - out[m, i, j]
+                terms[i, j], terms[i, d + j] = v, r * math.sqrt(v)
+                squares[i] += r * r
+        if how == 3:
+            for i in range(n):
+                for j in range(d):
+                    score[i] += terms[i, j] / members
+            continue
+        np.dot(terms, bank[m], errors)
+        for i in range(n):
+            for k in range(particles):
+                e = (squares[i] + errors[i, k]) / d
+                if e < 0.0:  # rounding: errors are >= 0 by definition
+                    e = 0.0
+                if how == 1 or e != e:
+                    score[i] = score[i] + e
+                elif (e < score[i]) if how == 0 else (e > score[i]):  # NaN, once there, stays
+                    score[i] = e
+    for i in range(n):
+        if how == 1:
+            score[i] /= members * particles
+        elif how == 3:  # the members' mean variance + their disagreement, averaged over the dims
+            total = score[i]
+            for j in range(d):
+                mean, spread = 0.0, 0.0
+                for m in range(members):
+                    mean += out[m, i, j]
+                mean /= members
+                for m in range(members):
+                    spread += (out[m, i, j] - mean) ** 2
+                total += spread / members
+            score[i] = total / d
+
+
+@njit(cache=True)
+def pedm_step(observation, action, nxt, c, score):
+    """One step of PEDM's ``"numpy"`` scorer (:func:`~torchrl_ood.detectors.pedm_step.numpy_step_scorer`): ``c``
+    its prepared arrays; writes ``score`` [n], +inf where s, a or s' is not finite (as ``score_step``)."""
+    (x, first, hidden, hidden_bias, head, head_bias, h0, hs, out, bits, poly, bounds, inv_std, bank, terms, squares,
+     errors, target, bad, how) = c
+    n, d = observation.shape
+    for i in range(n):
+        finite = True
+        for j in range(x.shape[1] - 1):
+            v = observation[i, j] if j < d else action[i, j - d]
+            finite = finite and math.isfinite(v)
+            x[i, j] = v
+        for j in range(d):
+            target[i, j] = (nxt[i, j] - observation[i, j]) * inv_std[j]
+            finite = finite and math.isfinite(target[i, j])
+        bad[i] = not finite
+        if bad[i]:
+            x[i, :-1] = 0.0
+    _forward(x, first, hidden, hidden_bias, head, head_bias, h0, hs, out, bits, poly)
+    _particle_score(out, target, bounds, bank, terms, squares, errors, how, score)
+    for i in range(n):
+        if bad[i]:
+            score[i] = np.inf

@@ -53,6 +53,7 @@ import math
 import warnings
 from collections import deque
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
@@ -137,6 +138,7 @@ class OODTransform(Transform):
         self._lean = False  # the next step may take the lean path (a scorer, no failed sub-envs; set at reset)
         self._batch, self._flag_shape, self._cpu, self._single = torch.Size(), (1,), True, True
         self._checks_inputs = False  # the scorer scores non-finite inputs itself (see OODDetector.step_scorer)
+        self._scorer_attributes = False  # the scorer keeps the attribution of its last step (``attribution``)
         self._device = detector.device  # where the scorer wants its inputs (read at reset)
         self._online = _Online()  # the detector's state of the running episodes
         self._state_ready = False  # init_state succeeded since the last failure
@@ -163,11 +165,18 @@ class OODTransform(Transform):
         if self.error_key is not None:
             next_tensordict.set(self.error_key, error)
         if self.attribution_key is not None:
-            next_tensordict.set(self.attribution_key, self._attribution(score.shape[:-1]).to(score.device))
+            shares = self._attribution(score.shape[:-1])
+            next_tensordict.set(self.attribution_key, shares if self._cpu else shares.to(score.device))
         return next_tensordict
 
     def _attribution(self, batch: torch.Size) -> torch.Tensor:
-        """The detector's attribution of the step just scored (equal shares if the detector failed)."""
+        """The attribution of the step just scored: the scorer's own (``attribution``: its last (state, shares),
+        computed with the score) when the state is its last one, else the detector's ``state_attribution``
+        (equal shares if the detector failed)."""
+        if self._scorer_attributes:
+            state, shares = self._scorer.attribution
+            if state is self._online.state:
+                return shares
         dim = self.detector.observation_dim_
         try:
             return self.detector.state_attribution(self._online.state).reshape(*batch, dim)
@@ -194,8 +203,9 @@ class OODTransform(Transform):
                 # NaN if any score is NaN (or -inf beside +inf), -inf if any is -inf
                 total = score.item() if self._single else score.sum().item()
                 same_device = score.is_cpu if self._cpu else score.device == obs.device
-                if total == total and total != -math.inf and same_device:
-                    return score.unsqueeze(-1), torch.zeros(self._flag_shape, dtype=torch.bool, device=obs.device)
+                if total == total and total != -math.inf and same_device:  # numpy's zeros: a third of torch's cost
+                    return score.unsqueeze(-1), (torch.from_numpy(np.zeros(self._flag_shape, np.bool_)) if self._cpu
+                                                 else torch.zeros(self._flag_shape, dtype=torch.bool, device=obs.device))
             return self._validated(score, obs)
         return self._checked_step(obs, action, next_obs)
 
@@ -292,6 +302,7 @@ class OODTransform(Transform):
         self._batch, self._flag_shape, self._cpu = torch.Size(batch), (*batch, 1), self._device.type == "cpu"
         self._single = self._batch.numel() == 1
         self._checks_inputs = getattr(self._scorer, "checks_inputs", False)  # scores NaN/inf inputs as score_step
+        self._scorer_attributes = self.attribution_key is not None and hasattr(self._scorer, "attribution")
 
     def _reset_detector(self, batch: torch.Size, mask: torch.Tensor | None) -> None:
         """Build the step scorer and (re)set the detector's state of the sub-envs in ``mask`` (all if None)."""
