@@ -85,7 +85,7 @@ class NumpyResidualStep:
         self.arrays = (*self._forward_arrays(detector, n, step_kernels), *self._feature_arrays(detector, n),
                        *self._statistic_arrays(detector, n))
         if self._attributes:  # (state, attribution) of the last step, computed with its score (OODTransform reads it)
-            self.attribution: tuple[torch.Tensor | None, torch.Tensor | None] = (None, None)
+            self.last_attribution: tuple[torch.Tensor | None, torch.Tensor | None] = (None, None)
 
     def _forward_arrays(self, detector, n: int, step_kernels) -> tuple:
         """The ensemble's layers in float64 as the kernel takes them (:func:`~.step_kernels.ensemble_arrays`,
@@ -93,7 +93,10 @@ class NumpyResidualStep:
         b = detector.base
         (params, bounds), d = detector._ensemble64(), b.observation_dim_
         rows = 2 * n if "action" in detector.statistics else n  # (s, a), then (s, 0)
-        layers = step_kernels.ensemble_arrays(params, rows, np.float64)
+        # a single env: float32 weights (their values are float32's) read by loops that accumulate in float64,
+        # half the memory traffic of float64 weights (the env's step and the policy evict them between two steps);
+        # sub-envs: float64 weights and BLAS, whose products over more rows outrun the loops
+        layers = step_kernels.ensemble_arrays(params, rows, np.float64, np.float32 if n == 1 else np.float64)
         layers[4][:, :d] += (b.delta_mean / b.delta_std).double().numpy()  # the head's bias
         x = np.zeros((rows, layers[0].shape[0]))
         x[:, -1] = 1.0
@@ -108,51 +111,34 @@ class NumpyResidualStep:
                 detector.scalar_mean_.double().numpy(), np.empty((n, _R + self.d), np.float32))
 
     def _statistic_arrays(self, detector, n: int) -> tuple:
-        """The EWMA's float32 weights, the factor columns of every statistic and attribution candidate (statistic
-        j = the sum of its columns' squared products with the flat state) and their owners, the Gumbel laws."""
-        d, a = self.d, len(detector.smoothing)
-        f, c = _R + d, 1 + a
+        """The EWMA's float32 weights; each statistic's index, the scalars' spreads, the MEWMAs' factors and the
+        Gumbel laws (see :func:`~.step_kernels._statistics`); the attribution's candidates and its map L E."""
+        d, a, names = self.d, len(detector.smoothing), detector.statistic_names
         weights = np.array([1.0, *detector.smoothing], dtype=np.float32)
         clip = np.float32(np.inf if detector.clip is None else detector.clip)
-        index = np.arange(f * c).reshape(f, c)  # the flat state's index of (feature, column)
-        factors, owners = [], []
-        names = detector.statistic_names
-
-        def add(rows: np.ndarray, matrix: np.ndarray, owner: int):
-            block = np.zeros((f * c, matrix.shape[-1]))
-            block[rows] = matrix
-            factors.append(block)
-            owners.extend([owner] * matrix.shape[-1])
-
-        if "step" in detector.statistics:
-            add(index[_R:, 0], np.eye(d) / math.sqrt(d), names.index("step"))
-        scale = detector.scalar_scale_.double().numpy()
-        for i, name in enumerate(_SCALARS):
-            if name in detector.statistics:
-                for k, w in enumerate(detector.smoothing):
-                    add(index[i, 1 + k], np.array([[1.0 / scale[i, k]]]), names.index(f"{name}@{w:g}"))
+        at = np.full((5, max(a, 1)), -1, np.int64)
+        if "step" in names:
+            at[0, 0] = names.index("step")
+        for q, name in enumerate(_SCALARS):
+            for k, w in enumerate(detector.smoothing):
+                at[1 + q, k] = names.index(f"{name}@{w:g}") if name in detector.statistics else -1
+        roots = np.zeros((a, d, d))
         if "mewma" in detector.statistics:
             for k, (w, p) in enumerate(zip(detector.smoothing, detector.mewma_precision_.double())):
                 # E^T P E = |C^T E|² with C C^T the symmetric part of P (eigenvalues below 0, rounding, as 0)
                 values, vectors = torch.linalg.eigh((p + p.T) / 2)
-                add(index[_R:, 1 + k], (vectors * values.clamp_min(0.0).sqrt()).numpy() / math.sqrt(d),
-                    names.index(f"mewma@{w:g}"))
-        offset, candidates = len(owners), []
+                roots[k] = (vectors * values.clamp_min(0.0).sqrt()).numpy() / math.sqrt(d)
+                at[4, k] = names.index(f"mewma@{w:g}")
+        chol = detector.residual_cholesky_.double()
+        per_dim = np.ascontiguousarray((chol / chol.square().sum(-1, keepdim=True).sqrt()).T.numpy())  # [D, D]
         self._attributes = detector.supports_attribution
-        if self._attributes:  # each candidate residual E as L E per dimension over its nominal spread
-            chol = detector.residual_cholesky_.double()
-            per_dim = (chol / chol.square().sum(-1, keepdim=True).sqrt()).T.numpy()  # [D(in), D(out)]
-            columns = ([(0, "step")] if "step" in detector.statistics else []) + (
-                [(1 + k, f"mewma@{w:g}") for k, w in enumerate(detector.smoothing)]
-                if "mewma" in detector.statistics else [])
-            for column, name in columns:
-                add(index[_R:, column], per_dim, -1)
-                candidates.append(names.index(name))
-        self.width, self.state_shape, self.zeros = (f, c), (*self.batch, f, c), np.zeros((n, f, c), np.float32)
+        candidates = ([(0, at[0, 0])] if "step" in names else []) + [(1 + k, at[4, k]) for k in range(a) if at[4, k] >= 0]
+        self.width, self.state_shape, self.zeros = (_R + d, 1 + a), (*self.batch, _R + d, 1 + a), \
+            np.zeros((n, _R + d, 1 + a), np.float32)
         self.no_shares = np.empty((n, d), np.float32)
-        return (weights, 1.0 - weights, clip, np.concatenate(factors, -1), np.array(owners, np.int64),
-                detector.gumbel_.double().numpy().T.copy(), np.empty((n, len(owners))), np.empty((n, len(names))),
-                np.array(candidates, np.int64), offset)
+        return (weights, 1.0 - weights, clip, at, 1.0 / detector.scalar_scale_.double().numpy(), roots,
+                detector.gumbel_.double().numpy().T.copy(), np.empty((n, len(names))), np.empty(d),
+                np.array(candidates, np.int64).reshape(-1, 2).T.copy(), per_dim)
 
     def __call__(self, observation, action, next_observation, state=None):
         n = self.n
@@ -163,5 +149,5 @@ class NumpyResidualStep:
                      next_observation.numpy().reshape(n, -1), prev, self.arrays, new, score, shares)
         state = torch.from_numpy(new.reshape(self.state_shape))
         if self._attributes:
-            self.attribution = state, torch.from_numpy(shares.reshape(*self.batch, self.d))
+            self.last_attribution = state, torch.from_numpy(shares.reshape(*self.batch, self.d))
         return torch.from_numpy(score.reshape(self.batch)), state

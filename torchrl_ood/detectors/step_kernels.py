@@ -26,6 +26,7 @@ import math
 
 import numpy as np
 from numba import njit
+from numba.extending import overload
 
 __all__ = ["ensemble_arrays", "pedm_step", "residual_step", "silu", "variance_terms"]
 
@@ -34,27 +35,29 @@ _EXP_CAP = 40.0  # -raw is capped at 40 - lo: beyond it 1 / e^-raw is below floa
 _TAYLOR = tuple(1.0 / math.factorial(k) for k in range(13, -1, -1))  # exp on |r| <= ln(2) / 2: error < 1e-17
 
 
-def ensemble_arrays(params, rows: int, dtype) -> tuple:
-    """The operands of :func:`_forward` for ``rows`` rows, in ``dtype``, from the layers ``params`` ((weight
-    [M, in, out], bias [M, 1, out]) tensors, the first to the head): first [in + 1, M·H] (its bias the last row),
-    hidden [L, M, H, H], their biases [L, M, H], head [M, H, out], its bias [M, out], every hidden layer
-    zero-padded to the widest (a padded unit is silu(0) = 0, with zero weights out); then the work buffers
-    (h0, hs, out, bits, poly)."""
+def ensemble_arrays(params, rows: int, dtype, weight_dtype=None) -> tuple:
+    """The operands of :func:`_forward` for ``rows`` rows from the layers ``params`` ((weight [M, in, out], bias
+    [M, 1, out]) tensors, the first to the head): first [in + 1, M·H] (its bias the last row), hidden [L, M, H, H],
+    their biases [L, M, H], head [M, H, out], its bias [M, out], every hidden layer zero-padded to the widest (a
+    padded unit is silu(0) = 0, with zero weights out); then the work buffers (h0, hs, out, bits, poly). The
+    weights in ``weight_dtype`` (default ``dtype``; float32 under float64 rows: :func:`_product`), the rest in
+    ``dtype``."""
     params = [(w.detach().cpu().numpy(), b.detach().cpu().numpy()[:, 0]) for w, b in params]
     (weight, bias), hidden, (head, head_bias) = params[0], params[1:-1], params[-1]
     members, width = weight.shape[0], max(w.shape[-1] for w, _ in params[:-1])
+    weight_dtype = dtype if weight_dtype is None else weight_dtype
 
-    def padded(a, *shape):
+    def padded(a, *shape, dtype=weight_dtype):
         out = np.zeros(shape, dtype)
         out[tuple(slice(0, n) for n in a.shape)] = a
         return out
 
     first = padded(np.concatenate([weight, bias[:, None]], 1), members, weight.shape[1] + 1, width)
     first = np.ascontiguousarray(first.transpose(1, 0, 2).reshape(-1, members * width))
-    hidden_w = np.zeros((len(hidden), members, width, width), dtype)
+    hidden_w = np.zeros((len(hidden), members, width, width), weight_dtype)
     hidden_b = np.zeros((len(hidden), members, width), dtype)
     for layer, (w, b) in enumerate(hidden):
-        hidden_w[layer], hidden_b[layer] = padded(w, members, width, width), padded(b, members, width)
+        hidden_w[layer], hidden_b[layer] = padded(w, members, width, width), padded(b, members, width, dtype=dtype)
     units, out = rows * members * width, head.shape[-1]
     return (first, hidden_w, hidden_b, padded(head, members, width, out), head_bias.astype(dtype),
             np.empty((rows, members * width), dtype), np.empty((len(hidden) + 1, members, rows, width), dtype),
@@ -92,22 +95,50 @@ def silu(y, bits, poly):
         flat[i] = flat[i] / (1.0 + poly[i] * scale[i])
 
 
+@njit(cache=True, fastmath={"contract"})
+def _product(x, w, out):
+    """out = x @ w for float64 rows ``x`` [R, K] and float32 weights ``w`` [K, N], accumulated in float64, two
+    rows at a time (each weight read once per pair); the inner loop over the columns vectorises."""
+    rows, inner = x.shape
+    out[:] = 0.0
+    for r in range(0, rows, 2):
+        pair = r + 1 < rows
+        for k in range(inner):
+            a, b = x[r, k], x[r + 1, k] if pair else 0.0
+            for j in range(w.shape[1]):
+                out[r, j] += a * w[k, j]
+                if pair:
+                    out[r + 1, j] += b * w[k, j]
+
+
+def _dot(x, w, out):
+    """out = x @ w inside the kernels (see the overload below)."""
+
+
+@overload(_dot)
+def _dot_kernel(x, w, out):
+    """BLAS (``np.dot``) when ``x`` and ``w`` share their dtype, else :func:`_product`."""
+    if x.dtype == w.dtype:
+        return lambda x, w, out: np.dot(x, w, out)
+    return lambda x, w, out: _product(x, w, out)
+
+
 @njit(cache=True)
 def _forward(x, first, hidden, hidden_bias, head, head_bias, h0, hs, out, bits, poly):
     """The members' outputs ``out`` [M, R, 2D] of the rows ``x`` [R, in + 1] (last column 1: ``first``'s last row
     is the first layer's bias); ``hidden`` [L, M, H, H], ``head`` [M, H, 2D]; ``h0``, ``hs`` are work buffers."""
-    np.dot(x, first, h0)
+    _dot(x, first, h0)
     silu(h0, bits[:h0.size], poly[:h0.size])
     members, width = head.shape[0], head.shape[1]
     for m in range(members):
         hs[0, m] = h0[:, m * width:(m + 1) * width]
     for layer in range(hidden.shape[0]):
         for m in range(members):
-            np.dot(hs[layer, m], hidden[layer, m], hs[layer + 1, m])
+            _dot(hs[layer, m], hidden[layer, m], hs[layer + 1, m])
             hs[layer + 1, m] += hidden_bias[layer, m]
         silu(hs[layer + 1], bits[:hs[layer + 1].size], poly[:hs[layer + 1].size])
     for m in range(members):
-        np.dot(hs[hidden.shape[0], m], head[m], out[m])
+        _dot(hs[hidden.shape[0], m], head[m], out[m])
         out[m] += head_bias[m]
 
 
@@ -202,22 +233,30 @@ def _advance(prev, z, weights, keep, clip, state):
 
 
 @njit(cache=True)
-def _statistics(state, latched, factor, owners, gumbel, score, projected, stats):
-    """Every statistic [n, S] in reduced Gumbel units (``gumbel`` [2, S]: location, scale) as the squared norm of
-    the flat state's product with its ``factor`` columns (``owners``: each column's statistic, -1 for an
-    attribution column), and the score, their maximum (NaN if one is NaN); +inf on a latched row."""
-    n = state.shape[0]
-    flat = state.reshape((n, state.shape[1] * state.shape[2]))
+def _statistics(state, latched, at, inv_scale, roots, gumbel, score, stats, work):
+    """Every statistic [n, S] in reduced Gumbel units (``gumbel`` [2, S]: location, scale) and the score, their
+    maximum (NaN if one is NaN); +inf on a latched row. ``at`` [3 + 3 + 1, A]: each statistic's index in
+    ``stats`` (-1: not computed): row 0 column 0 ``"step"`` (|r|² / D), rows 1 to 3 the magnitude, motion and
+    action EWMAs ((E / spread)², ``inv_scale`` [3, A]), row 4 the MEWMAs (|C^T E|² / D, ``roots`` [A, D, D] the
+    factors C / sqrt(D) of S^-1); ``work`` [D] a buffer."""
+    n, d, smoothed = state.shape[0], state.shape[1] - 3, state.shape[2] - 1
     for i in range(n):
-        projected[i, :] = 0.0
-        for k in range(flat.shape[1]):  # the inner loop over the columns vectorises
-            for p in range(factor.shape[1]):
-                projected[i, p] += flat[i, k] * factor[k, p]
-        stats[i, :] = 0.0
-        for p in range(factor.shape[1]):
-            projected[i, p] *= projected[i, p]
-            if owners[p] >= 0:
-                stats[i, owners[p]] += projected[i, p]
+        if at[0, 0] >= 0:
+            total = 0.0
+            for j in range(d):
+                total += float(state[i, 3 + j, 0]) ** 2
+            stats[i, at[0, 0]] = total / d
+        for q in range(3):
+            for k in range(smoothed):
+                if at[1 + q, k] >= 0:
+                    stats[i, at[1 + q, k]] = (state[i, q, 1 + k] * inv_scale[q, k]) ** 2
+        for k in range(smoothed):
+            if at[4, k] >= 0:
+                work[:] = 0.0
+                for m in range(d):  # the inner loop over the columns vectorises
+                    for j in range(d):
+                        work[j] += state[i, 3 + m, 1 + k] * roots[k, m, j]
+                stats[i, at[4, k]] = np.sum(work * work)
         best = -np.inf
         for s in range(stats.shape[1]):
             v = np.inf if latched[i] else (math.log1p(stats[i, s]) - gumbel[0, s]) / gumbel[1, s]
@@ -228,26 +267,31 @@ def _statistics(state, latched, factor, owners, gumbel, score, projected, stats)
 
 
 @njit(cache=True)
-def _attribute(stats, projected, latched, candidates, offset, shares):
-    """Each dimension's share [n, D] of the candidate residual whose statistic is largest (``candidates``: their
-    statistics; their squared per-dimension columns start at ``offset`` in ``projected``), as
-    ``ResidualDetector.state_attribution``: equal shares on a latched row or a zero total."""
+def _attribute(state, stats, latched, candidates, per_dim, shares):
+    """Each dimension's share [n, D] of the candidate residual (``candidates`` [2, K]: its state column, its
+    statistic) whose statistic is largest, as L E per dimension over its nominal spread (``per_dim`` [D, D]),
+    squared, as ``ResidualDetector.state_attribution``: equal shares on a latched row or a zero total."""
     n, d = shares.shape
     for i in range(n):
         best, value = 0, -np.inf
-        for c in range(candidates.size):
-            v = stats[i, candidates[c]]
+        for c in range(candidates.shape[1]):
+            v = stats[i, candidates[1, c]]
             v = 0.0 if (v != v or v == np.inf) else v
             if v > value:
                 best, value = c, v
+        shares[i, :] = 0.0
+        for m in range(d):
+            for j in range(d):
+                shares[i, j] += state[i, 3 + m, candidates[0, best]] * per_dim[m, j]
         total, finite = 0.0, not latched[i]
         for j in range(d):
-            finite = finite and math.isfinite(projected[i, offset + best * d + j])
+            shares[i, j] = shares[i, j] * shares[i, j]
+            finite = finite and math.isfinite(shares[i, j])
         for j in range(d):
-            total += projected[i, offset + best * d + j] if finite else 1.0
+            shares[i, j] = shares[i, j] if finite else 1.0
+            total += shares[i, j]
         for j in range(d):
-            per_dim = projected[i, offset + best * d + j] if finite else 1.0
-            shares[i, j] = per_dim / max(total, 1e-30) if total > 0 else 1.0 / d
+            shares[i, j] = shares[i, j] / max(total, 1e-30) if total > 0 else 1.0 / d
 
 
 @njit(cache=True)
@@ -256,15 +300,15 @@ def residual_step(observation, action, nxt, prev, c, state, score, shares):
     prepared arrays and buffers; writes the new ``state`` [n, F, 1 + A], ``score`` [n] and attribution ``shares``
     [n, D] (when ``c``'s candidate list is not empty)."""
     (x, first, hidden, hidden_bias, head, head_bias, h0, hs, out, bits, poly, input_mean, input_scale, bad, bounds,
-     inv_std, mu, inv_l_t, scalar_mean, z, weights, keep, clip, factor, owners, gumbel, projected, stats,
-     candidates, offset) = c
+     inv_std, mu, inv_l_t, scalar_mean, z, weights, keep, clip, at, inv_scale, roots, gumbel, stats, work,
+     candidates, per_dim) = c
     _load(observation, action, x, input_mean, input_scale, bad)
     _forward(x, first, hidden, hidden_bias, head, head_bias, h0, hs, out, bits, poly)
     _features(nxt, x, out, bad, bounds, inv_std, mu, inv_l_t, scalar_mean, z)
     latched = _advance(prev, z, weights, keep, clip, state)
-    _statistics(state, latched, factor, owners, gumbel, score, projected, stats)
-    if candidates.size:
-        _attribute(stats, projected, latched, candidates, offset, shares)
+    _statistics(state, latched, at, inv_scale, roots, gumbel, score, stats, work)
+    if candidates.shape[1]:
+        _attribute(state, stats, latched, candidates, per_dim, shares)
 
 
 @njit(cache=True)

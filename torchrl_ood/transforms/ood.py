@@ -138,7 +138,7 @@ class OODTransform(Transform):
         self._lean = False  # the next step may take the lean path (a scorer, no failed sub-envs; set at reset)
         self._batch, self._flag_shape, self._cpu, self._single = torch.Size(), (1,), True, True
         self._checks_inputs = False  # the scorer scores non-finite inputs itself (see OODDetector.step_scorer)
-        self._scorer_attributes = False  # the scorer keeps the attribution of its last step (``attribution``)
+        self._scorer_attributes = False  # the scorer keeps the attribution of its last step (``last_attribution``)
         self._device = detector.device  # where the scorer wants its inputs (read at reset)
         self._online = _Online()  # the detector's state of the running episodes
         self._state_ready = False  # init_state succeeded since the last failure
@@ -170,11 +170,11 @@ class OODTransform(Transform):
         return next_tensordict
 
     def _attribution(self, batch: torch.Size) -> torch.Tensor:
-        """The attribution of the step just scored: the scorer's own (``attribution``: its last (state, shares),
+        """The attribution of the step just scored: the scorer's own (``last_attribution``: (state, shares) of its last step,
         computed with the score) when the state is its last one, else the detector's ``state_attribution``
         (equal shares if the detector failed)."""
         if self._scorer_attributes:
-            state, shares = self._scorer.attribution
+            state, shares = self._scorer.last_attribution
             if state is self._online.state:
                 return shares
         dim = self.detector.observation_dim_
@@ -302,7 +302,7 @@ class OODTransform(Transform):
         self._batch, self._flag_shape, self._cpu = torch.Size(batch), (*batch, 1), self._device.type == "cpu"
         self._single = self._batch.numel() == 1
         self._checks_inputs = getattr(self._scorer, "checks_inputs", False)  # scores NaN/inf inputs as score_step
-        self._scorer_attributes = self.attribution_key is not None and hasattr(self._scorer, "attribution")
+        self._scorer_attributes = self.attribution_key is not None and hasattr(self._scorer, "last_attribution")
 
     def _reset_detector(self, batch: torch.Size, mask: torch.Tensor | None) -> None:
         """Build the step scorer and (re)set the detector's state of the sub-envs in ``mask`` (all if None)."""
