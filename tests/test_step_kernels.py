@@ -94,15 +94,24 @@ def test_a_nan_prediction_stays_nan_for_the_transform_to_flag(uneven_pedm):
 
 
 def test_silu_is_accurate_over_the_whole_range():
-    """Mutation seen to fail: the exponential's Taylor polynomial of degree 8 instead of 13 (error 1e-11)."""
-    from torchrl_ood.detectors.step_kernels import silu
+    """float64 within 4e-16 of torch's SiLU in float64, float32 (PEDM's forward) within float32's own rounding
+    (torch's float32 SiLU: 1.3e-7).
+
+    Mutations seen to fail: the exponential's Taylor polynomial of degree 8 instead of 13 (float64), of degree 4
+    instead of 7 (float32)."""
     import numpy as np
 
+    from torchrl_ood.detectors.step_kernels import silu, silu32
+
     x = np.concatenate([np.linspace(-800.0, 800.0, 4001), np.random.default_rng(0).normal(0.0, 3.0, 4000)])
+    expected = torch.nn.functional.silu(torch.from_numpy(x)).numpy()
     y = x.copy()
     silu(y, np.empty(y.size, np.int64), np.empty(y.size))
-    expected = torch.nn.functional.silu(torch.from_numpy(x)).numpy()
     assert np.all(np.abs(y - expected) <= 4e-16 * np.abs(expected) + 1e-300)
+    y = x.astype(np.float32)
+    expected = torch.nn.functional.silu(torch.from_numpy(y.astype(np.float64))).numpy()  # of the float32 inputs
+    silu32(y, np.empty(y.size, np.int32), np.empty(y.size, np.float32))
+    assert np.all(np.abs(y - expected) <= 2e-7 * np.abs(expected) + 2e-35)  # y < -87: y / (1 + e^87)
 
 
 def test_every_kernel_is_cached_on_disk():

@@ -133,21 +133,26 @@ class NumpyResidualStep:
         per_dim = np.ascontiguousarray((chol / chol.square().sum(-1, keepdim=True).sqrt()).T.numpy())  # [D, D]
         self._attributes = detector.supports_attribution
         candidates = ([(0, at[0, 0])] if "step" in names else []) + [(1 + k, at[4, k]) for k in range(a) if at[4, k] >= 0]
-        self.width, self.state_shape, self.zeros = (_R + d, 1 + a), (*self.batch, _R + d, 1 + a), \
-            np.zeros((n, _R + d, 1 + a), np.float32)
-        self.no_shares = np.empty((n, d), np.float32)
+        self.rows_shape, self.state_shape = (n, _R + d, 1 + a), (*self.batch, _R + d, 1 + a)
+        self.zeros, self.no_shares, self.shares_shape = np.zeros(self.rows_shape, np.float32), \
+            np.empty((n, d), np.float32), (*self.batch, d)
+        self._last = (None, None)  # the state returned by the last step, as a tensor and as the kernel's array
         return (weights, 1.0 - weights, clip, at, 1.0 / detector.scalar_scale_.double().numpy(), roots,
                 detector.gumbel_.double().numpy().T.copy(), np.empty((n, len(names))), np.empty(d),
                 np.array(candidates, np.int64).reshape(-1, 2).T.copy(), per_dim)
 
     def __call__(self, observation, action, next_observation, state=None):
-        n = self.n
-        prev = self.zeros if state is None else state.numpy().reshape(n, *self.width)
-        new, score = np.empty((n, *self.width), np.float32), np.empty(n, np.float32)
+        n, rows = self.n, self.rows_shape
+        if state is None:
+            prev = self.zeros
+        else:  # the state this scorer returned last is its own array already
+            prev = self._last[1] if state is self._last[0] else state.numpy().reshape(rows)
+        new, score = np.empty(rows, np.float32), np.empty(n, np.float32)
         shares = np.empty((n, self.d), np.float32) if self._attributes else self.no_shares
         self._kernel(observation.numpy().reshape(n, -1), action.detach().numpy().reshape(n, -1),
                      next_observation.numpy().reshape(n, -1), prev, self.arrays, new, score, shares)
         state = torch.from_numpy(new.reshape(self.state_shape))
+        self._last = state, new
         if self._attributes:
-            self.last_attribution = state, torch.from_numpy(shares.reshape(*self.batch, self.d))
+            self.last_attribution = state, torch.from_numpy(shares.reshape(self.shares_shape))
         return torch.from_numpy(score.reshape(self.batch)), state

@@ -25,14 +25,17 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, types
 from numba.extending import overload
 
-__all__ = ["ensemble_arrays", "pedm_step", "residual_step", "silu", "variance_terms"]
+__all__ = ["ensemble_arrays", "pedm_step", "residual_step", "silu", "silu32", "variance_terms"]
 
 _LOG2E, _LN2_HI, _LN2_LO = 1.4426950408889634, 6.93147180369123816490e-01, 1.90821492927058770002e-10
 _EXP_CAP = 40.0  # -raw is capped at 40 - lo: beyond it 1 / e^-raw is below float64 rounding of e^lo
 _TAYLOR = tuple(1.0 / math.factorial(k) for k in range(13, -1, -1))  # exp on |r| <= ln(2) / 2: error < 1e-17
+# the same in float32 (16 lanes, not 8): degree 7 (error < 6e-9, below float32's rounding), -y within [-87, 87]
+_TAYLOR32 = tuple(np.float32(1.0 / math.factorial(k)) for k in range(7, -1, -1))
+_LOG2E32, _LN2_HI32, _LN2_LO32 = np.float32(_LOG2E), np.float32(0.693145751953125), np.float32(1.428606765330187e-06)
 
 
 def ensemble_arrays(params, rows: int, dtype, weight_dtype=None) -> tuple:
@@ -61,7 +64,8 @@ def ensemble_arrays(params, rows: int, dtype, weight_dtype=None) -> tuple:
     units, out = rows * members * width, head.shape[-1]
     return (first, hidden_w, hidden_b, padded(head, members, width, out), head_bias.astype(dtype),
             np.empty((rows, members * width), dtype), np.empty((len(hidden) + 1, members, rows, width), dtype),
-            np.empty((members, rows, out), dtype), np.empty(units, np.int64), np.empty(units))
+            np.empty((members, rows, out), dtype), np.empty(units, np.int32 if dtype == np.float32 else np.int64),
+            np.empty(units, dtype))
 
 
 def variance_terms(bounds, members: int, out_dim: int) -> np.ndarray:
@@ -93,6 +97,35 @@ def silu(y, bits, poly):
         bits[i] = (np.int64(k) + 1023) << 52
     for i in range(flat.size):
         flat[i] = flat[i] / (1.0 + poly[i] * scale[i])
+
+
+@njit(cache=True)
+def silu32(y, bits, poly):
+    """:func:`silu` for a contiguous float32 array, in float32 (``bits`` int32, ``poly`` float32): -y clamped to
+    [-87, 87], where e^-y stays finite."""
+    flat, scale = y.reshape(-1), bits.view(np.float32)
+    for i in range(flat.size):
+        v = min(max(-flat[i], np.float32(-87.0)), np.float32(87.0))
+        k = np.floor(v * _LOG2E32 + np.float32(0.5))
+        r = (v - k * _LN2_HI32) - k * _LN2_LO32
+        q = _TAYLOR32[0]
+        for c in _TAYLOR32[1:]:
+            q = q * r + c
+        poly[i] = q
+        bits[i] = (np.int32(k) + np.int32(127)) << np.int32(23)
+    for i in range(flat.size):
+        flat[i] = flat[i] / (np.float32(1.0) + poly[i] * scale[i])
+
+
+def _activate(y, bits, poly):
+    """SiLU in place inside the kernels: :func:`silu32` on float32, :func:`silu` on float64."""
+
+
+@overload(_activate)
+def _activate_kernel(y, bits, poly):
+    if y.dtype == types.float32:
+        return lambda y, bits, poly: silu32(y, bits, poly)
+    return lambda y, bits, poly: silu(y, bits, poly)
 
 
 @njit(cache=True, fastmath={"contract"})
@@ -128,7 +161,7 @@ def _forward(x, first, hidden, hidden_bias, head, head_bias, h0, hs, out, bits, 
     """The members' outputs ``out`` [M, R, 2D] of the rows ``x`` [R, in + 1] (last column 1: ``first``'s last row
     is the first layer's bias); ``hidden`` [L, M, H, H], ``head`` [M, H, 2D]; ``h0``, ``hs`` are work buffers."""
     _dot(x, first, h0)
-    silu(h0, bits[:h0.size], poly[:h0.size])
+    _activate(h0, bits[:h0.size], poly[:h0.size])
     members, width = head.shape[0], head.shape[1]
     for m in range(members):
         hs[0, m] = h0[:, m * width:(m + 1) * width]
@@ -136,7 +169,7 @@ def _forward(x, first, hidden, hidden_bias, head, head_bias, h0, hs, out, bits, 
         for m in range(members):
             _dot(hs[layer, m], hidden[layer, m], hs[layer + 1, m])
             hs[layer + 1, m] += hidden_bias[layer, m]
-        silu(hs[layer + 1], bits[:hs[layer + 1].size], poly[:hs[layer + 1].size])
+        _activate(hs[layer + 1], bits[:hs[layer + 1].size], poly[:hs[layer + 1].size])
     for m in range(members):
         _dot(hs[hidden.shape[0], m], head[m], out[m])
         out[m] += head_bias[m]
