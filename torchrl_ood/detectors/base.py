@@ -374,8 +374,10 @@ class OODDetector(TensorDictModuleBase):
         detector's device, of the fitted dims. ``OODTransform`` checks the dims when attached to an env, builds the
         scorer at reset and checks finiteness on every step (non-finite steps go to ``score_step``), so that
         per-step work is the arithmetic. A scorer with the attribute ``checks_inputs = True`` takes non-finite
-        inputs too and scores them as ``score_step`` does (``OODTransform`` then skips its check). The scorer may
-        hold a snapshot of the detector's tensors: build a new one after changing the detector. The scores are
+        inputs too and scores them as ``score_step`` does (``OODTransform`` then skips its check); one with the
+        attribute ``last_attribution``, (state, attribution) of its last step, attributes as it scores
+        (``OODTransform`` writes that attribution for that state instead of calling ``state_attribution``). The
+        scorer may hold a snapshot of the detector's tensors: build a new one after changing the detector. The scores are
         not guarded (NaN stays NaN): the caller validates them.
 
         The default wraps ``_score_step`` (a subclass that overrides ``score_step`` gets that instead); detectors

@@ -7,31 +7,30 @@ the log-variance bounds; the noise bank — so a step is a fixed sequence of ope
 (the caller, ``OODTransform``, checks once, or the scorer itself). Two backends compute the same thing:
 
 - ``"numpy"`` (the default on CPU, for the sampling score with min / mean / max aggregation and the variance
-  score): about 30 numpy calls (5 more per further hidden layer), each into a buffer allocated at build, on
-  layers rewritten so that fewer and cheaper calls remain (:func:`_numpy_layers`: biases folded, SiLU as
-  ``tanh``, the target's shift in the head, the log-variance bound in closed form, ‖r‖² inside the particle
-  matmul); no host sync (CPU). It takes any float32 inputs (``checks_inputs``): a transition with NaN / inf
-  scores +inf, as in ``score_step``, found by two dot products of the inputs with themselves;
+  score): one call of the compiled :func:`~torchrl_ood.detectors.step_kernels.pedm_step` (numba) per step on
+  numpy views of the inputs — the float32 forward (BLAS products, a vectorised float32 SiLU), the target's shift
+  folded into the head, the log-variance bound in closed form, the particle errors as one product with the bank
+  per member, then the aggregation; no host sync (CPU). It takes any float32 inputs (``checks_inputs``): a
+  transition with NaN / inf in s, a or s' scores +inf, as in ``score_step``, and a NaN prediction stays NaN for
+  the caller to flag;
 - ``"torch"``: any score, any device, about 30 tensor operations, no host sync.
 
-Why numpy on CPU, measured (tight loop of one scorer call, 1 thread, AMD EPYC 2-core machine shared at load
-≈ 2.2; µs per step, single env / 8 sub-envs):
+Why compiled on CPU, measured (one scorer call in a tight loop, thread CPU time, median of 7 blocks, 1 thread, the
+candidates interleaved in one process on an AMD EPYC 2-core machine shared with two trainings, load 2.4–2.5; µs
+per step, K = 200):
 
-=====================================  ============  ============  ============
-scorer                                 1 × 16        5 × 4 × 200   5 × 4 × 200,
-                                       (K = 200)     (K = 200)     8 sub-envs
-=====================================  ============  ============  ============
-``"torch"`` (this module)              118–132       202–256       372–560
-torch hand-fused (out= buffers, the    96–100        204–244       302–397
-same rewrites; a prototype, not kept)
-``"numpy"`` before these rewrites      57–60         128–142       620
-``"numpy"`` (this module)              29.5          96            210
-=====================================  ============  ============  ============
+===========================================  ==========  ===========  ============  ==============
+scorer                                       1 × 16      1 × 16,      5 × 4 × 200   5 × 4 × 200,
+                                                         8 sub-envs                 8 sub-envs
+===========================================  ==========  ===========  ============  ==============
+``"torch"`` (this module)                    120         165          285           473
+numpy, hand-fused (~30 calls, main 0914a1d)  53          82           122           231
+compiled (``"numpy"``, this module)          20          55           94            256
+===========================================  ==========  ===========  ============  ==============
 
-A torch call costs 1–3 µs before any arithmetic, a numpy call on small arrays 0.5–1 µs; ``torch.tanh`` and
-``silu`` on 1000 floats cost 3–6 µs against numpy's ``tanh`` 1.1 µs (SciPy's ``expit`` 7 µs). Fusing the torch
-path by hand (preallocated ``out=`` buffers) saved 20 % at most: the per-call cost remains. Both equal
-:meth:`PEDM.score` to float32 rounding (the matmuls sum in another order; the rewrites round differently).
+``torch.compile`` of the ``"torch"`` scorer, in the same session (load 2.8): 65 µs at 1 × 16 (36 s to compile),
+259 µs at 5 × 4 × 200; it needs a C++ compiler at run time. Both backends equal :meth:`PEDM.score` to float32
+rounding (the products sum in another order).
 
 Example:
     >>> import torch

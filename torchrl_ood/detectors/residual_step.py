@@ -1,33 +1,50 @@
-"""The ResidualDetector's single-step scorer in numpy (``ResidualDetector.step_scorer(batch, backend="numpy")``).
+"""The ResidualDetector's single-step scorer on CPU (``ResidualDetector.step_scorer(batch, backend="numpy")``).
 
 One env step scores one transition per sub-env. The arithmetic is the batched score's (:mod:`.residual`); what
 costs at this size is the number of calls, so every array is prepared once, when the scorer is built, and a step
-is a fixed sequence of about 60 numpy calls on arrays of a few dozen numbers (5 more per further hidden layer),
-most into buffers allocated here:
+is one call of the compiled :func:`~torchrl_ood.detectors.step_kernels.residual_step` (numba) on numpy views of
+the inputs, plus the outputs' allocations:
 
-- **forward**: the rows (s, a) and (s, 0) in one pass through all members, in float64 (the residuals cancel, see
-  ``ResidualDetector._ensemble64``): the first layer of every member as one [in + 1, M·H] product with its bias
-  as the last row; the layers before a SiLU halved, since silu(2y) = y + y·tanh(y); the head's mean predicting
-  (s' − s) / σ_Δ (the motion offset folded into its bias) and its log-variance bound in closed form,
-  exp(lo + softplus(hi − softplus(hi − raw) − lo)) = e^lo + 1 / (e^−hi + e^−raw);
-- **features**: the model-whitened residual, predicted motion and predicted action effect as the three rows of
-  one [3, D] block per sub-env, whitened by one product with L^-T; their Gram matrix gives |r|², both
-  projections and both direction norms at once;
+- **forward**: the rows (s, a) and (s, 0) through all members in float64 (the residuals cancel, see
+  ``ResidualDetector._ensemble64``), the first layer of every member as one [in + 1, M·H] product with its bias as
+  the last row, the head's mean predicting (s' − s) / σ_Δ, its log-variance bound in closed form. A single env
+  reads the weights as float32 (their values are float32's: exact) in loops that accumulate in float64: half the
+  memory traffic of float64 weights, which the env's step and the policy evict from the caches between two steps
+  (5 × 4 × 200: 2.6 MB instead of 5.3 MB); sub-envs multiply float64 weights with BLAS;
+- **features**: the model-whitened residual, predicted motion and predicted action effect, whitened with L^-T;
+  |r|², the projections and the direction norms;
 - **statistics**: one EWMA update of the float32 state (the batched path's operations in the same order, so the
-  state is the same), then every statistic as a squared norm of one product of the flat state with a factor
-  matrix (|r|²/D, (x / spread)², E^T S^-1 E / D = |C^T E|² / D with S^-1 = C C^T), summed per statistic by a
-  0/1 matrix; the same product also gives each candidate's attribution (L E per dimension over its nominal
-  spread), so attribution costs a selection and a normalisation.
+  state is the same), then each statistic directly (|r|²/D, (E / spread)², |C^T E|² / D with S^-1 = C C^T) and the
+  attribution of the candidate whose statistic is largest (L E per dimension over its nominal spread), kept as
+  ``last_attribution`` for ``OODTransform``.
 
 A step the model cannot judge (NaN / inf in s, a or s', an input beyond :data:`MAX_INPUT_Z`, a non-finite
-prediction, a latched state) is found by three reductions over all sub-envs (s and a before the forward, the
-residual with the spread, the features; the state only when it is not the one returned by the last step), then
-computed again row by row as in the batched path, floating-point warnings off. So the scorer takes any float32
-inputs (``checks_inputs``) and ``OODTransform`` checks no input itself.
+prediction, a latched state) is judged per sub-env inside the kernel: its features are +inf and its state latches,
+as in the batched path, without floating-point warnings. So the scorer takes any float32 inputs
+(``checks_inputs``) and ``OODTransform`` checks no input itself.
 
 Equal to :meth:`ResidualDetector.score` within ``SCORE_TOLERANCE``: the float64 part rounds in another order; the
 EWMA state is float32 in both, in the same order of operations; the statistics are evaluated in float64 here and
 in float32 there.
+
+Why compiled, measured (one scorer call in a tight loop, thread CPU time, median of 7 blocks, 1 thread, the
+candidates interleaved in one process on an AMD EPYC 2-core machine shared with two trainings, load 2.4–2.5; µs
+per step):
+
+===========================================  ==========  ===========  ============  ==============
+scorer                                       1 × 16      1 × 16,      5 × 4 × 200   5 × 4 × 200,
+                                                         8 sub-envs                 8 sub-envs
+===========================================  ==========  ===========  ============  ==============
+``"torch"``                                  731         793          1789          3387
+numpy, hand-fused (~60 calls, main 0914a1d)  96          138          368           1334
+compiled (this module)                       16          39           268           1580
+===========================================  ==========  ===========  ============  ==============
+
+Between runs on that machine the 8-sub-env paper-size row moved by more than the difference (another run: 954
+compiled, 1211 hand-fused): there both spend their time in the same float64 BLAS products. The single-env
+paper-size step's float32-weight loops are slower than float64 BLAS in a tight loop (268 against 186–215) but
+faster in a rollout, where the weights come from memory: through ``OODTransform`` on HalfCheetah-v5, in one
+process at load 2.8, +0.52 ms per step against +0.93 ms.
 
 Example:
     >>> import torch
@@ -132,7 +149,8 @@ class NumpyResidualStep:
         chol = detector.residual_cholesky_.double()
         per_dim = np.ascontiguousarray((chol / chol.square().sum(-1, keepdim=True).sqrt()).T.numpy())  # [D, D]
         self._attributes = detector.supports_attribution
-        candidates = ([(0, at[0, 0])] if "step" in names else []) + [(1 + k, at[4, k]) for k in range(a) if at[4, k] >= 0]
+        candidates = [(0, at[0, 0])] if "step" in names else []
+        candidates += [(1 + k, at[4, k]) for k in range(a) if at[4, k] >= 0]  # (state column, statistic)
         self.rows_shape, self.state_shape = (n, _R + d, 1 + a), (*self.batch, _R + d, 1 + a)
         self.zeros, self.no_shares, self.shares_shape = np.zeros(self.rows_shape, np.float32), \
             np.empty((n, d), np.float32), (*self.batch, d)

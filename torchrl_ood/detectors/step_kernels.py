@@ -1,17 +1,21 @@
 """The compiled per-step kernels of the CPU step scorers (numba, ``cache=True``): one call scores one env step.
 
 An env step scores one transition per sub-env, where a numpy call on a few dozen numbers costs more than its
-arithmetic; here the whole step of :class:`~torchrl_ood.detectors.residual_step.NumpyResidualStep` is one compiled
-function over arrays prepared when the scorer is built. The matrix products go to BLAS (``np.dot``, SciPy's
-binding), the SiLU runs on :func:`silu`, whose exponential vectorises (numba's ``math.exp`` is a scalar libm call,
-eight times slower than numpy's on a layer of 1000 units); everything else is loops over the sub-envs. No
-floating-point contraction or reassociation: the EWMA state is float32 and rounds as the batched path's
-``keep * state + weights * z``.
+arithmetic; here the whole step of PEDM's ``"numpy"`` scorer (:func:`pedm_step`) and of the ResidualDetector's
+(:func:`residual_step`) is one compiled function over arrays prepared when the scorer is built
+(:func:`ensemble_arrays`, :func:`variance_terms`). Products of operands of one dtype go to BLAS (``np.dot``, SciPy's
+binding); float32 weights under float64 rows to loops that accumulate in float64 (half the weights' memory
+traffic). The SiLU runs on :func:`silu` / :func:`silu32`, whose exponential vectorises (numba's ``math.exp`` is a
+scalar libm call, eight times slower than numpy's on a layer of 1000 units); everything else is loops over the
+sub-envs. The EWMA state is float32 and rounds as the batched path's ``keep * state + weights * z`` (no
+floating-point contraction there).
 
-This module imports numba: the step scorers import it when they are built, never ``import torchrl_ood``. The
-first build on a machine compiles the kernels (seconds) and caches them beside this file (or in numba's user cache
-when that is not writable); a later process loads them (:data:`torchrl_ood.detectors.residual_step` gives the
-measured figures).
+This module imports numba; the step scorers import it when they are built, ``import torchrl_ood`` does not. The
+first build on a machine compiles the kernels and caches them beside this file (or in numba's user cache where
+that is not writable); later processes load them. Measured on the 2-core machine shared at load 2.8: the first
+ResidualDetector scorer of a machine 18 s (a sub-env batch, another signature, 6 s more; PEDM's 8 s), from the
+cache 0.8 s for the first scorer of a process (numba's import and SciPy's BLAS binding included), 0.03 s for the
+next ones.
 
 Example:
     >>> import numpy as np

@@ -22,8 +22,9 @@ entries with the fitted dims (a ``ValueError`` naming the key otherwise), so a m
 
 Per step the transform runs the detector's :meth:`~torchrl_ood.detectors.base.OODDetector.step_scorer`, built at
 every reset (changes to the detector take effect at the next reset): the model's arithmetic plus one finiteness
-check of the scores and, unless the scorer checks its inputs itself (``checks_inputs``), one of the inputs;
-everything else hoisted to construction and reset.
+check of the scores and, unless the scorer checks its inputs itself (``checks_inputs``), one of the inputs; the
+attribution is the scorer's own where it keeps one (``last_attribution``); everything else hoisted to
+construction and reset.
 
 Safety inside a rollout: a transition with NaN/Inf in s, a or s' scores ``+inf`` and is flagged. A detector
 *failure* is an exception from the detector (scoring, ``step_scorer``, ``init_state`` or ``reset_state``) or an
@@ -170,9 +171,9 @@ class OODTransform(Transform):
         return next_tensordict
 
     def _attribution(self, batch: torch.Size) -> torch.Tensor:
-        """The attribution of the step just scored: the scorer's own (``last_attribution``: (state, shares) of its last step,
-        computed with the score) when the state is its last one, else the detector's ``state_attribution``
-        (equal shares if the detector failed)."""
+        """The attribution of the step just scored: the scorer's own (``last_attribution``: (state, shares) of its
+        last step, computed with the score) when the state is its last one, else the detector's
+        ``state_attribution`` (equal shares if the detector failed)."""
         if self._scorer_attributes:
             state, shares = self._scorer.last_attribution
             if state is self._online.state:
@@ -203,11 +204,16 @@ class OODTransform(Transform):
                 # NaN if any score is NaN (or -inf beside +inf), -inf if any is -inf
                 total = score.item() if self._single else score.sum().item()
                 same_device = score.is_cpu if self._cpu else score.device == obs.device
-                if total == total and total != -math.inf and same_device:  # numpy's zeros: a third of torch's cost
-                    return score.unsqueeze(-1), (torch.from_numpy(np.zeros(self._flag_shape, np.bool_)) if self._cpu
-                                                 else torch.zeros(self._flag_shape, dtype=torch.bool, device=obs.device))
+                if total == total and total != -math.inf and same_device:
+                    return score.unsqueeze(-1), self._no_failure(obs.device)
             return self._validated(score, obs)
         return self._checked_step(obs, action, next_obs)
+
+    def _no_failure(self, device: torch.device) -> torch.Tensor:
+        """The all-False failure mask [*batch, 1] (on CPU numpy's zeros: a third of ``torch.zeros``'s cost)."""
+        if self._cpu:
+            return torch.from_numpy(np.zeros(self._flag_shape, np.bool_))
+        return torch.zeros(self._flag_shape, dtype=torch.bool, device=device)
 
     def _checked_step(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor):
         """:meth:`_score_step` for any inputs: cast, moved, non-finite ones scored by ``score_step`` (+inf)."""
