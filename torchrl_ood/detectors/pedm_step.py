@@ -46,6 +46,8 @@ Example:
 """
 from __future__ import annotations
 
+import importlib
+from types import ModuleType
 from typing import Callable, NamedTuple
 
 import numpy as np
@@ -54,7 +56,7 @@ from torch.nn import functional as F
 
 from torchrl_ood.detectors.ensemble import GaussianEnsemble, gaussian_output
 
-__all__ = ["BACKENDS", "StepTensors", "numpy_backend_error", "numpy_step_scorer", "torch_step_scorer"]
+__all__ = ["BACKENDS", "StepTensors", "numpy_backend_error", "numpy_step_scorer", "step_kernels", "torch_step_scorer"]
 
 BACKENDS = ("torch", "numpy")
 _AGGREGATIONS = ("min", "mean", "max")  # the sampling score's aggregations of the numpy backend
@@ -141,26 +143,31 @@ def numpy_backend_error(scoring: str, aggregation: str, device: torch.device) ->
     return None
 
 
+def step_kernels() -> ModuleType:
+    """:mod:`torchrl_ood.detectors.step_kernels`, imported when the first CPU scorer is built: it imports numba
+    (half a second), which ``import torchrl_ood`` and its detectors' modules do not."""
+    return importlib.import_module("torchrl_ood.detectors.step_kernels")
+
+
 def numpy_step_scorer(p: StepTensors, batch: torch.Size, scoring: str, aggregation: str):
     """The ``"numpy"`` backend (see the module docstring), for a score :func:`numpy_backend_error` accepts: one
     call of the compiled :func:`~torchrl_ood.detectors.step_kernels.pedm_step` per step, on arrays prepared
     here."""
-    from torchrl_ood.detectors import step_kernels  # numba: imported when a scorer is built, not with the package
-
+    kernels = step_kernels()
     n, members, out_dim, shape = batch.numel(), p.members, p.out_dim, tuple(batch)
     width = p.flat_bias.numel() // members
     first = (p.flat_weight.reshape(-1, members, width).transpose(0, 1), p.flat_bias.reshape(members, 1, width))
-    layers = step_kernels.ensemble_arrays([first, *p.rest], n, np.float32)
+    layers = kernels.ensemble_arrays([first, *p.rest], n, np.float32)
     if scoring == "sampling":  # the head's mean predicts (s' - s) / sd_delta: the target needs no shift
         layers[4][:, :out_dim] += (p.delta_mean / p.delta_std).numpy()
     x = np.zeros((n, layers[0].shape[0]), np.float32)
     x[:, -1] = 1.0
     how = 3 if scoring == "variance" else _AGGREGATIONS.index(aggregation)
-    arrays = (x, *layers, step_kernels.variance_terms(p.bounds, members, out_dim), (1.0 / p.delta_std).numpy(),
+    arrays = (x, *layers, kernels.variance_terms(p.bounds, members, out_dim), (1.0 / p.delta_std).numpy(),
               p.bank.contiguous().numpy(), np.empty((n, 2 * out_dim), np.float32), np.empty(n, np.float32),
               np.empty((n, p.bank.shape[-1]), np.float32), np.empty((n, out_dim), np.float32),
               np.empty(n, np.bool_), how)
-    kernel = step_kernels.pedm_step
+    kernel = kernels.pedm_step
 
     def step(observation, action, next_observation, state=None):
         score = np.empty(n, np.float32)

@@ -66,6 +66,8 @@ import math
 import numpy as np
 import torch
 
+from torchrl_ood.detectors.pedm_step import step_kernels
+
 __all__ = ["MAX_INPUT_Z", "NumpyResidualStep", "numpy_residual_scorer"]
 
 _SCALARS = ("magnitude", "motion", "action")  # the per-step features before r (rows of the EWMA state)
@@ -96,15 +98,14 @@ class NumpyResidualStep:
     checks_inputs = True  # see OODDetector.step_scorer: OODTransform skips its own check of the inputs
 
     def __init__(self, detector, n: int, batch: torch.Size):
-        from torchrl_ood.detectors import step_kernels  # numba: imported when a scorer is built, not with the package
-
-        self.detector, self.n, self.batch, self._kernel = detector, n, batch, step_kernels.residual_step
-        self.arrays = (*self._forward_arrays(detector, n, step_kernels), *self._feature_arrays(detector, n),
+        kernels = step_kernels()
+        self.detector, self.n, self.batch, self._kernel = detector, n, batch, kernels.residual_step
+        self.arrays = (*self._forward_arrays(detector, n, kernels), *self._feature_arrays(detector, n),
                        *self._statistic_arrays(detector, n))
         if self._attributes:  # (state, attribution) of the last step, computed with its score (OODTransform reads it)
             self.last_attribution: tuple[torch.Tensor | None, torch.Tensor | None] = (None, None)
 
-    def _forward_arrays(self, detector, n: int, step_kernels) -> tuple:
+    def _forward_arrays(self, detector, n: int, kernels) -> tuple:
         """The ensemble's layers in float64 as the kernel takes them (:func:`~.step_kernels.ensemble_arrays`,
         the head's mean predicting (s' - s) / sd_delta), the rows' buffer and the log-variance bound's terms."""
         b = detector.base
@@ -113,13 +114,13 @@ class NumpyResidualStep:
         # a single env: float32 weights (their values are float32's) read by loops that accumulate in float64,
         # half the memory traffic of float64 weights (the env's step and the policy evict them between two steps);
         # sub-envs: float64 weights and BLAS, whose products over more rows outrun the loops
-        layers = step_kernels.ensemble_arrays(params, rows, np.float64, np.float32 if n == 1 else np.float64)
+        layers = kernels.ensemble_arrays(params, rows, np.float64, np.float32 if n == 1 else np.float64)
         layers[4][:, :d] += (b.delta_mean / b.delta_std).double().numpy()  # the head's bias
         x = np.zeros((rows, layers[0].shape[0]))
         x[:, -1] = 1.0
         self.d = d
         return (x, *layers, b.input_mean.double().numpy(), 1.0 / (MAX_INPUT_Z * b.input_std.double().numpy()),
-                np.empty(n, np.bool_), step_kernels.variance_terms(bounds, params[0][0].shape[0], d))
+                np.empty(n, np.bool_), kernels.variance_terms(bounds, params[0][0].shape[0], d))
 
     def _feature_arrays(self, detector, n: int) -> tuple:
         """The whitening (mu, L^-T), the target's scale and the scalars' nominal means; the features' buffer."""
