@@ -32,6 +32,8 @@ import numpy as np
 from numba import njit, types
 from numba.extending import overload
 
+from torchrl_ood.detectors.residual_step import _R, _TINY
+
 __all__ = ["ensemble_arrays", "pedm_step", "residual_step", "silu", "silu32", "variance_terms"]
 
 _LOG2E, _LN2_HI, _LN2_LO = 1.4426950408889634, 6.93147180369123816490e-01, 1.90821492927058770002e-10
@@ -217,7 +219,7 @@ def _features(nxt, x, out, bad, bounds, inv_std, mu, inv_l_t, scalar_mean, z):
             m, m0 = m / members, m0 / members
             for k in range(members):
                 var += (out[k, i, j] - m) ** 2
-            sd = max(math.sqrt(var / members), 1e-6)
+            sd = max(math.sqrt(var / members), _TINY)
             blocks[0, j] = ((nxt[i, j] - x[i, j]) * inv_std[j] - m) / sd - mu[j]
             blocks[1, j] = m / sd
             blocks[2, j] = (m - m0) / sd if out.shape[1] > n else 0.0
@@ -234,10 +236,10 @@ def _features(nxt, x, out, bad, bounds, inv_std, mu, inv_l_t, scalar_mean, z):
             u1 += white[1, j] * white[1, j]
             u2 += white[2, j] * white[2, j]
         z[i, 0] = r2 / d - scalar_mean[0]
-        z[i, 1] = ru1 / max(math.sqrt(u1), 1e-6) - scalar_mean[1]
-        z[i, 2] = ru2 / max(math.sqrt(u2), 1e-6) - scalar_mean[2]
+        z[i, 1] = ru1 / max(math.sqrt(u1), _TINY) - scalar_mean[1]
+        z[i, 2] = ru2 / max(math.sqrt(u2), _TINY) - scalar_mean[2]
         for j in range(d):
-            z[i, 3 + j] = white[0, j]
+            z[i, _R + j] = white[0, j]
         finite = not bad[i]
         for j in range(z.shape[1]):
             finite = finite and math.isfinite(z[i, j])
@@ -272,18 +274,18 @@ def _advance(prev, z, weights, keep, clip, state):
 @njit(cache=True)
 def _statistics(state, latched, at, inv_scale, roots, gumbel, score, stats, work):
     """Every statistic [n, S] in reduced Gumbel units (``gumbel`` [2, S]: location, scale) and the score, their
-    maximum (NaN if one is NaN); +inf on a latched row. ``at`` [3 + 3 + 1, A]: each statistic's index in
+    maximum (NaN if one is NaN); +inf on a latched row. ``at`` [5, A]: each statistic's index in
     ``stats`` (-1: not computed): row 0 column 0 ``"step"`` (|r|² / D), rows 1 to 3 the magnitude, motion and
     action EWMAs ((E / spread)², ``inv_scale`` [3, A]), row 4 the MEWMAs (|C^T E|² / D, ``roots`` [A, D, D] the
     factors C / sqrt(D) of S^-1); ``work`` [D] a buffer."""
-    n, d, smoothed = state.shape[0], state.shape[1] - 3, state.shape[2] - 1
+    n, d, smoothed = state.shape[0], state.shape[1] - _R, state.shape[2] - 1
     for i in range(n):
         if at[0, 0] >= 0:
             total = 0.0
             for j in range(d):
-                total += float(state[i, 3 + j, 0]) ** 2
+                total += float(state[i, _R + j, 0]) ** 2
             stats[i, at[0, 0]] = total / d
-        for q in range(3):
+        for q in range(_R):
             for k in range(smoothed):
                 if at[1 + q, k] >= 0:
                     stats[i, at[1 + q, k]] = (state[i, q, 1 + k] * inv_scale[q, k]) ** 2
@@ -292,7 +294,7 @@ def _statistics(state, latched, at, inv_scale, roots, gumbel, score, stats, work
                 work[:] = 0.0
                 for m in range(d):  # the inner loop over the columns vectorises
                     for j in range(d):
-                        work[j] += state[i, 3 + m, 1 + k] * roots[k, m, j]
+                        work[j] += state[i, _R + m, 1 + k] * roots[k, m, j]
                 stats[i, at[4, k]] = np.sum(work * work)
         best = -np.inf
         for s in range(stats.shape[1]):
@@ -319,7 +321,7 @@ def _attribute(state, stats, latched, candidates, per_dim, shares):
         shares[i, :] = 0.0
         for m in range(d):
             for j in range(d):
-                shares[i, j] += state[i, 3 + m, candidates[0, best]] * per_dim[m, j]
+                shares[i, j] += state[i, _R + m, candidates[0, best]] * per_dim[m, j]
         total, finite = 0.0, not latched[i]
         for j in range(d):
             shares[i, j] = shares[i, j] * shares[i, j]
