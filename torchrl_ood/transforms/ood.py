@@ -22,8 +22,9 @@ entries with the fitted dims (a ``ValueError`` naming the key otherwise), so a m
 
 Per step the transform runs the detector's :meth:`~torchrl_ood.detectors.base.OODDetector.step_scorer`, built at
 every reset (changes to the detector take effect at the next reset): the model's arithmetic plus one finiteness
-check of the scores and, unless the scorer checks its inputs itself (``checks_inputs``), one of the inputs;
-everything else hoisted to construction and reset.
+check of the scores and, unless the scorer checks its inputs itself (``checks_inputs``), one of the inputs; the
+attribution is the scorer's own where it keeps one (``last_attribution``); everything else hoisted to
+construction and reset.
 
 Safety inside a rollout: a transition with NaN/Inf in s, a or s' scores ``+inf`` and is flagged. A detector
 *failure* is an exception from the detector (scoring, ``step_scorer``, ``init_state`` or ``reset_state``) or an
@@ -53,6 +54,7 @@ import math
 import warnings
 from collections import deque
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
@@ -137,6 +139,7 @@ class OODTransform(Transform):
         self._lean = False  # the next step may take the lean path (a scorer, no failed sub-envs; set at reset)
         self._batch, self._flag_shape, self._cpu, self._single = torch.Size(), (1,), True, True
         self._checks_inputs = False  # the scorer scores non-finite inputs itself (see OODDetector.step_scorer)
+        self._scorer_attributes = False  # the scorer keeps the attribution of its last step (``last_attribution``)
         self._device = detector.device  # where the scorer wants its inputs (read at reset)
         self._online = _Online()  # the detector's state of the running episodes
         self._state_ready = False  # init_state succeeded since the last failure
@@ -163,11 +166,18 @@ class OODTransform(Transform):
         if self.error_key is not None:
             next_tensordict.set(self.error_key, error)
         if self.attribution_key is not None:
-            next_tensordict.set(self.attribution_key, self._attribution(score.shape[:-1]).to(score.device))
+            shares = self._attribution(score.shape[:-1])
+            next_tensordict.set(self.attribution_key, shares if self._cpu else shares.to(score.device))
         return next_tensordict
 
     def _attribution(self, batch: torch.Size) -> torch.Tensor:
-        """The detector's attribution of the step just scored (equal shares if the detector failed)."""
+        """The attribution of the step just scored: the scorer's own (``last_attribution``: (state, shares) of its
+        last step, computed with the score) when the state is its last one, else the detector's
+        ``state_attribution`` (equal shares if the detector failed)."""
+        if self._scorer_attributes:
+            state, shares = self._scorer.last_attribution
+            if state is self._online.state:
+                return shares
         dim = self.detector.observation_dim_
         try:
             return self.detector.state_attribution(self._online.state).reshape(*batch, dim)
@@ -195,9 +205,15 @@ class OODTransform(Transform):
                 total = score.item() if self._single else score.sum().item()
                 same_device = score.is_cpu if self._cpu else score.device == obs.device
                 if total == total and total != -math.inf and same_device:
-                    return score.unsqueeze(-1), torch.zeros(self._flag_shape, dtype=torch.bool, device=obs.device)
+                    return score.unsqueeze(-1), self._no_failure(obs.device)
             return self._validated(score, obs)
         return self._checked_step(obs, action, next_obs)
+
+    def _no_failure(self, device: torch.device) -> torch.Tensor:
+        """The all-False failure mask [*batch, 1] (on CPU numpy's zeros: a third of ``torch.zeros``'s cost)."""
+        if self._cpu:
+            return torch.from_numpy(np.zeros(self._flag_shape, np.bool_))
+        return torch.zeros(self._flag_shape, dtype=torch.bool, device=device)
 
     def _checked_step(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor):
         """:meth:`_score_step` for any inputs: cast, moved, non-finite ones scored by ``score_step`` (+inf)."""
@@ -292,6 +308,7 @@ class OODTransform(Transform):
         self._batch, self._flag_shape, self._cpu = torch.Size(batch), (*batch, 1), self._device.type == "cpu"
         self._single = self._batch.numel() == 1
         self._checks_inputs = getattr(self._scorer, "checks_inputs", False)  # scores NaN/inf inputs as score_step
+        self._scorer_attributes = self.attribution_key is not None and hasattr(self._scorer, "last_attribution")
 
     def _reset_detector(self, batch: torch.Size, mask: torch.Tensor | None) -> None:
         """Build the step scorer and (re)set the detector's state of the sub-envs in ``mask`` (all if None)."""
