@@ -210,6 +210,18 @@ def test_bad_arguments_are_refused(fitted_pedm, linear_pedm):
         ResidualDetector(linear_pedm).score(linear_episodes(1, seed=0))
 
 
+def test_step_statistic_alone_needs_no_smoothing(fitted_pedm, pendulum_data):
+    """``statistics=("step",), smoothing=()`` is accepted, so it fits and scores online as offline. Catches: the
+    MEWMA precisions stacked from an empty list (fit failed inside torch.stack; seen)."""
+    detector = ResidualDetector(fitted_pedm, statistics=("step",), smoothing=()).fit(pendulum_data).calibrate(
+        pendulum_data, target=0.2)
+    assert detector.statistic_names == ["step"]
+    env = TransformedEnv(pendulum(), OODTransform(detector))
+    env.set_seed(2)
+    td = env.rollout(40, break_when_any_done=False)
+    torch.testing.assert_close(td["next", "ood_score"].squeeze(-1), detector.score(td), **SCORE_TOLERANCE)
+
+
 def test_nan_step_scores_inf_latches_and_online_equals_offline(linear_monitor):
     """Catches: a NaN state (0 * inf in the alpha = 1 EWMA) or a non-finite input scored as finite."""
     data = linear_episodes(2, seed=8)
