@@ -2,6 +2,7 @@
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from torchrl_ood.apps import bench_detector as speed
@@ -13,7 +14,7 @@ TRAINING = {"batched ensemble steps/s": 98.0, "member loop steps/s": 70.0, "trai
 
 def _row(configuration, sub_envs, added, ratio):
     return {"configuration": configuration, "sub-envs": sub_envs, "steps": 10, "ms per step": 0.5 + added,
-            "ratio": ratio, "added ms per step": added}
+            "ratio": ratio, "added ms per step": added, "mean ms per step": 0.7 + added}
 
 
 def _online(added_1x16, added_paper, ratio_8):
@@ -75,3 +76,20 @@ def test_online_rows_and_registered_detector_on_a_tiny_run():
     assert all(r["ratio"] == 1.0 for r in rows if r["configuration"] == "plain")
     with pytest.raises(ValueError, match="unknown detector 'Nope'"):
         speed.fit_registered("Nope")
+
+
+def test_online_rows_pair_the_steps(monkeypatch):
+    """Catches: the added cost taken unpaired (median step minus the plain median step) instead of as the median of
+    the per-step differences, a ratio that disagrees with it, or the mean column dropped."""
+    def fake_times(envs, actor, steps, reps):
+        plain = np.array([[1.0, 2.0, 3.0]])
+        return {name: plain if name == "plain" else plain + np.array([[0.5, 0.1, 9.0]]) for name in envs}
+
+    monkeypatch.setattr(speed, "_timed_rollouts", fake_times)
+    rows = speed.bench_online(steps=3, reps=1, sub_envs=2, sub_env_steps=3)
+    floor = next(r for r in rows if r["configuration"] == "minimal TorchRL transform (floor)")
+    assert floor["added ms per step"] == pytest.approx(500.0)  # unpaired it would read 2.1 - 2.0 s = 100 ms
+    assert floor["ms per step"] == pytest.approx(2100.0) and floor["ratio"] == pytest.approx(1.25)
+    assert floor["mean ms per step"] == pytest.approx(5200.0)
+    batched = next(r for r in rows if r["sub-envs"] == 2 and r["configuration"] != "plain")
+    assert batched["added ms per step"] == pytest.approx(500.0)

@@ -67,6 +67,32 @@ def test_one_small_group_runs_and_resumes(tmp_path):
     rows = bench_dexter.run_group(run, "reacher", "arns-light")
     assert {r["detector"] for r in rows} == set(bench_dexter.DETECTORS) and len(rows) == 2 * len(bench_dexter.DETECTORS)
     assert bench_dexter.run_group(run, "reacher", "arns-light") == rows  # cached
+    recosted = bench_dexter.recost_group(run, "reacher", "arns-light")
+    assert [{**r, "cost_ms": 0} for r in recosted] == [{**r, "cost_ms": 0} for r in rows]  # only the costs change
+    assert all(0 < r["cost_ms"] < 1e3 for r in recosted)
+    assert bench_dexter.run_group(run, "reacher", "arns-light") == recosted  # the cache holds the new costs
+
+
+def test_step_cost_is_the_step_scorers_cpu_time():
+    """Catches: the cost timed on ``score_step`` (the checked path OODTransform does not run per step) or by the
+    wall clock (a run paused or preempted by another job reads as a costly detector: 1819 ms once)."""
+    import time
+    from tensordict import TensorDict
+
+    class Sleeper:
+        def step_scorer(self, batch):
+            assert batch == torch.Size([])
+            return lambda o, a, n, state: (time.sleep(0.01), state)
+
+        def init_state(self, batch):
+            return None
+
+        def score_step(self, *args):
+            raise AssertionError("the cost must time the step scorer")
+
+    episode = TensorDict({"observation": torch.zeros(5, 3), "action": torch.zeros(5, 1),
+                          "next": {"observation": torch.zeros(5, 3)}}, [5])
+    assert bench_dexter.step_cost_ms(Sleeper(), episode) < 5.0  # 10 ms asleep per step, no CPU
 
 
 def test_episode_cache_uses_the_package_file_format_and_never_unpickles(tmp_path, monkeypatch):

@@ -7,11 +7,17 @@ reference measured in the same run, each aim beside its target (met / NOT met), 
    when there is one) plain, with a minimal TorchRL transform (the floor), with ``OODTransform`` of a 1 × 16 and of
    the paper-size PEDM (each per-step backend), of ``fit_monitor``'s detector (ResidualDetector) on a 1 × 16 and
    on the paper-size base, of every detector named in ``detectors``, and on a SerialEnv of 8 sub-envs (one
-   batched monitor against the plain batched rollout); thread CPU time, which other processes on a shared machine disturb less than wall time;
+   batched monitor against the plain batched rollout); thread CPU time of every step, which other processes on a
+   shared machine disturb less than wall time (the added cost: the median of the paired per-step differences);
 3. ensemble training steps/s at batch 256 per member, batched ``[B, in, out]`` weights vs a Python loop over B
    separate MLPs, both with ``Adam(fused=True)``.
 
-Timings are medians over repetitions; the compared configurations alternate within each repetition. The record
+Scoring and training timings are medians over repetitions. The online ones are per step: every configuration
+drives the same seeded env with the same deterministic actor, so step ``i`` of repetition ``r`` is the same physics
+state in every configuration, and a configuration's added cost is the median over all (r, i) of its step time
+minus the plain rollout's. Whole-rollout times were too noisy for the aims: on a shared 2-core machine one rollout's
+thread CPU time varied by 2 x between repetitions, which moved a row's median or minimum by 0.1–0.2 ms between
+runs. The compared configurations alternate within each repetition. The record
 (``--out docs/data/performance.json``) generates the figures of the Detector speed page (:func:`render`).
 
 Example:
@@ -32,6 +38,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
@@ -158,18 +165,20 @@ def fit_registered(name: str) -> OODDetector:
     return detector
 
 
-def _timed_rollouts(envs: dict, actor, steps: int, reps: int) -> dict[str, float]:
-    """Median thread CPU seconds of ``env.rollout(steps)`` per env; the envs alternate within every repetition."""
+def _timed_rollouts(envs: dict, actor, steps: int, reps: int) -> dict[str, np.ndarray]:
+    """Thread CPU seconds of every step [reps, steps] of ``env.rollout(steps)`` per env (the first includes the
+    reset); the envs alternate within every repetition."""
     times = {name: [] for name in envs}
     with torch.no_grad():
         for env in envs.values():
             env.rollout(50, actor)
         for _ in range(reps):
             for name, env in envs.items():
-                start = time.thread_time()
-                env.rollout(steps, actor, break_when_any_done=False)
-                times[name].append(time.thread_time() - start)
-    return {name: statistics.median(t) for name, t in times.items()}
+                stamps = [time.thread_time()]
+                env.rollout(steps, actor, break_when_any_done=False,
+                            callback=lambda *_: stamps.append(time.thread_time()))
+                times[name].append(np.diff(stamps))
+    return {name: np.stack(t) for name, t in times.items()}
 
 
 PAPER, SMALL = "5x4x200, K=200", "1x16"
@@ -184,7 +193,7 @@ def _monitor_detector(hidden) -> OODDetector:
     return detector
 
 
-def bench_online(steps: int = 1000, reps: int = 5, sub_envs: int = 8, sub_env_steps: int = 250,
+def bench_online(steps: int = 1000, reps: int = 10, sub_envs: int = 8, sub_env_steps: int = 250,
                  detectors: dict[str, OODDetector] | None = None) -> list[dict]:
     """Rows of the online table: ``env.rollout`` of HalfCheetah-v5 plain, with the floor transform, with
     OODTransform of PEDM (each size and backend), of fit_monitor's detector (each base size) and of
@@ -204,14 +213,21 @@ def bench_online(steps: int = 1000, reps: int = 5, sub_envs: int = 8, sub_env_st
     rows = []
     for n, cases, n_steps in ((1, single, steps), (sub_envs, batched, sub_env_steps)):
         def env(transform, n=n):
-            base = make_env("halfcheetah", seed=0) if n == 1 else SerialEnv(n, functools.partial(make_env, "halfcheetah"))
+            if n == 1:
+                base = make_env("halfcheetah", seed=0)
+            else:  # seeded, so that every configuration steps the same states (the per-step pairing)
+                base = SerialEnv(n, functools.partial(make_env, "halfcheetah"))
+                base.set_seed(0)
             return base if transform is None else base.append_transform(transform)
 
         times = _timed_rollouts({name: env(t) for name, t in cases.items()}, actor, n_steps, reps)
+        plain = float(np.median(times["plain"]))
         for name, seconds in times.items():
+            added = float(np.median(seconds - times["plain"]))  # paired: the same step of the same repetition
             rows.append({"configuration": name, "sub-envs": n, "steps": n_steps,
-                         "ms per step": seconds / n_steps * 1e3, "ratio": seconds / times["plain"],
-                         "added ms per step": (seconds - times["plain"]) / n_steps * 1e3})
+                         "ms per step": float(np.median(seconds)) * 1e3, "ratio": (plain + added) / plain,
+                         "added ms per step": added * 1e3,
+                         "mean ms per step": float(seconds.mean()) * 1e3})
     return rows
 
 
@@ -302,7 +318,7 @@ def _machine(threads: int, online_threads: int, note: str) -> str:
     return f"{text}; {note}" if note else text
 
 
-def run(threads: int = 2, online_threads: int = 1, reps: int = 5, detectors=(), out: str | None = None,
+def run(threads: int = 2, online_threads: int = 1, reps: int = 10, detectors=(), out: str | None = None,
         note: str = "") -> dict:
     """Run the benchmarks; print every figure and each aim (met / NOT met); write the record to ``out``."""
     load_start = os.getloadavg()[0]
@@ -318,7 +334,8 @@ def run(threads: int = 2, online_threads: int = 1, reps: int = 5, detectors=(), 
                        f"start, {os.getloadavg()[0]:.1f} at the end",
             "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
             "config": {"task": "HalfCheetah-v5", "policy": actor_name, "online steps": 1000, "sub-env steps": 250,
-                       "repetitions": reps, "clock (online)": "thread CPU time", "clock (scoring, training)": "wall",
+                       "repetitions": reps, "clock (online)": "thread CPU time", "statistic (online)": "median per step; added: median of paired per-step differences",
+                       "clock (scoring, training)": "wall",
                        "scoring batch": 4096, "models": "PEDM 5 members, 4x200 or 1x16 hidden, K=200 particles, "
                        "fitted 1 epoch on random HalfCheetah-sized data (timing only); fit_monitor's detector "
                        "(ResidualDetector) on each as its base", "detectors": list(detectors)},
@@ -337,12 +354,14 @@ def run(threads: int = 2, online_threads: int = 1, reps: int = 5, detectors=(), 
 def render(data: dict) -> str:
     """The performance page's generated block: the online table, the aims and the scoring / training figures."""
     lines = [f"Run of {data['date']}: `{data['command']}`. Machine: {data['machine']}. Online: "
-             f"`env.rollout` of {data['config']['task']} with the {data['config']['policy']}, median "
-             f"{data['config']['clock (online)']} of {data['config']['repetitions']} repetitions, the configurations "
-             "alternating within each repetition.", "",
-             "| configuration | sub-envs | ms per step | ratio to plain | added ms per step |", "|---|---|---|---|---|"]
+             f"`env.rollout` of {data['config']['task']} with the {data['config']['policy']}, "
+             f"{data['config']['clock (online)']} of every step of {data['config']['repetitions']} repetitions, the "
+             "configurations alternating within each repetition: the median step, the median of the paired "
+             "per-step differences to the plain rollout (added) and the mean step.",
+             "", "| configuration | sub-envs | ms per step | ratio to plain | added ms per step | mean ms per step |",
+             "|---|---|---|---|---|---|"]
     lines += [f"| {r['configuration']} | {r['sub-envs']} | {r['ms per step']:.3f} | {r['ratio']:.2f} | "
-              f"{r['added ms per step']:+.3f} |" for r in data["online"]]
+              f"{r['added ms per step']:+.3f} | {r['mean ms per step']:.3f} |" for r in data["online"]]
     s, t = data["scoring"], data["training"]
     lines += ["", f"Batched scoring (N = 4096, 5 × 4 × 200, K = 200): {s['scoring transitions/s'] / 1e3:.1f}k "
               f"transitions/s, {s['share of matmul rate']:.1%} of this CPU's fp32 matmul rate measured in the same run "
@@ -367,7 +386,8 @@ def register_cli(subparsers) -> None:
     p = subparsers.add_parser("bench-detector", help="scoring, online-overhead and training speed benchmarks")
     p.add_argument("--threads", type=int, default=2, help="torch threads for scoring and training")
     p.add_argument("--online-threads", type=int, default=1, help="torch threads for the rollout comparison")
-    p.add_argument("--reps", type=int, default=5, help="repetitions of each rollout (medians are reported)")
+    p.add_argument("--reps", type=int, default=10,
+                   help="repetitions of each rollout (the online rows are medians over every step)")
     p.add_argument("--detector", action="append", default=[], metavar="NAME",
                    help="also time OODTransform of this registered detector class (repeatable), fitted briefly")
     p.add_argument("--out", default=None, help="write the run's record as JSON here (docs: docs/data/performance.json)")

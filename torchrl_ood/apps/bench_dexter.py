@@ -10,8 +10,10 @@ protocol: detectors train on uncorrelated noise of the same strength). Every det
 at most 5 % of the ``cal`` episodes ever exceed (the conformal rank of the per-episode maxima; with 20 episodes, their
 maximum). Per (condition, detector) a row records AUROC over all steps (ours, and DEXTER's way, max(AUROC,
 1 - AUROC)), the share of perturbed episodes detected at or after the onset, the median delay, the share of test
-episodes with a false alarm before the onset, and the detector's mean per-step cost online (``score_step``, one
-sub-env, one thread, measured in the same run on one ``cal`` episode).
+episodes with a false alarm before the onset, and the detector's mean per-step cost online: its step scorer (what
+``OODTransform`` runs each step), one sub-env, one thread, thread CPU time over one ``cal`` episode, so that other
+processes' preemption does not count. ``--recost`` measures the costs again from the cache (on a quieter
+machine, say) and leaves every other figure as it is.
 
 Episodes, fitted detectors, DEXTER's features and the rows are cached under the output directory, so an
 interrupted run resumes; ``--export`` writes the committed data file (``docs/data/dexter.json``) that
@@ -158,13 +160,33 @@ def episode_threshold(maxima: torch.Tensor, rate: float = FALSE_ALARM) -> float:
 
 
 def step_cost_ms(detector: OODDetector, episode: TensorDictBase) -> float:
-    """Mean wall-clock ms of ``score_step`` per step over ``episode`` (one sub-env), state carried as online."""
-    state = detector.init_state(torch.Size([1]))
-    obs, act, nxt = episode["observation"], episode["action"], episode["next", "observation"]
-    started = time.perf_counter()
+    """Mean thread-CPU ms per step of the detector's default step scorer (``OODTransform``'s per-step call) over
+    ``episode``, one env, state carried as online; after one warm-up step (a compiled kernel loads on its first
+    call)."""
+    step = detector.step_scorer(torch.Size([]))
+    obs, act, nxt = (episode[key].float() for key in ("observation", "action", ("next", "observation")))
+    step(obs[0], act[0], nxt[0], detector.init_state(torch.Size([])))
+    state = detector.init_state(torch.Size([]))
+    started = time.thread_time()
     for t in range(len(obs)):
-        _, state = detector.score_step(obs[t : t + 1], act[t : t + 1], nxt[t : t + 1], state)
-    return 1e3 * (time.perf_counter() - started) / len(obs)
+        _, state = step(obs[t], act[t], nxt[t], state)
+    return 1e3 * (time.thread_time() - started) / len(obs)
+
+
+def recost_group(run: _Run, task: str, group: str) -> list[dict]:
+    """The cached rows of one (task, group) with every detector's ``cost_ms`` measured again on the same ``cal``
+    episode (the detectors from the cache; nothing else changes)."""
+    out_path = run.root / "rows" / task / f"{group}.json"
+    rows = json.loads(out_path.read_text())
+    n = dict(zip(("fit", "std", "cal", "test"), run.config["episodes"].get(task, run.config["episodes"]["default"])))
+    seed = run.config["seed"]
+    fit, std, cal = (run.episodes(task, group, part, None, n[part], seed + i)
+                     for i, part in enumerate(("fit", "std", "cal")))
+    first_cal = cal[cal["collector", "traj_ids"] == cal["collector", "traj_ids"][0]]
+    costs = {name: step_cost_ms(d, first_cal) for name, d in _detectors(run, task, group, fit, std, cal).items()}
+    rows = [{**row, "cost_ms": costs[row["detector"]]} for row in rows]
+    out_path.write_text(json.dumps(rows))
+    return rows
 
 
 def _row(scores: list, labels: list, threshold: float) -> dict:
@@ -313,7 +335,12 @@ def _cmd(args) -> int:
         for group in args.groups:
             if group != "clean" and group.split("-")[0] not in _modes(task):
                 continue
-            rows = tsfresh_check(run, task, group, args.tsfresh) if args.tsfresh else run_group(run, task, group)
+            if args.recost:
+                if not (root / "rows" / task / f"{group}.json").is_file():
+                    continue
+                rows = recost_group(run, task, group)
+            else:
+                rows = tsfresh_check(run, task, group, args.tsfresh) if args.tsfresh else run_group(run, task, group)
             print(f"{task} {group}: {len(rows)} rows", flush=True)
     if args.export:
         paths = sorted((root / "rows").glob("*/*.json"))
@@ -354,6 +381,8 @@ def register_cli(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--tsfresh", type=int, default=0, metavar="K",
                    help="instead of the groups' rows: DEXTER with tsfresh vs catch22 on the first K episodes")
+    p.add_argument("--recost", action="store_true",
+                   help="measure the cached rows' per-step costs again (nothing else is recomputed)")
     p.add_argument("--export", help="write the docs data file (docs/data/dexter.json)")
     p.add_argument("--machine", default="2-core shared CPU, 1 torch thread")
     p.add_argument("--command", default="", help="the command line recorded in the data file (default: this one)")
