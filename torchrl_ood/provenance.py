@@ -67,3 +67,40 @@ def versions() -> dict:
 def provenance() -> dict:
     """:func:`machine`, :func:`versions` and the 1-, 5- and 15-minute load averages now: a data file's record."""
     return {"machine": machine(), "versions": versions(), "load_average": [round(x, 2) for x in os.getloadavg()]}
+
+
+class HostSteal:
+    """The share of this machine's CPU time that its hypervisor gave to other guests ("steal" in ``/proc/stat``)
+    while the ``with`` block ran; a virtual machine's timings are inflated by about that share even in thread CPU
+    time. ``share`` is None where ``/proc/stat`` has no steal column (not Linux).
+
+    Example:
+        >>> with HostSteal() as steal:
+        ...     _ = sum(range(10_000))
+        >>> steal.share is None or 0.0 <= steal.share <= 1.0
+        True
+    """
+
+    def __init__(self, stat: str = "/proc/stat"):
+        self._stat = Path(stat)
+        self.share: float | None = None
+
+    def _times(self) -> tuple[int, int] | None:
+        """(steal, total) jiffies of all CPUs since boot."""
+        try:
+            fields = self._stat.read_text().splitlines()[0].split()
+        except OSError:
+            return None
+        if fields[0] != "cpu" or len(fields) < 9:
+            return None
+        values = [int(v) for v in fields[1:9]]  # user nice system idle iowait irq softirq steal
+        return values[7], sum(values)
+
+    def __enter__(self) -> HostSteal:
+        self._start = self._times()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        end = self._times()
+        if self._start is not None and end is not None and end[1] > self._start[1]:
+            self.share = (end[0] - self._start[0]) / (end[1] - self._start[1])

@@ -53,7 +53,7 @@ from torchrl_ood.detectors.ensemble import GaussianEnsemble
 from torchrl_ood.detectors.pedm import PEDM
 from torchrl_ood.detectors.pedm_step import BACKENDS
 from torchrl_ood.envs import make_env
-from torchrl_ood.provenance import provenance
+from torchrl_ood.provenance import HostSteal, provenance
 from torchrl_ood.trainers import load_policy, shipped_tasks
 from torchrl_ood.trainers.loader import policy_sha256
 from torchrl_ood.transforms.ood import OODTransform
@@ -323,15 +323,19 @@ def run(threads: int = 2, online_threads: int = 1, reps: int = 10, detectors=(),
     """Run the benchmarks; print every figure and each aim (met / NOT met); write the record to ``out``."""
     load_start = os.getloadavg()[0]
     extra = {name: fit_registered(name) for name in detectors}
-    torch.set_num_threads(threads)
-    scoring, training = bench_scoring(), bench_training()
-    torch.set_num_threads(online_threads)
-    online = bench_online(reps=reps, detectors=extra)
+    with HostSteal() as steal:
+        torch.set_num_threads(threads)
+        scoring, training = bench_scoring(), bench_training()
+        torch.set_num_threads(online_threads)
+        online = bench_online(reps=reps, detectors=extra)
+    stolen = "not measured" if steal.share is None else f"{steal.share:.1%}"
     actor_name = _actor()[1]
     data = {"command": " ".join(["torchrl-ood", "bench-detector", *sys.argv[2:]]) if sys.argv[1:2] == ["bench-detector"]
             else f"torchrl_ood.apps.bench_detector.run(threads={threads}, online_threads={online_threads})",
             "machine": f"{_machine(threads, online_threads, note)}; 1-min load average {load_start:.1f} at the "
-                       f"start, {os.getloadavg()[0]:.1f} at the end",
+                       f"start, {os.getloadavg()[0]:.1f} at the end; hypervisor steal {stolen} of the CPU time "
+                       "during the run",
+            "host steal share": steal.share,
             "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
             "config": {"task": "HalfCheetah-v5", "policy": actor_name, "online steps": 1000, "sub-env steps": 250,
                        "repetitions": reps, "clock (online)": "thread CPU time", "statistic (online)": "median per step; added: median of paired per-step differences",

@@ -51,7 +51,7 @@ from torchrl_ood.detectors.sequential import SequentialDetector
 from torchrl_ood.envs import get_ar_scenario, get_task, make_env
 from torchrl_ood.evaluation import collect_episodes
 from torchrl_ood.monitor import fit_monitor
-from torchrl_ood.provenance import provenance
+from torchrl_ood.provenance import HostSteal, provenance
 from torchrl_ood.trainers.loader import load_policy, policy_sha256
 from torchrl_ood.transforms import InjectionSchedule
 
@@ -331,17 +331,10 @@ def _cmd(args) -> int:
     root.mkdir(parents=True, exist_ok=True)
     stored.write_text(json.dumps(config))
     run = _Run(root, config)
-    for task in args.tasks:
-        for group in args.groups:
-            if group != "clean" and group.split("-")[0] not in _modes(task):
-                continue
-            if args.recost:
-                if not (root / "rows" / task / f"{group}.json").is_file():
-                    continue
-                rows = recost_group(run, task, group)
-            else:
-                rows = tsfresh_check(run, task, group, args.tsfresh) if args.tsfresh else run_group(run, task, group)
-            print(f"{task} {group}: {len(rows)} rows", flush=True)
+    with HostSteal() as steal:
+        _run_groups(run, args)
+    if steal.share is not None:  # the per-step costs are inflated by about this share (see HostSteal)
+        print(f"hypervisor steal during the run: {steal.share:.1%} of the CPU time", flush=True)
     if args.export:
         paths = sorted((root / "rows").glob("*/*.json"))
         rows = [_no_nan(r) for p in paths if ".tsfresh-" not in p.name for r in json.loads(p.read_text())]
@@ -353,6 +346,21 @@ def _cmd(args) -> int:
                 "tsfresh_check": checks, "provenance": provenance()}
         Path(args.export).write_text(json.dumps(data, indent=1) + "\n")
     return 0
+
+
+def _run_groups(run: _Run, args) -> None:
+    """The rows (or the tsfresh check, or the costs again) of every task and group asked for."""
+    for task in args.tasks:
+        for group in args.groups:
+            if group != "clean" and group.split("-")[0] not in _modes(task):
+                continue
+            if args.recost:
+                if not (run.root / "rows" / task / f"{group}.json").is_file():
+                    continue
+                rows = recost_group(run, task, group)
+            else:
+                rows = tsfresh_check(run, task, group, args.tsfresh) if args.tsfresh else run_group(run, task, group)
+            print(f"{task} {group}: {len(rows)} rows", flush=True)
 
 
 def _modes(task: str) -> list[str]:
