@@ -70,9 +70,9 @@ def provenance() -> dict:
 
 
 class HostSteal:
-    """The share of this machine's CPU time that its hypervisor gave to other guests ("steal" in ``/proc/stat``)
-    while the ``with`` block ran; a virtual machine's timings are inflated by about that share even in thread CPU
-    time. ``share`` is None where ``/proc/stat`` has no steal column (not Linux).
+    """Of the time this machine's CPUs wanted to run (not idle) while the ``with`` block ran, the share that its
+    hypervisor gave to other guests ("steal" in ``/proc/stat``); a virtual machine's timings are inflated by about
+    that share, thread CPU time included. ``share`` is None where ``/proc/stat`` has no steal column (not Linux).
 
     Example:
         >>> with HostSteal() as steal:
@@ -86,7 +86,7 @@ class HostSteal:
         self.share: float | None = None
 
     def _times(self) -> tuple[int, int] | None:
-        """(steal, total) jiffies of all CPUs since boot."""
+        """(steal, steal + busy) jiffies of all CPUs since boot."""
         try:
             fields = self._stat.read_text().splitlines()[0].split()
         except OSError:
@@ -94,7 +94,7 @@ class HostSteal:
         if fields[0] != "cpu" or len(fields) < 9:
             return None
         values = [int(v) for v in fields[1:9]]  # user nice system idle iowait irq softirq steal
-        return values[7], sum(values)
+        return values[7], sum(values) - values[3] - values[4]
 
     def __enter__(self) -> HostSteal:
         self._start = self._times()

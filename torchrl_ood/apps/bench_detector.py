@@ -333,8 +333,8 @@ def run(threads: int = 2, online_threads: int = 1, reps: int = 10, detectors=(),
     data = {"command": " ".join(["torchrl-ood", "bench-detector", *sys.argv[2:]]) if sys.argv[1:2] == ["bench-detector"]
             else f"torchrl_ood.apps.bench_detector.run(threads={threads}, online_threads={online_threads})",
             "machine": f"{_machine(threads, online_threads, note)}; 1-min load average {load_start:.1f} at the "
-                       f"start, {os.getloadavg()[0]:.1f} at the end; hypervisor steal {stolen} of the CPU time "
-                       "during the run",
+                       f"start, {os.getloadavg()[0]:.1f} at the end; hypervisor steal {stolen} of the busy CPU "
+                       "time during the run",
             "host steal share": steal.share,
             "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
             "config": {"task": "HalfCheetah-v5", "policy": actor_name, "online steps": 1000, "sub-env steps": 250,

@@ -334,7 +334,7 @@ def _cmd(args) -> int:
     with HostSteal() as steal:
         _run_groups(run, args)
     if steal.share is not None:  # the per-step costs are inflated by about this share (see HostSteal)
-        print(f"hypervisor steal during the run: {steal.share:.1%} of the CPU time", flush=True)
+        print(f"hypervisor steal during the run: {steal.share:.1%} of the busy CPU time", flush=True)
     if args.export:
         paths = sorted((root / "rows").glob("*/*.json"))
         rows = [_no_nan(r) for p in paths if ".tsfresh-" not in p.name for r in json.loads(p.read_text())]
