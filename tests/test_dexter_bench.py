@@ -116,3 +116,11 @@ def test_episode_cache_uses_the_package_file_format_and_never_unpickles(tmp_path
     cached = run.episodes("reacher", "clean", "fit", None, 2, 0)
     assert (tmp_path / "episodes" / "reacher" / "clean" / "fit.safetensors").is_file()
     assert cached.batch_size == first.batch_size and (cached == first).all()
+
+
+def test_recost_and_tsfresh_together_are_a_clear_error(tmp_path):
+    """Catches: ``--recost --tsfresh K`` silently re-measuring the rows and skipping the tsfresh check."""
+    from torchrl_ood.cli import main
+
+    with pytest.raises(SystemExit, match="--recost re-measures"):
+        main(["bench-dexter", "--out", str(tmp_path), "--recost", "--tsfresh", "1", "--tasks", "reacher"])

@@ -173,17 +173,31 @@ def step_cost_ms(detector: OODDetector, episode: TensorDictBase) -> float:
     return 1e3 * (time.thread_time() - started) / len(obs)
 
 
+def _counts(run: _Run, task: str) -> dict[str, int]:
+    """Episodes per part (fit, std, cal, test) for ``task``."""
+    return dict(zip(("fit", "std", "cal", "test"), run.config["episodes"].get(task, run.config["episodes"]["default"])))
+
+
+def _nominal(run: _Run, task: str, group: str) -> tuple[TensorDictBase, TensorDictBase, TensorDictBase]:
+    """The group's nominal episodes (fit, std, cal), from the cache or collected from their seeds."""
+    n, seed = _counts(run, task), run.config["seed"]
+    return tuple(run.episodes(task, group, part, None, n[part], seed + i)
+                 for i, part in enumerate(("fit", "std", "cal")))
+
+
+def _costs(detectors: dict, cal: TensorDictBase) -> dict[str, float]:
+    """Each detector's :func:`step_cost_ms` on the first ``cal`` episode."""
+    first = cal[cal["collector", "traj_ids"] == cal["collector", "traj_ids"][0]]
+    return {name: step_cost_ms(d, first) for name, d in detectors.items()}
+
+
 def recost_group(run: _Run, task: str, group: str) -> list[dict]:
     """The cached rows of one (task, group) with every detector's ``cost_ms`` measured again on the same ``cal``
     episode (the detectors from the cache; nothing else changes)."""
     out_path = run.root / "rows" / task / f"{group}.json"
     rows = json.loads(out_path.read_text())
-    n = dict(zip(("fit", "std", "cal", "test"), run.config["episodes"].get(task, run.config["episodes"]["default"])))
-    seed = run.config["seed"]
-    fit, std, cal = (run.episodes(task, group, part, None, n[part], seed + i)
-                     for i, part in enumerate(("fit", "std", "cal")))
-    first_cal = cal[cal["collector", "traj_ids"] == cal["collector", "traj_ids"][0]]
-    costs = {name: step_cost_ms(d, first_cal) for name, d in _detectors(run, task, group, fit, std, cal).items()}
+    fit, std, cal = _nominal(run, task, group)
+    costs = _costs(_detectors(run, task, group, fit, std, cal), cal)
     rows = [{**row, "cost_ms": costs[row["detector"]]} for row in rows]
     out_path.write_text(json.dumps(rows))
     return rows
@@ -211,18 +225,14 @@ def run_group(run: _Run, task: str, group: str) -> list[dict]:
     missing = [d for d in DETECTORS if d not in {r["detector"] for r in rows}]
     if not missing:
         return rows
-    n = dict(zip(("fit", "std", "cal", "test"), run.config["episodes"].get(task, run.config["episodes"]["default"])))
-    seed = run.config["seed"]
-    fit = run.episodes(task, group, "fit", None, n["fit"], seed)
-    std = run.episodes(task, group, "std", None, n["std"], seed + 1)
-    cal = run.episodes(task, group, "cal", None, n["cal"], seed + 2)
+    n, seed = _counts(run, task), run.config["seed"]
+    fit, std, cal = _nominal(run, task, group)
     detectors = {k: v for k, v in _detectors(run, task, group, fit, std, cal).items() if k in missing}
     # the monitor calibrates itself (on a split of std + cal it makes inside fit_monitor); the others on cal
     thresholds = {name: d.threshold_ if name == "monitor" else
                   episode_threshold(torch.stack([s.max() for s in _per_episode(cal, d.score(cal))]))
                   for name, d in detectors.items()}
-    first_cal = cal[cal["collector", "traj_ids"] == cal["collector", "traj_ids"][0]]
-    costs = {name: step_cost_ms(d, first_cal) for name, d in detectors.items()}
+    costs = _costs(detectors, cal)
     for i, condition in enumerate(group_spec(task, group)["conditions"]):
         test = run.episodes(task, group, condition, condition, n["test"], seed + 10 + i)
         labels = _per_episode(test, test["next", "ood_label"].float())
@@ -242,8 +252,7 @@ def tsfresh_check(run: _Run, task: str, group: str, k: int) -> list[dict]:
     out_path = run.root / "rows" / task / f"{group}.tsfresh-{k}.json"
     if out_path.is_file():
         return json.loads(out_path.read_text())
-    n = dict(zip(("fit", "std", "cal", "test"), run.config["episodes"].get(task, run.config["episodes"]["default"])))
-    seed = run.config["seed"]
+    n, seed = _counts(run, task), run.config["seed"]
 
     def first(data: TensorDictBase, count: int) -> TensorDictBase:
         ids = data["collector", "traj_ids"]
@@ -330,6 +339,8 @@ def _cmd(args) -> int:
         raise SystemExit(f"{root} holds a run with another configuration ({stored}); use another --out")
     root.mkdir(parents=True, exist_ok=True)
     stored.write_text(json.dumps(config))
+    if args.recost and args.tsfresh:
+        raise SystemExit("--recost re-measures the groups' rows, not the tsfresh check: give one of them")
     run = _Run(root, config)
     with HostSteal() as steal:
         _run_groups(run, args)

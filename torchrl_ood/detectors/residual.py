@@ -358,10 +358,10 @@ class ResidualDetector(BaseWrapper, EpisodeCalibration, OODDetector):
         self.scalar_mean_ = self._whiten(w, directions)[:, :_R].double().mean(0)
         smoothed = self._run(self._whiten(w, directions).cpu(), episode, step)[..., 1:].double()  # [N, F, A]
         self.scalar_scale_ = smoothed[:, :_R].square().mean(0).sqrt().clamp_min(_TINY).float()
-        dims = smoothed.shape[1] - _R  # no smoothing weight (statistics ("step",)): no MEWMA precision
-        self.mewma_precision_ = torch.stack([torch.linalg.inv(_shrunk_covariance(smoothed[:, _R:, a], centred=False))
-                                             for a in range(len(self.smoothing))] or [torch.empty(0, dims, dims)]
-                                            ).float().reshape(len(self.smoothing), dims, dims)
+        dims = smoothed.shape[1] - _R
+        self.mewma_precision_ = torch.stack([
+            torch.linalg.inv(_shrunk_covariance(smoothed[:, _R:, a], centred=False)).float()
+            for a in range(len(self.smoothing))]) if self.smoothing else torch.empty(0, dims, dims)  # ("step",) only
 
     def _episode_statistic_maxima(self, w: torch.Tensor, directions: torch.Tensor, episode: torch.Tensor,
                                   step: torch.Tensor) -> torch.Tensor:
