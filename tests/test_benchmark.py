@@ -115,6 +115,28 @@ def test_calibrated_alarms_join_a_stored_run_on_its_fit_with_their_own_table(tin
         run_benchmark(tiny(detectors=ALARMS, calibration_episodes=10, false_alarm_rate=0.2), out, progress=False)
 
 
+def test_peers_join_a_stored_run_and_dexter_c_alarms_on_dexters_fit(tiny_run, tmp_path):
+    """Catches: DEXTER+C refitting DEXTER (another fit_key), its cells scored with the paper's metrics or shown in
+    the paper's tables, and the peers left out of Table 2."""
+    out = tmp_path / "copy"
+    shutil.copytree(tiny_run[0], out)
+    run_benchmark(tiny(detectors=["DEXTER", "EpisodeMeanRBF"]), out, progress=False)
+    model = RunStore(out).model_path("dm-cartpole", "DEXTER")
+    stamp = model.stat().st_mtime_ns
+    summary = run_benchmark(tiny(detectors=["DEXTER+C"], calibration_episodes=9,
+                                 false_alarm_rate=0.2), out, progress=False)
+    assert summary["cells_computed"] == 4 and model.stat().st_mtime_ns == stamp
+    assert not RunStore(out).model_path("dm-cartpole", "DEXTER+C").exists()
+    cells = {(c["detector"], c["condition"]): c for c in RunStore(out).cells()}
+    assert cells["DEXTER", "force-severe"]["params"]["features"] == "catch22"
+    assert cells["DEXTER+C", "force-severe"]["kind"] == "alarm"
+    assert cells["DEXTER+C", "nominal"]["episodes"] == 2
+    tables = summary["tables"]
+    assert tables["calibrated_alarms"].header[-1] == "DEXTER+C"
+    assert {"DEXTER", "EpisodeMeanRBF"} <= {row[0] for row in tables["table2_severe"].rows}
+    assert "DEXTER+C" not in {row[0] for row in tables["table2_severe"].rows}
+
+
 def test_changed_protocol_is_refused(tiny_run):
     with pytest.raises(ValueError, match="episodes"):
         run_benchmark(tiny(episodes=3), tiny_run[0], progress=False)

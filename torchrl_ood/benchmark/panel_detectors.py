@@ -33,16 +33,17 @@ from typing import Callable, NamedTuple
 from tensordict import TensorDictBase
 
 from torchrl_ood.detectors.classical import KNNDetector
-from torchrl_ood.detectors.pedm import PEDM
+from torchrl_ood.detectors.base import OODDetector
 from torchrl_ood.detectors.residual import STATISTICS
 from torchrl_ood.detectors.sequential import SequentialDetector
 from torchrl_ood.monitor import fit_monitor
 
 
 class DetectorInputs(NamedTuple):
-    """What a panel detector factory gets for one (env, policy)."""
+    """What a calibrated detector's factory gets for one (env, policy): ``base`` is the fitted model it is built on
+    (the task's PEDM; DEXTER for the benchmark's DEXTER+C)."""
 
-    pedm: PEDM
+    base: OODDetector
     train: TensorDictBase
     calibration: TensorDictBase
     standardise: TensorDictBase
@@ -87,10 +88,10 @@ def _per_step(base, inputs: DetectorInputs, **options) -> SequentialDetector:
     return SequentialDetector(base, **options).fit(inputs.standardise).calibrate(inputs.threshold, target=inputs.rate)
 
 
-register_panel_detector("monitor", lambda i: fit_monitor(None, i.calibration, i.rate, base=i.pedm, seed=i.seed))
+register_panel_detector("monitor", lambda i: fit_monitor(None, i.calibration, i.rate, base=i.base, seed=i.seed))
 #: The v4 candidate (docs/design.md): fit_monitor's statistics less the MEWMA.
 MONITOR_V4 = register_panel_detector("monitor v4 (no MEWMA)", lambda i: fit_monitor(
-    None, i.calibration, i.rate, base=i.pedm, seed=i.seed, statistics=[s for s in STATISTICS if s != "mewma"]),
+    None, i.calibration, i.rate, base=i.base, seed=i.seed, statistics=[s for s in STATISTICS if s != "mewma"]),
     default=False)
 
 
@@ -105,7 +106,7 @@ def _stored_only(name: str, version: str) -> Factory:
 #: the median of its nominal episode maxima), kept as the baseline its stored results give.
 PREVIOUS_MONITOR = register_panel_detector("monitor (1464233)", _stored_only("monitor (1464233)", "main at 1464233"),
                                            default=False)
-register_panel_detector("PEDM per-step", lambda i: _per_step(i.pedm, i, statistic="window", window=1))
-register_panel_detector("PEDM + CUSUM", lambda i: _per_step(i.pedm, i, statistic="cusum", standardise="step"))
+register_panel_detector("PEDM per-step", lambda i: _per_step(i.base, i, statistic="window", window=1))
+register_panel_detector("PEDM + CUSUM", lambda i: _per_step(i.base, i, statistic="cusum", standardise="step"))
 register_panel_detector("KNN+", lambda i: _per_step(KNNDetector(features="transition").fit(i.train), i,
                                                     statistic="window", window=1))

@@ -5,10 +5,16 @@ Variants that differ only in how a fitted model turns predictions into a score (
 own ``score_params`` set on a copy. Any detector with the :class:`~torchrl_ood.detectors.base.OODDetector`
 contract joins with :func:`register_detector`; the baselines' ``BASELINES`` dict is picked up when present.
 
-The calibrated alarms ``monitor``, ``PEDM per-step`` and ``PEDM + CUSUM`` (``calibrated`` entries) share PEDM's fit
-and are built from it and the run's ``"nominal-cal"`` episodes exactly as the generalisation panel builds them
-(:mod:`torchrl_ood.benchmark.panel_detectors`); their cells hold the alarm measurement at the run's per-episode
-budget instead of the paper's metrics (see :mod:`torchrl_ood.benchmark.jobs`).
+Beside the paper's detectors, the peers: ``DEXTER`` (catch22 features: tsfresh's, the original's, cost about 150x
+more per window, see docs/dexter.md; ``params={"DEXTER": {"features": "tsfresh"}}`` asks for them) and
+``EpisodeMeanRBF``, scored with the paper's metrics like the baselines.
+
+The calibrated alarms (``calibrated`` entries, :data:`ALARMS`) are built from a fitted model and the run's
+``"nominal-cal"`` episodes: ``monitor``, ``PEDM per-step`` and ``PEDM + CUSUM`` share PEDM's fit and are built
+exactly as the generalisation panel builds them (:mod:`torchrl_ood.benchmark.panel_detectors`); ``DEXTER+C``
+shares DEXTER's fit, standardises its CUSUM on the calibration episodes' first half and sets its threshold on the
+second. Their cells hold the alarm measurement at the run's per-episode budget instead of the paper's metrics (see
+:mod:`torchrl_ood.benchmark.jobs`).
 
 Example:
     >>> from torchrl_ood.benchmark.registry import get_detector_spec
@@ -26,6 +32,8 @@ from torchrl_ood.benchmark.config import BenchmarkConfig
 from torchrl_ood.benchmark.panel_detectors import DetectorInputs, get_panel_detector
 from torchrl_ood.detectors import BASELINES
 from torchrl_ood.detectors.base import OODDetector
+from torchrl_ood.detectors.dexter import DEXTER, DEXTERCusum
+from torchrl_ood.detectors.episode_mean_rbf import EpisodeMeanRBF
 from torchrl_ood.detectors.pedm import PEDM
 from torchrl_ood.envs import get_task
 
@@ -113,12 +121,19 @@ def _register_pedm() -> None:
 
 
 #: the calibrated alarms: benchmark columns that need ``calibration_episodes`` (see the module docstring)
-ALARMS = ("monitor", "PEDM per-step", "PEDM + CUSUM")
+ALARMS = ("monitor", "PEDM per-step", "PEDM + CUSUM", "DEXTER+C")
+
+
+def _dexter_cusum(inputs: DetectorInputs) -> DEXTERCusum:
+    """DEXTER+C on the fitted DEXTER: CUSUM standardised on one calibration half, thresholded on the other."""
+    cusum = DEXTERCusum(copy.deepcopy(inputs.base)).fit(inputs.standardise)
+    return cusum.calibrate(inputs.threshold, target=inputs.rate)
 
 
 def _register_alarms() -> None:
-    for name in ALARMS:
+    for name in ALARMS[:3]:
         _REGISTRY[name] = DetectorSpec(name, _pedm_factory("PEDM"), "PEDM", calibrated=get_panel_detector(name))
+    _REGISTRY["DEXTER+C"] = DetectorSpec("DEXTER+C", _REGISTRY["DEXTER"].factory, "DEXTER", calibrated=_dexter_cusum)
 
 
 def _baseline_factory(name: str, make) -> Factory:
@@ -135,6 +150,12 @@ def _register_baselines() -> None:
         register_detector(name, _baseline_factory(name, make))
 
 
+def _register_peers() -> None:
+    """The peers beside the paper's baselines: DEXTER (catch22 features by default) and EpisodeMeanRBF."""
+    register_detector("DEXTER", _baseline_factory("DEXTER", lambda **kw: DEXTER(**{"features": "catch22", **kw})))
+    register_detector("EpisodeMeanRBF", _baseline_factory("EpisodeMeanRBF", EpisodeMeanRBF))
+
+
 def get_detector_spec(name: str) -> DetectorSpec:
     """The registry entry called ``name``; an unknown name raises ``ValueError`` listing the known ones."""
     try:
@@ -149,5 +170,6 @@ def registered_detectors() -> list[str]:
 
 
 _register_pedm()
-_register_alarms()
 _register_baselines()
+_register_peers()
+_register_alarms()
