@@ -41,7 +41,8 @@ TITLES = {1: "Fig. 1 — {task}, {condition}: per-particle error",
 SVG_SALT = "torchrl-ood"
 # Fig. 4's detector colours: not the pink, brown and grey of the minor and severe settings and the return (as in the
 # paper); PEDM in black
-_SWEEP_COLOURS = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:olive", "tab:cyan", "gold"]
+_SWEEP_COLOURS = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:olive", "tab:cyan", "gold",
+                  "navy", "yellowgreen"]  # the eight baselines and the two peers: no colour twice
 
 
 def _save(fig, path, stamp: str | None = None) -> Path:
@@ -106,8 +107,8 @@ def _force(task: str, severity: str) -> float | None:
 
 def magnitude_sweep(cells: list[dict], task: str) -> dict:
     """Fig. 4's data on ``task``: the swept magnitudes (multiples of the severe force), the force in the suite's
-    units at each (``force``), the minor and severe forces, every detector's AUROC (the paper's detectors: PEDM's
-    ablations and the calibrated alarms left out) and the mean return of each magnitude's episodes.
+    units at each (``force``), the minor and severe forces, every detector's AUROC (the paper's detectors and the
+    peers: PEDM's ablations and the calibrated alarms left out) and the mean return of each magnitude's episodes.
 
     Example:
         >>> rows = [dict(task="reacher", detector="PEDM", scenario="force", magnitude=m, auroc=a, condition="c",
