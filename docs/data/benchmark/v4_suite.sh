@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The v4 candidate (fit_monitor's statistics less the MEWMA) on each task's stored full-protocol run: the monitor's
 # calibrated-alarm cells moved aside, recomputed at 100 calibration episodes with the candidate's statistics (the
-# code under test had them as fit_monitor's default), exported, then the default's cells restored. Resumable.
+# code under test had them as fit_monitor's default), exported, then the default's cells restored and the candidate's
+# entry of timing.jsonl moved to RUN/v4/ with its cells. Resumable.
 #
 #   OUT=runs/full EXPORTS=runs/export-v4 ../shared/bin/cpujob v4-suite -- bash docs/data/benchmark/v4_suite.sh
 #   python docs/data/benchmark/v4_candidate.py docs/data runs/export-v4 cartpole dm-cartpole pusher reacher hopper halfcheetah
@@ -17,5 +18,7 @@ for task in ${TASKS:-cartpole dm-cartpole pusher reacher hopper halfcheetah}; do
       || { echo "FAILED $task"; continue; }
   mkdir -p "$EXPORTS/$task" && torchrl-ood benchmark --out "$run" --export "$EXPORTS/$task"
   mkdir -p "$run/v4/cells" && mv "$run/cells/$task/monitor" "$run/v4/cells/" && mv "$run/v3/cells/monitor" "$run/cells/$task/"
+  # the candidate's run entry goes with its cells: the default record's runs are the default's invocations only
+  tail -n 1 "$run/timing.jsonl" >> "$run/v4/timing.jsonl" && sed -i '$d' "$run/timing.jsonl"
   rm -r "$run/v3"
 done
