@@ -25,6 +25,7 @@ Example:
 from __future__ import annotations
 
 import copy
+from functools import partial
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -120,8 +121,10 @@ def _register_pedm() -> None:
     register_detector("PEDM-ensdet", _pedm_factory("PEDM-ensdet", probabilistic=False))
 
 
+#: the calibrated alarms built on PEDM's fit, as the generalisation panel builds them
+PEDM_ALARMS = ("monitor", "PEDM per-step", "PEDM + CUSUM")
 #: the calibrated alarms: benchmark columns that need ``calibration_episodes`` (see the module docstring)
-ALARMS = ("monitor", "PEDM per-step", "PEDM + CUSUM", "DEXTER+C")
+ALARMS = PEDM_ALARMS + ("DEXTER+C",)
 
 
 def _dexter_cusum(inputs: DetectorInputs) -> DEXTERCusum:
@@ -131,7 +134,7 @@ def _dexter_cusum(inputs: DetectorInputs) -> DEXTERCusum:
 
 
 def _register_alarms() -> None:
-    for name in ALARMS[:3]:
+    for name in PEDM_ALARMS:
         _REGISTRY[name] = DetectorSpec(name, _pedm_factory("PEDM"), "PEDM", calibrated=get_panel_detector(name))
     _REGISTRY["DEXTER+C"] = DetectorSpec("DEXTER+C", _REGISTRY["DEXTER"].factory, "DEXTER", calibrated=_dexter_cusum)
 
@@ -152,7 +155,7 @@ def _register_baselines() -> None:
 
 def _register_peers() -> None:
     """The peers beside the paper's baselines: DEXTER (catch22 features by default) and EpisodeMeanRBF."""
-    register_detector("DEXTER", _baseline_factory("DEXTER", lambda **kw: DEXTER(**{"features": "catch22", **kw})))
+    register_detector("DEXTER", _baseline_factory("DEXTER", partial(DEXTER, features="catch22")))
     register_detector("EpisodeMeanRBF", _baseline_factory("EpisodeMeanRBF", EpisodeMeanRBF))
 
 
