@@ -202,7 +202,7 @@ def test_guarded_records_match_the_rollout(tiny_monitor):
     reading another sub-env's episode."""
     policy, detector = tiny_monitor
     seeds = [7, 8]
-    records, runs = run_batched("cartpole", "force", seeds, policy, detector, "neutral", "latch")
+    records, runs = run_batched("cartpole", "force", seeds, policy, detector, "neutral", {"mode": "latch"})
     for rec, run in zip(records, runs):
         active = run["fallback_active"].flatten()
         assert rec["takeover_at"] == (int(active.nonzero()[0]) if active.any() else -1)

@@ -16,8 +16,8 @@ protocol), the same ``episodes`` env seeds (so the same onsets) run under every 
 
 The switching rule (``--mode latch``, the default): the fallback takes over at the step after the monitor's first
 alarm and keeps control until the episode ends. The monitor is calibrated on the episode's *first* alarm, so the
-budget bounds the share of nominal episodes handed over. (``--mode hysteresis`` hands control back after a clear
-step; its first take-over is the same.)
+budget bounds the share of nominal episodes handed over. (``--mode hysteresis`` hands control back to the primary
+after ``--hand-back`` consecutive clear steps, 1 by default; its first take-over is the same.)
 
 The trade-off a user chooses from: the same fitted PEDM recalibrated at each of ``--budgets`` (1, 5, 10, 20 % by
 default; ``fit_monitor(None, calibration, budget, base=pedm)``) guards the primary with the robust fallback on every
@@ -124,21 +124,22 @@ def _records(task, scenario, seeds, runs) -> list[dict]:
     return out
 
 
-def run_batched(task, scenario, seeds, policy, detector=None, fallback=None, mode="latch"):
+def run_batched(task, scenario, seeds, policy, detector=None, fallback=None, rule=None):
     """Episodes of ``policy`` for ``seeds``, stepped together as one SerialEnv; with a ``detector``, guarded by
-    ``fallback`` (``None``: shadow mode, the monitor flags and the policy keeps control)."""
+    ``fallback`` (``None``: shadow mode, the monitor flags and the policy keeps control) under the switching
+    ``rule`` (:class:`~torchrl_ood.fallback.FallbackPolicy`'s ``mode`` and ``m``; default the latch)."""
     env = SerialEnv(len(seeds), [partial(_env, task, scenario, s) for s in seeds])
     if detector is not None:
-        env, policy = protect(env, detector, policy, fallback, mode)
+        env, policy = protect(env, detector, policy, fallback, **(rule or {"mode": "latch"}))
     runs = rollout_first_episodes(env, policy, get_task(task).horizon)
     env.close()
     return _records(task, scenario, seeds, runs), runs
 
 
-def run_shadow(task, scenario, seeds, primary, detector, mode="latch") -> tuple[list[dict], dict]:
+def run_shadow(task, scenario, seeds, primary, detector, rule=None) -> tuple[list[dict], dict]:
     """The primary alone with the monitor in shadow mode: its episodes (``would_takeover_at``: where a fallback
     would have taken over) and the monitor's detection figures (AUROC, flag rates)."""
-    records, runs = run_batched(task, scenario, seeds, primary, detector, None, mode)
+    records, runs = run_batched(task, scenario, seeds, primary, detector, None, rule)
     for rec in records:
         rec["would_takeover_at"], rec["takeover_at"], rec["takeovers"] = rec["takeover_at"], -1, 0
         rec["fallback_steps"] = 0
@@ -210,6 +211,18 @@ def fit_monitors(task: str, policy, cfg: dict) -> tuple[dict[float, ResidualDete
     return monitors, info
 
 
+def switching_rule(cfg: dict) -> dict:
+    """:class:`~torchrl_ood.fallback.FallbackPolicy`'s switching arguments from the config: ``mode``, and ``m``
+    (``hand_back``: clear steps before control returns) for hysteresis.
+
+    Example:
+        >>> switching_rule({"mode": "hysteresis", "hand_back": 25})
+        {'mode': 'hysteresis', 'm': 25}
+    """
+    hand_back = cfg.get("hand_back", 1)  # records made before the option have hysteresis's default, 1
+    return {"mode": cfg["mode"]} | ({"m": hand_back} if cfg["mode"] == "hysteresis" else {})
+
+
 def evaluate_task(task: str, cfg: dict) -> dict:
     """Every condition on every row of ``task`` (see the module docstring): the task's result data."""
     started, load = time.perf_counter(), os.getloadavg()[0]
@@ -220,21 +233,22 @@ def evaluate_task(task: str, cfg: dict) -> dict:
     monitor = monitors[cfg["budget"]]
     fallbacks = ([ROBUST] if robust is not None else []) + list(cfg["fallbacks"])
     scenarios = cfg["scenarios"] or [s.scenario for s in list_scenarios(task, severity="severe")]
+    rule = switching_rule(cfg)
     rows = []
     for i, scenario in enumerate([None, *scenarios]):
         seeds = [cfg["seed"] + 1000 * (i + 1) + k for k in range(cfg["episodes"])]
-        shadow, detection = run_shadow(task, scenario, seeds, primary, monitor, cfg["mode"])
+        shadow, detection = run_shadow(task, scenario, seeds, primary, monitor, rule)
         conditions = {"primary": shadow}
         if robust is not None:
             conditions[ROBUST] = run_batched(task, scenario, seeds, robust)[0]
         for name in fallbacks:
             conditions[f"guarded:{name}"] = run_batched(task, scenario, seeds, primary, monitor,
                                                         _fallback(task, name, robust, cfg["damping_gain"]),
-                                                        cfg["mode"])[0]
+                                                        rule)[0]
         if robust is not None and cfg["switch"]:
             conditions[f"switch:{ROBUST}"] = run_switch(task, scenario, seeds, primary, monitor, robust)
         tradeoff = {} if robust is None else {
-            f"{b:g}": run_batched(task, scenario, seeds, primary, m, robust, cfg["mode"])[0]
+            f"{b:g}": run_batched(task, scenario, seeds, primary, m, robust, rule)[0]
             for b, m in monitors.items() if b != cfg["budget"]}
         rows.append({"scenario": scenario or "nominal", "seeds": seeds, "detection": detection,
                      "conditions": conditions, "tradeoff": tradeoff})
@@ -283,7 +297,8 @@ def _now() -> str:
 
 
 def _cli(args) -> int:
-    cfg = {"tasks": args.tasks, "fallbacks": args.fallbacks, "mode": args.mode, "episodes": args.episodes,
+    cfg = {"tasks": args.tasks, "fallbacks": args.fallbacks, "mode": args.mode, "hand_back": args.hand_back,
+           "episodes": args.episodes,
            "budget": args.budget, "budgets": args.budgets, "fit_episodes": args.fit_episodes,
            "max_epochs": args.max_epochs, "scenarios": args.scenarios, "seed": args.seed, "threads": args.threads,
            "damping_gain": args.damping_gain, "switch": not args.no_switch}
@@ -304,6 +319,8 @@ def register_cli(subparsers) -> None:
     p.add_argument("--fallbacks", nargs="*", default=list(FALLBACKS), choices=list(FALLBACKS),
                    help="stock fallbacks (the task's robust fallback is added when shipped)")
     p.add_argument("--mode", default="latch", choices=["immediate", "latch", "hysteresis"])
+    p.add_argument("--hand-back", type=int, default=1, metavar="M",
+                   help="hysteresis: consecutive clear steps before control returns to the primary")
     p.add_argument("--episodes", type=int, default=20, help="episodes per row and condition")
     p.add_argument("--budget", type=float, default=0.05,
                    help="the monitor's per-episode false-alarm rate for every condition (default: %(default)s)")

@@ -368,6 +368,8 @@ def render_task(res: dict) -> list[str]:
              f"Switching: `{cfg['mode']}`"
              + (" (the fallback acts from the step after the first alarm to the end of the episode)"
                 if cfg["mode"] == "latch" else "")
+             + (f" (back to the primary after {cfg.get('hand_back', 1)} consecutive clear steps)"
+                if cfg["mode"] == "hysteresis" else "")
              + f". Unsafe event: {res['unsafe_event'] or 'none defined (no failure state)'}.", "",
              "Return (mean ± 95 % t-interval half-width):", ""]
     lines += _table(res, _return_cell, "scenario") + [""]
