@@ -64,12 +64,13 @@ def test_committed_record_is_complete_and_consistent():
 
 
 def test_online_rows_and_registered_detector_on_a_tiny_run():
-    """Catches: a missing floor / backend / sub-env row, or ``--detector NAME`` failing for a detector built on a
+    """Catches: a missing floor (one entry, three entries) / backend / sub-env row, or ``--detector NAME`` failing for a detector built on a
     base (ResidualDetector)."""
     rows = speed.bench_online(steps=5, reps=1, sub_envs=2, sub_env_steps=3,
                               detectors={"ResidualDetector": speed.fit_registered("ResidualDetector")})
     names = {(r["configuration"], r["sub-envs"]) for r in rows}
     assert ("minimal TorchRL transform (floor)", 1) in names and ("ResidualDetector", 1) in names
+    assert (speed.FLOOR3, 1) in names
     assert {(f"PEDM 5x4x200, K=200 [{b}]", 2) for b in speed.BACKENDS} <= names
     assert {(f"{speed.MONITOR}, base {size}", 1) for size in ("1x16", "5x4x200, K=200")} <= names
     assert (f"{speed.MONITOR}, base 5x4x200, K=200", 2) in names

@@ -4,11 +4,12 @@ reference measured in the same run, each aim beside its target (met / NOT met), 
 1. batched scoring throughput (N = 4096 HalfCheetah-sized transitions, B = 5, 4 × 200 hidden, K = 200), also as a
    share of this CPU's fp32 matmul rate, and against a naive scorer that draws fresh normals per transition;
 2. the online cost per step: ``env.rollout(1000)`` on HalfCheetah-v5 with the same policy (the shipped TD3 actor
-   when there is one) plain, with a minimal TorchRL transform (the floor), with ``OODTransform`` of a 1 × 16 and of
-   the paper-size PEDM (each per-step backend), of ``fit_monitor``'s detector (ResidualDetector) on a 1 × 16 and
-   on the paper-size base, of every detector named in ``detectors``, and on a SerialEnv of 8 sub-envs (one
-   batched monitor against the plain batched rollout); thread CPU time of every step, which other processes on a
-   shared machine disturb less than wall time (the added cost: the median of the paired per-step differences);
+   when there is one) plain, with a minimal TorchRL transform writing one entry and one writing OODTransform's
+   three (the floors), with ``OODTransform`` of a 1 × 16 and of the paper-size PEDM (each per-step backend), of
+   ``fit_monitor``'s detector (ResidualDetector) on a 1 × 16 and on the paper-size base, of every detector named
+   in ``detectors``, and on a SerialEnv of 8 sub-envs (one batched monitor against the plain batched rollout);
+   thread CPU time of every step, which other processes on a shared machine disturb less than wall time (the
+   added cost: the median of the paired per-step differences);
 3. ensemble training steps/s at batch 256 per member, batched ``[B, in, out]`` weights vs a Python loop over B
    separate MLPs, both with ``Adam(fused=True)``.
 
@@ -44,7 +45,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torch.nn import functional as F
-from torchrl.data import Unbounded
+from torchrl.data import Categorical, Unbounded
 from torchrl.envs import SerialEnv, Transform
 
 from torchrl_ood.data import Transitions
@@ -126,27 +127,40 @@ def _actor():
 
 
 class FloorTransform(Transform):
-    """TorchRL's per-step floor: a transform whose ``_step`` writes one key (the floor row of the online table).
+    """TorchRL's per-step floor: a transform whose ``_step`` writes the entries ``keys``, each from one tensor
+    operation and nothing else: the first a float32 slice of the observation, the others bool comparisons of it
+    (``("floor", "flag", "error")``: the entries ``OODTransform`` writes, without a detector).
 
     Example:
         >>> from torchrl_ood.apps.bench_detector import FloorTransform
         >>> from torchrl_ood.envs import make_env
-        >>> make_env("halfcheetah", seed=0).append_transform(FloorTransform()).rollout(2)["next", "floor"].shape
-        torch.Size([2, 1])
+        >>> td = make_env("halfcheetah", seed=0).append_transform(FloorTransform(("floor", "flag"))).rollout(2)
+        >>> td["next", "floor"].shape, td["next", "flag"].dtype
+        (torch.Size([2, 1]), torch.bool)
     """
 
-    def __init__(self):
-        super().__init__(in_keys=["observation"], out_keys=["floor"])
+    def __init__(self, keys=("floor",)):
+        super().__init__(in_keys=["observation"], out_keys=list(keys))
+
+    def _write(self, tensordict):
+        value = tensordict.get("observation")[..., :1]
+        tensordict.set(self.out_keys[0], value)
+        for key in self.out_keys[1:]:
+            tensordict.set(key, value > 0)
+        return tensordict
 
     def _step(self, tensordict, next_tensordict):
-        return next_tensordict.set("floor", next_tensordict.get("observation")[..., :1])
+        return self._write(next_tensordict)
 
     def _reset(self, tensordict, tensordict_reset):
-        return tensordict_reset.set("floor", tensordict_reset.get("observation")[..., :1])
+        return self._write(tensordict_reset)
 
     def transform_observation_spec(self, observation_spec):
         spec = observation_spec["observation"]
-        observation_spec["floor"] = Unbounded(shape=(*spec.shape[:-1], 1), dtype=spec.dtype, device=spec.device)
+        shape = (*spec.shape[:-1], 1)
+        observation_spec[self.out_keys[0]] = Unbounded(shape=shape, dtype=spec.dtype, device=spec.device)
+        for key in self.out_keys[1:]:
+            observation_spec[key] = Categorical(2, shape=shape, dtype=torch.bool, device=spec.device)
         return observation_spec
 
 
@@ -182,6 +196,7 @@ def _timed_rollouts(envs: dict, actor, steps: int, reps: int) -> dict[str, np.nd
 
 
 PAPER, SMALL = "5x4x200, K=200", "1x16"
+FLOOR3 = "minimal TorchRL transform, OODTransform's three entries (floor)"
 MONITOR = "fit_monitor's detector (ResidualDetector)"
 
 
@@ -203,7 +218,8 @@ def bench_online(steps: int = 1000, reps: int = 10, sub_envs: int = 8, sub_env_s
     for model in pedm.values():
         model.threshold_ = 1.0
     monitors = {size: _monitor_detector(hidden) for size, hidden in ((SMALL, (16,)), (PAPER, HIDDEN))}
-    single = {"plain": None, "minimal TorchRL transform (floor)": FloorTransform()}
+    single = {"plain": None, "minimal TorchRL transform (floor)": FloorTransform(),
+              FLOOR3: FloorTransform(("floor", "flag", "error"))}
     for size, model in pedm.items():
         single |= {f"PEDM {size} [{backend}]": OODTransform(model, step_backend=backend) for backend in BACKENDS}
     single |= {f"{MONITOR}, base {size}": OODTransform(m) for size, m in monitors.items()}
