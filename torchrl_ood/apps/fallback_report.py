@@ -24,6 +24,7 @@ import math
 from pathlib import Path
 from statistics import mean, median, stdev
 
+from scipy.stats import binomtest
 from scipy.stats import t as student_t
 
 from torchrl_ood.envs.safety import UNSAFE_EVENTS
@@ -177,7 +178,41 @@ def why_missed(row: dict) -> list[str]:
         facts.append(f"guarded is worse than either policy alone, so the hand-over itself costs ({alone})")
     if g["false_takeover_share"] > 0:
         facts.append(f"false take-overs before the onset in {_pct(g['false_takeover_share'])} of episodes")
-    return facts
+    paired = paired_difference(row)
+    return facts + ([paired] if paired else [])
+
+
+def paired_difference(row: dict) -> str | None:
+    """Guarded against the better policy alone, paired on the row's seeds (every condition ran the same ones):
+    the mean return difference to the one with the higher mean return, with its 95 % Student-t interval, and the
+    episodes unsafe only guarded / only for the safer one alone, with the exact McNemar p-value (a two-sided
+    binomial test on those discordant episodes): whether a missed aim is a difference the row's episodes can tell
+    from sampling. ``None`` when the conditions did not run the same seeds.
+
+    Example:
+        >>> ep = lambda seed, ret, unsafe: {"seed": seed, "return": ret, "steps": 100, "onset": 50,
+        ...                                 "unsafe_at": unsafe, "takeover_at": 60, "takeovers": 1, "fallback_steps": 0}
+        >>> row = {"conditions": {"primary": [ep(s, 90.0, 70) for s in range(4)],
+        ...                       "robust": [ep(s, 100.0, -1) for s in range(4)],
+        ...                       "guarded:robust": [ep(0, 80.0, 60), ep(1, 96.0, -1), ep(2, 98.0, -1), ep(3, 98.0, -1)]}}
+        >>> paired_difference(row)
+        'paired on the same 4 seeds: guarded − robust return -7.0 [-20.9, +6.9]; unsafe only guarded in 1 episode(s), only robust in 0 (exact McNemar p = 1.00)'
+    """
+    runs = {name: row["conditions"][name] for name in (GUARDED, "primary", "robust")}
+    seeds = [[r.get("seed") for r in recs] for recs in runs.values()]
+    if None in seeds[0] or any(s != seeds[0] for s in seeds):
+        return None
+    guarded, alone = runs.pop(GUARDED), runs
+    better = max(alone, key=lambda name: mean(r["return"] for r in alone[name]))
+    safer = min(alone, key=lambda name: sum(r["unsafe_at"] >= 0 for r in alone[name]))
+    diff = [g["return"] - r["return"] for g, r in zip(guarded, alone[better])]
+    half = t_interval(diff)
+    only_guarded = sum(g["unsafe_at"] >= 0 > r["unsafe_at"] for g, r in zip(guarded, alone[safer]))
+    only_alone = sum(r["unsafe_at"] >= 0 > g["unsafe_at"] for g, r in zip(guarded, alone[safer]))
+    p = binomtest(only_guarded, only_guarded + only_alone).pvalue if only_guarded + only_alone else 1.0
+    return (f"paired on the same {len(diff)} seeds: guarded − {better} return {mean(diff):+.1f} "
+            f"[{mean(diff) - half:+.1f}, {mean(diff) + half:+.1f}]; unsafe only guarded in {only_guarded} "
+            f"episode(s), only {safer} in {only_alone} (exact McNemar p = {p:.2f})")
 
 
 def _num(x: float, digits: int = 0) -> str:
