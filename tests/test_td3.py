@@ -193,3 +193,23 @@ def test_init_actor_errors(tmp_path):
         td3_mod._build(_tiny(tmp_path, init_actor=str(path)), 0)
     with pytest.raises(ValueError, match="critic_warmup_updates must be >= 0"):
         _tiny(tmp_path, critic_warmup_updates=-1)
+
+
+def test_handover_training_lets_the_primary_start_the_episodes(tmp_path):
+    """Catches: hand-over episodes not started by the primary (its deterministic actions absent from the replay
+    buffer before the take-over step), the learner never taking over, or a bad probability accepted."""
+    cfg = _tiny(tmp_path, init_random_frames=0, handover_from="cartpole", handover_probability=1.0,
+                total_frames=100)
+    run = td3_mod._build(cfg, 0)
+    primary = load_policy("cartpole", env=make_env("cartpole"))
+    data = run.env.rollout(200, run.explore)  # one episode (it stops at the first done)
+    takeover = run.explore.takeover_at  # drawn at the episode's first step
+    assert 0 < takeover < data.shape[0], (takeover, data.shape)  # seed 0: a take-over within the episode
+    with torch.no_grad():
+        expected = primary(data[:takeover].select("observation").clone())["action"]
+    assert torch.allclose(data[:takeover]["action"], expected)  # the primary, no exploration noise
+    learner = data[takeover:]["action"]
+    assert not torch.allclose(learner, primary(data[takeover:].select("observation").clone())["action"])
+    assert train(cfg).frames == 100  # the collector runs the hand-over policy end to end
+    with pytest.raises(ValueError, match="handover_probability must be in"):
+        _tiny(tmp_path, handover_from="cartpole", handover_probability=0.0)

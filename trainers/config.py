@@ -113,6 +113,12 @@ class TD3Config:
     critic_warmup_updates: int = 0
     """Gradient steps that train the critics only (the actor is frozen; the target networks still follow), so that
     a loaded ``init_actor`` is not pushed by an untrained critic. 0 (default): the actor trains from the start."""
+    handover_from: str | None = None
+    """Hand-over training (:mod:`torchrl_ood.trainers.handover`): the primary policy (a shipped stem or an actor
+    file) that starts the training episodes a fallback will take over; None (default): off."""
+    handover_probability: float = 0.5
+    """With ``handover_from``: the chance that a training episode is started by the primary and taken over at a
+    step drawn uniformly within the horizon."""
     tags: dict[str, Any] = field(default_factory=dict)
     """Free-form notes stored with the config."""
 
@@ -184,6 +190,8 @@ class TD3Config:
             raise ValueError(f"randomise: unknown scenarios {bad}; valid: {', '.join(SEMANTIC_SCENARIOS)}")
         if not 0.0 < self.randomise_probability <= 1.0:
             raise ValueError(f"randomise_probability must be in (0, 1], got {self.randomise_probability}")
+        if not 0.0 < self.handover_probability <= 1.0:
+            raise ValueError(f"handover_probability must be in (0, 1], got {self.handover_probability}")
 
     def make_env(self, seed: int):
         """The env this run trains and evaluates in: the task's nominal env, or its randomised env (``randomise``).

@@ -35,7 +35,7 @@ from typing import Any
 
 import torch
 from tensordict import TensorDict
-from tensordict.nn import TensorDictSequential
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import ExplorationType
@@ -48,6 +48,7 @@ from torchrl_ood.envs import get_task
 from torchrl_ood.hooks import OODEvalHook, pedm_refitter
 from torchrl_ood.trainers.config import TD3Config
 from torchrl_ood.trainers.evaluation import evaluate, export_actor
+from torchrl_ood.trainers.handover import HandOverExploration, with_step_counter
 from torchrl_ood.trainers.loader import POLICY_DIR, load_policy, shipped_policies
 from torchrl_ood.trainers.networks import build_actor, build_critic
 from torchrl_ood.trainers.resume import find_checkpoint, load_checkpoint, restore, save_checkpoint
@@ -106,7 +107,7 @@ class _Run:
     target_updater: SoftUpdate
     actor_opt: torch.optim.Optimizer
     critic_opt: torch.optim.Optimizer
-    explore: TensorDictSequential
+    explore: TensorDictModuleBase  # the collector's policy: actor + noise, or a HandOverExploration of it
     rb: TensorDictReplayBuffer
     obs_dim: int
     act_dim: int
@@ -140,6 +141,8 @@ def _build(cfg: TD3Config, frames: int) -> _Run:
     task = get_task(cfg.task)
     torch.manual_seed(cfg.seed)
     env = cfg.make_env(seed=cfg.seed + frames)
+    if cfg.handover_from is not None:
+        env = with_step_counter(env)
     eval_env = cfg.make_env(seed=cfg.seed + 10_000)
     obs_dim = env.observation_spec["observation"].shape[-1]
     act_spec = env.action_spec
@@ -160,9 +163,13 @@ def _build(cfg: TD3Config, frames: int) -> _Run:
     noise = AdditiveGaussianModule(spec=act_spec, sigma_init=1.0, sigma_end=1.0, annealing_num_steps=1,
                                    mean=0.0, std=cfg.exploration_noise * (high - low) / 2)
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.buffer_size), batch_size=cfg.batch_size)
+    explore = TensorDictSequential(actor, noise)
+    if cfg.handover_from is not None:  # the primary starts the episodes (seeded per resumed session)
+        explore = HandOverExploration(_policy(cfg.handover_from, env), explore, task.horizon,
+                                      cfg.handover_probability, seed=cfg.seed + frames)
     return _Run(cfg=cfg, run_dir=Path(cfg.out_dir), horizon=task.horizon, env=env, eval_env=eval_env, actor=actor,
                 loss=loss, target_updater=target_updater, actor_opt=actor_opt, critic_opt=critic_opt,
-                explore=TensorDictSequential(actor, noise), rb=rb, obs_dim=obs_dim, act_dim=act_dim, frames=frames)
+                explore=explore, rb=rb, obs_dim=obs_dim, act_dim=act_dim, frames=frames)
 
 
 def _run_eval(run: _Run, n: int) -> float:
@@ -351,15 +358,19 @@ def train(config: TD3Config, resume: bool = False) -> TD3Result:
     return _finish(run, _loop(run))
 
 
+def _policy(name: str, env):
+    """The policy ``name``: a shipped stem or a ``.safetensors`` actor file, checked against ``env``."""
+    path = Path(name)
+    if not path.is_file():
+        if name not in shipped_policies():
+            raise ValueError(f"{name!r} is neither a file nor a shipped policy ({', '.join(shipped_policies())})")
+        path = POLICY_DIR / f"{name}.safetensors"
+    return load_policy(path=path, env=env)
+
+
 def _load_init_actor(actor, cfg: TD3Config, env) -> None:
     """Copy the weights of ``cfg.init_actor`` (a shipped stem or a file, checked against ``env``) into ``actor``."""
-    path = Path(cfg.init_actor)
-    if not path.is_file():
-        if cfg.init_actor not in shipped_policies():
-            raise ValueError(f"init_actor {cfg.init_actor!r} is neither a file nor a shipped policy "
-                             f"({', '.join(shipped_policies())})")
-        path = POLICY_DIR / f"{cfg.init_actor}.safetensors"
-    state = load_policy(path=path, env=env).state_dict()
+    state = _policy(cfg.init_actor, env).state_dict()
     shapes = {k: tuple(v.shape) for k, v in actor.state_dict().items()}
     if shapes != {k: tuple(v.shape) for k, v in state.items()}:
         raise ValueError(f"init_actor {cfg.init_actor!r}: its layer shapes differ from an actor with hidden_sizes "

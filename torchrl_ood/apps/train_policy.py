@@ -27,7 +27,8 @@ def _cmd_train(args) -> int:
                  "randomise": _randomised_scenarios(args.randomise),
                  "randomise_probability": args.randomise_probability, "init_actor": args.init_actor,
                  "critic_warmup_updates": args.critic_warmup_updates,
-                 "init_random_frames": args.init_random_frames, "actor_lr": args.actor_lr}
+                 "init_random_frames": args.init_random_frames, "actor_lr": args.actor_lr,
+                 "handover_from": args.handover_from, "handover_probability": args.handover_probability}
     out = args.out or f"runs/td3-{args.task}-s{args.seed if args.seed is not None else 0}"
     saved = Path(out) / "config.json"
     if args.resume and saved.is_file():
@@ -93,4 +94,9 @@ def register_cli(subparsers) -> None:
                         "0 with --init-actor)")
     p.add_argument("--actor-lr", type=float, default=None,
                    help="actor learning rate (default: per-task config; a fine-tune may want a smaller one)")
+    p.add_argument("--handover-from", default=None, metavar="POLICY",
+                   help="hand-over training of a fallback: this primary (a shipped stem or an actor file) starts "
+                        "the episodes and the learner takes over at a random step (torchrl_ood.trainers.handover)")
+    p.add_argument("--handover-probability", type=float, default=None,
+                   help="with --handover-from: the share of episodes handed over (default 0.5)")
     p.set_defaults(func=_cmd_train)
