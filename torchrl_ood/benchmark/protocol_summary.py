@@ -94,23 +94,27 @@ def task_timing(record: dict) -> dict:
 
 
 def render_protocol_summary(data: dict) -> str:
-    """The aims' lines and the wall-time table for ``data["tasks"]``, with ``data["notes"]`` per task."""
+    """The aims' lines and the wall-time table for ``data["tasks"]``, with ``data["notes"]`` per task; the time aim
+    sums the tasks of ``data["config"]["aim_tasks"]`` (the issue's five; default: every task)."""
     rows = read_rows(data["_data_dir"], data["tasks"])
     lines = [f"- {text}" for text in (pedm_against_paper(rows), monitor_against_knn(rows),
                                       monitor_first_detected(rows))]
-    table = ["| task | runs | collection s | fit + score s | total s | highest load seen | |", "|---|---|---|---|---|---|---|"]
+    aim_tasks = data.get("config", {}).get("aim_tasks") or data["tasks"]
+    table = ["| task | in the time aim | runs | collection s | fit + score s | total s | highest load seen | |",
+             "|---|---|---|---|---|---|---|---|"]
     total, quiet = 0.0, True
     for task in data["tasks"]:
         t = task_timing(json.loads((Path(data["_data_dir"]) / "benchmark" / f"{task}.json").read_text()))
-        total += t["total_s"]
-        quiet &= t["load_recorded"] and t["max_load"] <= QUIET_LOAD
+        if task in aim_tasks:
+            total += t["total_s"]
+            quiet &= t["load_recorded"] and t["max_load"] <= QUIET_LOAD
         load = f"{t['max_load']:.2f}" if t["load_recorded"] else "not recorded"
-        table.append(f"| {task} | {t['runs']} | {t['collect_s']:.0f} | {t['fit_score_s']:.0f} | {t['total_s']:.0f} | "
-                     f"{load} | {data.get('notes', {}).get(task, '')} |")
+        table.append(f"| {task} | {'yes' if task in aim_tasks else 'no'} | {t['runs']} | {t['collect_s']:.0f} | "
+                     f"{t['fit_score_s']:.0f} | {t['total_s']:.0f} | {load} | {data.get('notes', {}).get(task, '')} |")
     verdict = "met" if quiet and total <= AIM_HOURS * 3600 else (
         "missed" if quiet else f"not a quiet-machine figure (a load above {QUIET_LOAD:g} or unrecorded)")
-    lines.append(f"- the tasks' full protocol ≤ {AIM_HOURS:g} h of wall time in sum on a quiet 2-core machine: "
-                 f"{total / 3600:.1f} h in sum, {verdict}")
+    lines.append(f"- the {len(aim_tasks)} tasks' full protocol ({', '.join(aim_tasks)}) ≤ {AIM_HOURS:g} h of wall "
+                 f"time in sum on a quiet 2-core machine: {total / 3600:.1f} h in sum, {verdict}")
     return "\n".join(lines) + "\n\n" + "\n".join(table) + (
         f"\n\n*Generated from `docs/data/{data['_name']}.json` and the records it names ({data['machine']}, "
         f"{data['date']}): each record's runs (`runs`: one per invocation of the run, its phases' wall time and "
