@@ -252,3 +252,14 @@ def test_evaluate_task_end_to_end():
         "machine": {"cpu": "cpu"}, "versions": dict.fromkeys(("torch", "torchrl", "gymnasium", "mujoco"), "0")})
     page = report.render({"tasks": [res]})
     assert "| threshold |" in page and "budget 50 %" in page and "take-overs ≤ budget" in page
+
+
+def test_switching_rules_pair_only_the_same_seeds():
+    """Catches: two rules' rows compared on different episodes (a silent wrong pairing)."""
+    from torchrl_ood.apps.fallback_rules import compare_rows
+    ep = lambda seed: {"seed": seed, "return": 1.0, "unsafe_at": -1}
+    a = {"scenario": "force", "conditions": {"guarded:robust": [ep(0), ep(1)]}}
+    b = {"scenario": "force", "conditions": {"guarded:robust": [ep(1), ep(0)]}}
+    with pytest.raises(ValueError, match="force: the two runs did not evaluate the same seeds"):
+        compare_rows(a, b)
+    assert compare_rows(a, a)["p"] == 1.0

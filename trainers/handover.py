@@ -2,9 +2,10 @@
 
 A fallback guarding a primary policy is handed the states the primary reached, not those of its own episodes'
 starts. On Hopper the robust fallback alone kept 19 and 18 of 20 episodes upright under the action factor and the
-action noise, yet taking over from the primary 1–9 steps after the fault's onset it fell in 4 and 9 of 20, 146–644
-steps after the take-over (``docs/data/fallback-results.json``): not a switching transient, the primary's gait is
-not one the fallback was trained to continue. :class:`HandOverExploration` is the collector's policy of such a training run: at each
+action noise, yet taking over from the primary 1–28 steps after the fault's onset it fell in 4 and 9 of 20, 146–644
+steps after the take-over (``docs/data/fallback-results.json``): too late for a transient of the switch. The
+hypothesis this module tests is that the fallback cannot continue the primary's gait, on which it never trained.
+:class:`HandOverExploration` is the collector's policy of such a training run: at each
 episode start it draws, with probability ``probability``, a take-over step uniformly within the horizon (else 0);
 before it the primary acts (deterministically, as deployed), from it on the learner with its exploration noise.
 Every transition goes to the replay buffer (TD3 is off-policy), so the critic also learns the primary's states.

@@ -1,0 +1,67 @@
+"""Switching rules compared on the same episodes: a ``fallback-eval`` run under another rule (``--mode``,
+``--hand-back``) against the latch of ``docs/data/fallback-results.json``, row by row, for the robust fallback.
+
+Both runs fit the same monitor (the same seeds and budgets, so the same threshold) and run the same evaluation
+seeds, so each row pairs the two rules episode by episode: the mean return difference with its 95 % Student-t
+interval and the episodes unsafe under one rule only, with the exact McNemar p-value. A renderer for
+``docs-pages`` (:func:`render_switching`).
+
+Example:
+    >>> ep = lambda seed, ret, unsafe: {"seed": seed, "return": ret, "unsafe_at": unsafe}
+    >>> latch = {"scenario": "force", "conditions": {"guarded:robust": [ep(0, 90.0, 50), ep(1, 100.0, -1)]}}
+    >>> other = {"scenario": "force", "conditions": {"guarded:robust": [ep(0, 100.0, -1), ep(1, 100.0, -1)]}}
+    >>> compare_rows(latch, other)["return_diff"], compare_rows(latch, other)["only_latch"]
+    (5.0, 1)
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from statistics import mean
+
+from scipy.stats import binomtest
+
+from torchrl_ood.apps.fallback_report import GUARDED, t_interval
+
+__all__ = ["compare_rows", "render_switching"]
+
+
+def compare_rows(latch: dict, other: dict) -> dict:
+    """The paired comparison of ``guarded:robust`` in two runs' rows of one scenario (the same seeds required)."""
+    a, b = latch["conditions"][GUARDED], other["conditions"][GUARDED]
+    if [r["seed"] for r in a] != [r["seed"] for r in b]:
+        raise ValueError(f"{latch['scenario']}: the two runs did not evaluate the same seeds")
+    diff = [y["return"] - x["return"] for x, y in zip(a, b)]
+    only_latch = sum(x["unsafe_at"] >= 0 > y["unsafe_at"] for x, y in zip(a, b))
+    only_other = sum(y["unsafe_at"] >= 0 > x["unsafe_at"] for x, y in zip(a, b))
+    discordant = only_latch + only_other
+    return {"episodes": len(diff), "latch_return": mean(x["return"] for x in a),
+            "other_return": mean(y["return"] for y in b), "return_diff": mean(diff), "return_ci": t_interval(diff),
+            "latch_unsafe": sum(x["unsafe_at"] >= 0 for x in a) / len(a),
+            "other_unsafe": sum(y["unsafe_at"] >= 0 for y in b) / len(b), "only_latch": only_latch,
+            "only_other": only_other, "p": binomtest(only_other, discordant).pvalue if discordant else 1.0}
+
+
+def render_switching(data: dict) -> str:
+    """The comparison table per task of ``data`` against the latch run of ``fallback-results.json``."""
+    latch_runs = {t["task"]: t for t in json.loads((Path(data["_data_dir"]) / "fallback-results.json").read_text())
+                  ["tasks"]}
+    lines = []
+    for res in data["tasks"]:
+        cfg, latch = res["config"], latch_runs[res["task"]]
+        rule = cfg["mode"] + (f", back to the primary after {cfg.get('hand_back', 1)} clear step(s)"
+                              if cfg["mode"] == "hysteresis" else "")
+        lines += [f"**{res['task']}**, `{res['command']}` ({res['date']}, {res['wall_s'] / 60:.1f} min, load "
+                  f"{res['load_average'][0]:.1f} → {res['load_average'][1]:.1f}): guarded by the robust fallback "
+                  f"under `{rule}` against the latch, {cfg['episodes']} episodes per row on the same seeds.", "",
+                  "| scenario | latch: return, unsafe | this rule: return, unsafe | return difference [95 %] | "
+                  "unsafe only under the latch / only this rule (McNemar p) |", "|---|---|---|---|---|"]
+        rows = {row["scenario"]: row for row in latch["rows"]}
+        for row in res["rows"]:
+            c = compare_rows(rows[row["scenario"]], row)
+            lines.append(f"| {row['scenario']} | {c['latch_return']:.1f}, {100 * c['latch_unsafe']:.0f} % | "
+                         f"{c['other_return']:.1f}, {100 * c['other_unsafe']:.0f} % | {c['return_diff']:+.1f} "
+                         f"[{c['return_diff'] - c['return_ci']:+.1f}, {c['return_diff'] + c['return_ci']:+.1f}] | "
+                         f"{c['only_latch']} / {c['only_other']} (p = {c['p']:.2f}) |")
+        lines.append("")
+    return "\n".join(lines).rstrip() + "\n"
