@@ -1,5 +1,6 @@
-"""Switching rules compared on the same episodes: a ``fallback-eval`` run under another rule (``--mode``,
-``--hand-back``) against the latch of ``docs/data/fallback-results.json``, row by row, for the robust fallback.
+"""Guarded runs compared on the same episodes: a ``fallback-eval`` run under another rule (``--mode``,
+``--hand-back``), or with another fallback in the robust one's place (``data["variant"]`` says which), against
+the latch of ``docs/data/fallback-results.json``, row by row.
 
 Both runs fit the same monitor (the same seeds and budgets, so the same threshold) and run the same evaluation
 seeds, so each row pairs the two rules episode by episode: the mean return difference with its 95 % Student-t
@@ -51,17 +52,24 @@ def render_switching(data: dict) -> str:
         cfg, latch = res["config"], latch_runs[res["task"]]
         rule = cfg["mode"] + (f", back to the primary after {cfg.get('hand_back', 1)} clear step(s)"
                               if cfg["mode"] == "hysteresis" else "")
+        what = data.get("variant", f"guarded by the robust fallback under `{rule}`")
         lines += [f"**{res['task']}**, `{res['command']}` ({res['date']}, {res['wall_s'] / 60:.1f} min, load "
-                  f"{res['load_average'][0]:.1f} → {res['load_average'][1]:.1f}): guarded by the robust fallback "
-                  f"under `{rule}` against the latch, {cfg['episodes']} episodes per row on the same seeds.", "",
-                  "| scenario | latch: return, unsafe | this rule: return, unsafe | return difference [95 %] | "
-                  "unsafe only under the latch / only this rule (McNemar p) |", "|---|---|---|---|---|"]
+                  f"{res['load_average'][0]:.1f} → {res['load_average'][1]:.1f}): {what}, against the committed "
+                  f"latch run, {cfg['episodes']} episodes per row on the same seeds.", "",
+                  "| scenario | committed: guarded return, unsafe | this run: guarded return, unsafe | return difference "
+                  "[95 %] | unsafe only committed / only this run (McNemar p) | fallback alone: committed / this run |",
+                  "|---|---|---|---|---|---|"]
         rows = {row["scenario"]: row for row in latch["rows"]}
         for row in res["rows"]:
             c = compare_rows(rows[row["scenario"]], row)
+            alone = " / ".join(_alone(r["conditions"]["robust"]) for r in (rows[row["scenario"]], row))
             lines.append(f"| {row['scenario']} | {c['latch_return']:.1f}, {100 * c['latch_unsafe']:.0f} % | "
                          f"{c['other_return']:.1f}, {100 * c['other_unsafe']:.0f} % | {c['return_diff']:+.1f} "
                          f"[{c['return_diff'] - c['return_ci']:+.1f}, {c['return_diff'] + c['return_ci']:+.1f}] | "
-                         f"{c['only_latch']} / {c['only_other']} (p = {c['p']:.2f}) |")
+                         f"{c['only_latch']} / {c['only_other']} (p = {c['p']:.2f}) | {alone} |")
         lines.append("")
     return "\n".join(lines).rstrip() + "\n"
+
+
+def _alone(records: list[dict]) -> str:
+    return f"{mean(r['return'] for r in records):.1f}, {100 * mean(r['unsafe_at'] >= 0 for r in records):.0f} %"
