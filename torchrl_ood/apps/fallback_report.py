@@ -182,12 +182,32 @@ def why_missed(row: dict) -> list[str]:
     return facts + ([paired] if paired else [])
 
 
+def paired(a: list[dict], b: list[dict]) -> dict:
+    """Two conditions' episodes of one row, paired seed by seed (they must have run the same seeds): the mean
+    return difference ``b - a`` with its 95 % Student-t half-width, the episodes unsafe only under ``a`` / only under
+    ``b``, and the exact McNemar p-value (a two-sided binomial test on those discordant episodes).
+
+    Example:
+        >>> ep = lambda seed, ret, unsafe: {"seed": seed, "return": ret, "unsafe_at": unsafe}
+        >>> c = paired([ep(0, 90.0, 50), ep(1, 100.0, -1)], [ep(0, 100.0, -1), ep(1, 100.0, -1)])
+        >>> c["return_diff"], c["only_a"], c["only_b"], c["p"]
+        (5.0, 1, 0, 1.0)
+    """
+    if [r.get("seed") for r in a] != [r.get("seed") for r in b]:
+        raise ValueError("the two conditions did not run the same seeds")
+    diff = [y["return"] - x["return"] for x, y in zip(a, b)]
+    only_a = sum(x["unsafe_at"] >= 0 > y["unsafe_at"] for x, y in zip(a, b))
+    only_b = sum(y["unsafe_at"] >= 0 > x["unsafe_at"] for x, y in zip(a, b))
+    discordant = only_a + only_b
+    return {"episodes": len(diff), "return_diff": mean(diff), "return_ci": t_interval(diff), "only_a": only_a,
+            "only_b": only_b, "p": binomtest(only_b, discordant).pvalue if discordant else 1.0}
+
+
 def paired_difference(row: dict) -> str | None:
-    """Guarded against the better policy alone, paired on the row's seeds (every condition ran the same ones):
-    the mean return difference to the one with the higher mean return, with its 95 % Student-t interval, and the
-    episodes unsafe only guarded / only for the safer one alone, with the exact McNemar p-value (a two-sided
-    binomial test on those discordant episodes): whether a missed aim is a difference the row's episodes can tell
-    from sampling. ``None`` when the conditions did not run the same seeds.
+    """Guarded against the better policy alone, :func:`paired` on the row's seeds: the return difference to the one
+    with the higher mean return, the episodes unsafe only guarded / only for the safer one alone: whether a missed
+    aim is a difference the row's episodes can tell from sampling. ``None`` when the conditions did not record or
+    share their seeds.
 
     Example:
         >>> ep = lambda seed, ret, unsafe: {"seed": seed, "return": ret, "steps": 100, "onset": 50,
@@ -198,21 +218,30 @@ def paired_difference(row: dict) -> str | None:
         >>> paired_difference(row)
         'paired on the same 4 seeds: guarded − robust return -7.0 [-20.9, +6.9]; unsafe only guarded in 1 episode(s), only robust in 0 (exact McNemar p = 1.00)'
     """
-    runs = {name: row["conditions"][name] for name in (GUARDED, "primary", "robust")}
-    seeds = [[r.get("seed") for r in recs] for recs in runs.values()]
+    guarded, alone = row["conditions"][GUARDED], {n: row["conditions"][n] for n in ("primary", "robust")}
+    seeds = [[r.get("seed") for r in recs] for recs in (guarded, *alone.values())]
     if None in seeds[0] or any(s != seeds[0] for s in seeds):
         return None
-    guarded, alone = runs.pop(GUARDED), runs
     better = max(alone, key=lambda name: mean(r["return"] for r in alone[name]))
     safer = min(alone, key=lambda name: sum(r["unsafe_at"] >= 0 for r in alone[name]))
-    diff = [g["return"] - r["return"] for g, r in zip(guarded, alone[better])]
-    half = t_interval(diff)
-    only_guarded = sum(g["unsafe_at"] >= 0 > r["unsafe_at"] for g, r in zip(guarded, alone[safer]))
-    only_alone = sum(r["unsafe_at"] >= 0 > g["unsafe_at"] for g, r in zip(guarded, alone[safer]))
-    p = binomtest(only_guarded, only_guarded + only_alone).pvalue if only_guarded + only_alone else 1.0
-    return (f"paired on the same {len(diff)} seeds: guarded − {better} return {mean(diff):+.1f} "
-            f"[{mean(diff) - half:+.1f}, {mean(diff) + half:+.1f}]; unsafe only guarded in {only_guarded} "
-            f"episode(s), only {safer} in {only_alone} (exact McNemar p = {p:.2f})")
+    ret, unsafe = paired(alone[better], guarded), paired(alone[safer], guarded)
+    d, half = ret["return_diff"], ret["return_ci"]
+    return (f"paired on the same {ret['episodes']} seeds: guarded − {better} return {d:+.1f} "
+            f"[{d - half:+.1f}, {d + half:+.1f}]; unsafe only guarded in {unsafe['only_b']} "
+            f"episode(s), only {safer} in {unsafe['only_a']} (exact McNemar p = {unsafe['p']:.2f})")
+
+
+def switching_text(cfg: dict) -> str:
+    """The switching rule of a run's config in words (``mode``; ``hand_back`` for hysteresis).
+
+    Example:
+        >>> switching_text({"mode": "hysteresis", "hand_back": 3})
+        '`hysteresis` (back to the primary after 3 consecutive clear steps)'
+    """
+    return f"`{cfg['mode']}`" + {
+        "latch": " (the fallback acts from the step after the first alarm to the end of the episode)",
+        "hysteresis": f" (back to the primary after {cfg.get('hand_back', 1)} consecutive clear steps)",
+    }.get(cfg["mode"], "")
 
 
 def _num(x: float, digits: int = 0) -> str:
@@ -400,12 +429,7 @@ def render_task(res: dict) -> list[str]:
              f"episodes (seeds {m['seeds']['calibration'][0]}–{m['seeds']['calibration'][1]}), none of them an "
              f"evaluation episode. On the {nominal['episodes']} held-out nominal episodes of the first row it "
              f"alarmed in {nominal['takeovers']} ({_pct(nominal['takeover_share'])} [{_pct(lo)}, {_pct(hi)}]). "
-             f"Switching: `{cfg['mode']}`"
-             + (" (the fallback acts from the step after the first alarm to the end of the episode)"
-                if cfg["mode"] == "latch" else "")
-             + (f" (back to the primary after {cfg.get('hand_back', 1)} consecutive clear steps)"
-                if cfg["mode"] == "hysteresis" else "")
-             + f". Unsafe event: {res['unsafe_event'] or 'none defined (no failure state)'}.", "",
+             f"Switching: {switching_text(cfg)}. Unsafe event: {res['unsafe_event'] or 'none defined (no failure state)'}.", "",
              "Return (mean ± 95 % t-interval half-width):", ""]
     lines += _table(res, _return_cell, "scenario") + [""]
     if res["unsafe_event"]:

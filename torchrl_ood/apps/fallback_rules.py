@@ -20,27 +20,22 @@ import json
 from pathlib import Path
 from statistics import mean
 
-from scipy.stats import binomtest
-
-from torchrl_ood.apps.fallback_report import GUARDED, t_interval
+from torchrl_ood.apps.fallback_report import GUARDED, paired, switching_text
 
 __all__ = ["compare_rows", "render_switching"]
 
 
 def compare_rows(latch: dict, other: dict) -> dict:
-    """The paired comparison of ``guarded:robust`` in two runs' rows of one scenario (the same seeds required)."""
+    """:func:`~torchrl_ood.apps.fallback_report.paired` of ``guarded:robust`` in two runs' rows of one scenario (the
+    same seeds required), with each run's mean return and unsafe share."""
     a, b = latch["conditions"][GUARDED], other["conditions"][GUARDED]
-    if [r["seed"] for r in a] != [r["seed"] for r in b]:
-        raise ValueError(f"{latch['scenario']}: the two runs did not evaluate the same seeds")
-    diff = [y["return"] - x["return"] for x, y in zip(a, b)]
-    only_latch = sum(x["unsafe_at"] >= 0 > y["unsafe_at"] for x, y in zip(a, b))
-    only_other = sum(y["unsafe_at"] >= 0 > x["unsafe_at"] for x, y in zip(a, b))
-    discordant = only_latch + only_other
-    return {"episodes": len(diff), "latch_return": mean(x["return"] for x in a),
-            "other_return": mean(y["return"] for y in b), "return_diff": mean(diff), "return_ci": t_interval(diff),
-            "latch_unsafe": sum(x["unsafe_at"] >= 0 for x in a) / len(a),
-            "other_unsafe": sum(y["unsafe_at"] >= 0 for y in b) / len(b), "only_latch": only_latch,
-            "only_other": only_other, "p": binomtest(only_other, discordant).pvalue if discordant else 1.0}
+    try:
+        c = paired(a, b)
+    except ValueError:
+        raise ValueError(f"{latch['scenario']}: the two runs did not evaluate the same seeds") from None
+    return {**c, "only_latch": c["only_a"], "only_other": c["only_b"],
+            "latch_return": mean(x["return"] for x in a), "other_return": mean(y["return"] for y in b),
+            "latch_unsafe": mean(x["unsafe_at"] >= 0 for x in a), "other_unsafe": mean(y["unsafe_at"] >= 0 for y in b)}
 
 
 def render_switching(data: dict) -> str:
@@ -50,9 +45,7 @@ def render_switching(data: dict) -> str:
     lines = []
     for res in data["tasks"]:
         cfg, latch = res["config"], latch_runs[res["task"]]
-        rule = cfg["mode"] + (f", back to the primary after {cfg.get('hand_back', 1)} clear step(s)"
-                              if cfg["mode"] == "hysteresis" else "")
-        what = data.get("variant", f"guarded by the robust fallback under `{rule}`")
+        what = data.get("variant") or f"guarded by the robust fallback under {switching_text(cfg)}"
         lines += [f"**{res['task']}**, `{res['command']}` ({res['date']}, {res['wall_s'] / 60:.1f} min, load "
                   f"{res['load_average'][0]:.1f} → {res['load_average'][1]:.1f}): {what}, against the committed "
                   f"latch run, {cfg['episodes']} episodes per row on the same seeds.", "",
