@@ -1,6 +1,7 @@
 """Shipping a fine-tuned robust run: its card records the init policy, the randomised returns and the primary's."""
 from __future__ import annotations
 
+import json
 import shutil
 
 from torchrl_ood.apps.ship_policy import ship, write_docs
@@ -35,3 +36,8 @@ def test_ship_fine_tuned_robust_variant(tmp_path):
     write_docs(policies, tmp_path / "policies.md")
     page = (tmp_path / "policies.md").read_text()
     assert f"Fine-tuned from `{init}`" in page and "the primary's under the same draws" in page
+    assert " min (loaded) |" not in page  # only a card that says its run exceeded the cores is marked
+    card_file = policies / "cartpole-robust.json"
+    card_file.write_text(json.dumps({**json.loads(card_file.read_text()), "wall_time_loaded": True}))
+    write_docs(policies, tmp_path / "policies.md")
+    assert f"| {card['wall_time_min']} min (loaded) |" in (tmp_path / "policies.md").read_text()

@@ -186,7 +186,9 @@ def write_docs(policy_dir: Path = POLICY_DIR, out: Path = DOCS) -> None:
              "shared CPU without GPU, under a wall-clock budget: far fewer frames than the 1M of the published "
              "numbers. Returns are the mean ± std over 10 deterministic episodes (eval seed 20000) at the task's "
              "horizon. Load one with `torchrl_ood.trainers.load_policy(task)`; the JSON card next to each "
-             "`.safetensors` file in `trainers/policies/` has the full config.", "",
+             "`.safetensors` file in `trainers/policies/` has the full config. A wall time marked *(loaded)* comes "
+             "from runs whose load exceeded the 2 cores (the card's `wall_time_loaded`; its section says how): an "
+             "inflated figure, not the training's cost.", "",
              "Hyperparameters (all tasks): the TD3 authors' reference settings — actor and two critics 256x256 "
              "ReLU MLPs, Adam 3e-4, batch 256, γ 0.99, τ 0.005, policy delay 2, target-policy noise 0.2 clipped at "
              "0.5 and exploration noise N(0, 0.1), both as fractions of the action bound, one gradient step per "
@@ -214,7 +216,7 @@ def write_docs(policy_dir: Path = POLICY_DIR, out: Path = DOCS) -> None:
         ref = c.get("reference") or {}
         gap = "n/a (not comparable)" if c.get("gap_to_reference") is None else (
             f"{c['gap_to_reference']:+.1f} ({c['gap_to_reference_pct']:+.1f} %) vs {ref.get('comparable')}")
-        lines.append(f"| {c.get('policy', c['task'])} | {c['env_id']} | {c['horizon']} | {c['frames']:,} | {c['wall_time_min']} min | "
+        lines.append(f"| {c.get('policy', c['task'])} | {c['env_id']} | {c['horizon']} | {c['frames']:,} | {c['wall_time_min']} min{' (loaded)' if c.get('wall_time_loaded') else ''} | "
                      f"{c['eval_return_mean']:.1f} ± {c['eval_return_std']:.1f} | "
                      f"{ {True: 'yes', False: 'no', None: 'n/a'}[c.get('solved')]} ({ref.get('solved_threshold', 'n/a')}) | "
                      f"{ref.get('return', 'n/a')} | {gap} |")
