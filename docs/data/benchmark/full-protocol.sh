@@ -8,6 +8,9 @@
 #
 #   TASKS="halfcheetah hopper" ../shared/bin/cpujob full-protocol -- bash docs/data/benchmark/full-protocol.sh
 #
+# WORKERS=2 runs each phase's jobs in two processes: the configuration for a 2-core machine with nothing else on it
+# (the results do not depend on it: every job seeds itself). Hold the second core's cpujob slot meanwhile.
+#
 # Then list the new records in docs/data/results-full.json, results-summary.json and results-alarms.json (tasks,
 # policies, timing), rerun python docs/data/benchmark/results_figures.py docs/data (Figs. 1-4) and run
 # torchrl-ood docs-pages.
@@ -16,7 +19,7 @@ cd "$(dirname "$0")/../../.."
 OUT=${OUT:-runs/full}
 DETECTORS="PEDM PEDM-pdf PEDM-cdf PEDM-var PEDM-mean PEDM-median PEDM-max PEDM-1det PEDM-1prob PEDM-ensdet GAUSSIAN GMM
 IFOREST KNN KNN+ LSTM LSTM+ RIQN DEXTER EpisodeMeanRBF"
-COMMON="--nominal-episodes 50 --episodes 100 --magnitudes 0 0.05 0.1 0.25 0.5 1 1.5 --workers 1 --threads 1 --no-progress"
+COMMON="--nominal-episodes 50 --episodes 100 --magnitudes 0 0.05 0.1 0.25 0.5 1 1.5 --workers ${WORKERS:-1} --threads 1 --no-progress"
 stamp() { echo "=== $1 $(date -u +%FT%TZ) load $(cut -d' ' -f1-3 /proc/loadavg)"; }
 for task in ${TASKS:-cartpole dm-cartpole pusher reacher reacher3d halfcheetah hopper}; do
   stamp "$task paper detectors"
