@@ -9,14 +9,14 @@ import torch
 from tensordict.nn import TensorDictModule
 
 from torchrl_ood.apps import fallback_report as report
-from torchrl_ood.apps.fallback_eval import (DATA, calibration_episodes, evaluate_task, fit_monitors, onset_of,
-                                            robust_stem, run_batched, run_switch)
+from torchrl_ood.apps.fallback_eval import (DATA, _policies, calibration_episodes, evaluate_task, fit_monitors,
+                                            onset_of, robust_stem, run, run_batched, run_switch)
 from torchrl_ood.cli import build_parser
 from torchrl_ood.detectors.pedm import PEDM
 from torchrl_ood.envs import list_scenarios, make_env
 from torchrl_ood.evaluation import collect_episodes
 from torchrl_ood.fallback import FALLBACKS
-from torchrl_ood.trainers.loader import load_policy, policy_sha256, shipped_policies
+from torchrl_ood.trainers.loader import POLICY_DIR, load_policy, policy_sha256, shipped_policies
 
 torch.set_num_threads(1)
 PAGE = Path(__file__).resolve().parents[1] / "docs" / "fallback-results.md"
@@ -231,6 +231,22 @@ def test_command_is_registered():
     assert args.episodes >= 20 and args.budget == 0.05 and args.budgets == [0.01, 0.05, 0.1, 0.2]
     args = build_parser().parse_args(["fallback-eval", "--budget", "0.1", "--budgets", "0.1", "0.3", "--fallbacks"])
     assert args.budget == 0.1 and args.budgets == [0.1, 0.3] and args.fallbacks == []
+
+
+def test_a_robust_candidate_is_recorded_under_its_own_file(tmp_path):
+    """``--robust FILE`` evaluates a candidate fallback: the record hashes that file under its stem, never the
+    shipped fallback's name, and the option takes one task. Catches: a candidate's results filed under the shipped
+    fallback's hash (mutation seen to fail it: ``_policies`` hashing ``robust_stem(task)`` always)."""
+    candidate = tmp_path / "hopper-candidate.safetensors"
+    candidate.write_bytes((POLICY_DIR / "hopper-robust.safetensors").read_bytes() + b" ")
+    hashes = _policies("hopper", {"robust": str(candidate)})
+    assert hashes == {"hopper": policy_sha256("hopper"), "hopper-candidate": policy_sha256(path=candidate)}
+    assert _policies("hopper", {"robust": None})["hopper-robust"] == policy_sha256("hopper-robust")
+    for tasks, path in ((["hopper", "cartpole"], candidate), (["hopper"], tmp_path / "missing.safetensors")):
+        with pytest.raises(SystemExit, match="--robust takes the policy file of one task"):
+            run({"tasks": tasks, "robust": str(path), "threads": 1}, tmp_path / "out.json")
+    args = build_parser().parse_args(["fallback-eval", "--tasks", "hopper", "--robust", str(candidate)])
+    assert args.robust == str(candidate)
 
 
 @pytest.mark.slow

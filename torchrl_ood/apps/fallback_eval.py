@@ -8,7 +8,8 @@ per row (nominal and every severe scenario, the fault injected at a step drawn p
 protocol), the same ``episodes`` env seeds (so the same onsets) run under every condition:
 
 - ``primary``: the primary alone, the monitor in shadow mode (its flags and the take-overs it *would* cause);
-- ``robust``: the task's robust fallback (``trainers/policies/<task>-robust``, domain-randomised TD3) alone;
+- ``robust``: the task's robust fallback (``trainers/policies/<task>-robust``, domain-randomised TD3, or a candidate
+  file given as ``--robust``) alone;
 - ``guarded:<fallback>``: :class:`~torchrl_ood.fallback.FallbackPolicy` handing control from the primary to
   ``robust`` or a stock fallback (``neutral``, ``hold``, ``damping``);
 - ``switch:robust``: TorchRL's ``ConditionalPolicySwitch`` (the peer mechanism: a transform that steps the
@@ -223,12 +224,25 @@ def switching_rule(cfg: dict) -> dict:
     return {"mode": cfg["mode"]} | ({"m": hand_back} if cfg["mode"] == "hysteresis" else {})
 
 
+def robust_path(task: str, cfg: dict) -> Path | None:
+    """The robust fallback's policy file: ``cfg["robust"]`` (``--robust``: a candidate, for one task) or the
+    task's shipped ``<task>-robust``; ``None`` when there is neither.
+
+    Example:
+        >>> robust_path("cartpole", {"robust": None}).name
+        'cartpole-robust.safetensors'
+    """
+    if cfg.get("robust"):
+        return Path(cfg["robust"])
+    return POLICY_DIR / f"{robust_stem(task)}.safetensors" if robust_stem(task) in shipped_policies() else None
+
+
 def evaluate_task(task: str, cfg: dict) -> dict:
     """Every condition on every row of ``task`` (see the module docstring): the task's result data."""
     started, load = time.perf_counter(), os.getloadavg()[0]
     primary = load_policy(task)
-    robust = load_policy(path=POLICY_DIR / f"{robust_stem(task)}.safetensors", env=make_env(task)) \
-        if robust_stem(task) in shipped_policies() else None
+    path = robust_path(task, cfg)
+    robust = None if path is None else load_policy(path=path, env=make_env(task))
     monitors, monitor_info = fit_monitors(task, primary, cfg)
     monitor = monitors[cfg["budget"]]
     fallbacks = ([ROBUST] if robust is not None else []) + list(cfg["fallbacks"])
@@ -270,12 +284,15 @@ def run(cfg: dict, out: Path = DATA, command: str = "torchrl-ood fallback-eval",
     missing = [t for t in cfg["tasks"] if t not in shipped]
     if missing:
         raise SystemExit(f"fallback-eval: no shipped policy for {missing} (shipped: {shipped})")
+    if cfg.get("robust") and (len(cfg["tasks"]) != 1 or not Path(cfg["robust"]).is_file()):
+        raise SystemExit(f"fallback-eval: --robust takes the policy file of one task's fallback; got "
+                         f"{cfg['robust']!r} for tasks {cfg['tasks']}")
     machine = f"2-core shared CPU ({platform.machine()}), {cfg['threads']} torch thread"
     results = []
     for task in cfg["tasks"]:
         res = evaluate_task(task, cfg)
         res.update(command=command, machine=machine, date=_now(), config=cfg, provenance=provenance(),
-                   policies={s: policy_sha256(s) for s in (task, robust_stem(task)) if s in shipped_policies()})
+                   policies=_policies(task, cfg))
         results.append(res)
     if merge and Path(out).is_file():
         kept = [r for r in json.loads(Path(out).read_text())["tasks"] if r["task"] not in cfg["tasks"]]
@@ -292,6 +309,16 @@ def run(cfg: dict, out: Path = DATA, command: str = "torchrl-ood fallback-eval",
     return data
 
 
+def _policies(task: str, cfg: dict) -> dict[str, str]:
+    """SHA-256 of the primary and of the robust fallback evaluated (a ``--robust`` candidate under its file's
+    stem)."""
+    hashes = {task: policy_sha256(task)}
+    path = robust_path(task, cfg)
+    if path is not None:
+        hashes[robust_stem(task) if cfg.get("robust") is None else path.stem] = policy_sha256(path=path)
+    return hashes
+
+
 def _now() -> str:
     return datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
 
@@ -301,7 +328,7 @@ def _cli(args) -> int:
            "episodes": args.episodes,
            "budget": args.budget, "budgets": args.budgets, "fit_episodes": args.fit_episodes,
            "max_epochs": args.max_epochs, "scenarios": args.scenarios, "seed": args.seed, "threads": args.threads,
-           "damping_gain": args.damping_gain, "switch": not args.no_switch}
+           "damping_gain": args.damping_gain, "switch": not args.no_switch, "robust": args.robust}
     command = "torchrl-ood " + " ".join(shlex.quote(a) for a in sys.argv[1:]) \
         if sys.argv[1:2] == ["fallback-eval"] else "torchrl-ood fallback-eval"
     run(cfg, Path(args.out), command, merge=args.merge)
@@ -332,6 +359,9 @@ def register_cli(subparsers) -> None:
     p.add_argument("--scenarios", nargs="+", default=None, help="default: every severe scenario of the task")
     p.add_argument("--damping-gain", type=float, default=0.1, help="gain of the damping fallback")
     p.add_argument("--no-switch", action="store_true", help="skip the ConditionalPolicySwitch condition")
+    p.add_argument("--robust", default=None, metavar="FILE",
+                   help="a TD3 actor file (safetensors) to evaluate as the robust fallback of the one task in "
+                        "--tasks (default: the task's shipped <task>-robust)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default=str(DATA), help="result data (JSON) the page is rendered from")
