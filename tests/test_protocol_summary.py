@@ -38,10 +38,10 @@ def test_wall_time_is_met_only_on_a_quiet_machine(tmp_path):
     (tmp_path / "benchmark" / "hopper.json").write_text(json.dumps(dict(policy_sha256="y", runs=[extra], rows=[])))
     for load, verdict in ((1.5, "0.5 h in sum, met"), (2.5, "not a quiet-machine figure")):
         run = dict(collect_s=600.0, fit_score_s=1200.0, total_s=1800.0, load_average_start=[load, 1, 1],
-                   load_average_end=[1, 1, 1])
+                   load_average_end=[1, 1, 1], workers=2)
         record = dict(policy_sha256="x", runs=[run], rows=[_cell("PEDM", 0.9)])
         (tmp_path / "benchmark" / "pusher.json").write_text(json.dumps(record))
         page = render_protocol_summary(base)
         assert "the 1 tasks' full protocol (pusher)" in page and verdict in page
-        assert f"| pusher | yes | 1 | 600 | 1200 | 1800 | {load:.2f} |" in page
-        assert "| hopper | no | 1 | 0 | 9000 | 9000 | 3.00 |" in page
+        assert f"| pusher | yes | 1 | 2 | 600 | 1200 | 1800 | {load:.2f} |" in page
+        assert "| hopper | no | 1 | 1 | 0 | 9000 | 9000 | 3.00 |" in page  # a run without the field: 1 worker

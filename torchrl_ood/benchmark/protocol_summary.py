@@ -90,6 +90,7 @@ def task_timing(record: dict) -> dict:
     return {"runs": len(runs), "collect_s": sum(r.get("collect_s") or 0 for r in runs),
             "fit_score_s": sum(r.get("fit_score_s") or 0 for r in runs),
             "total_s": sum(r.get("total_s") or 0 for r in runs), "max_load": max(loads) if loads else None,
+            "workers": sorted({r.get("workers", 1) for r in runs}),
             "load_recorded": all(r.get("load_average_start") for r in runs) and bool(runs)}
 
 
@@ -100,8 +101,8 @@ def render_protocol_summary(data: dict) -> str:
     lines = [f"- {text}" for text in (pedm_against_paper(rows), monitor_against_knn(rows),
                                       monitor_first_detected(rows))]
     aim_tasks = data.get("config", {}).get("aim_tasks") or data["tasks"]
-    table = ["| task | in the time aim | runs | collection s | fit + score s | total s | highest load seen | |",
-             "|---|---|---|---|---|---|---|---|"]
+    table = ["| task | in the time aim | runs | worker processes | collection s | fit + score s | total s | "
+             "highest load seen | |", "|---|---|---|---|---|---|---|---|---|"]
     total, quiet = 0.0, True
     for task in data["tasks"]:
         t = task_timing(json.loads((Path(data["_data_dir"]) / "benchmark" / f"{task}.json").read_text()))
@@ -109,7 +110,8 @@ def render_protocol_summary(data: dict) -> str:
             total += t["total_s"]
             quiet &= t["load_recorded"] and t["max_load"] <= QUIET_LOAD
         load = f"{t['max_load']:.2f}" if t["load_recorded"] else "not recorded"
-        table.append(f"| {task} | {'yes' if task in aim_tasks else 'no'} | {t['runs']} | {t['collect_s']:.0f} | "
+        table.append(f"| {task} | {'yes' if task in aim_tasks else 'no'} | {t['runs']} | "
+                     f"{', '.join(map(str, t['workers']))} | {t['collect_s']:.0f} | "
                      f"{t['fit_score_s']:.0f} | {t['total_s']:.0f} | {load} | {data.get('notes', {}).get(task, '')} |")
     verdict = "met" if quiet and total <= AIM_HOURS * 3600 else (
         "missed" if quiet else f"not a quiet-machine figure (a load above {QUIET_LOAD:g} or unrecorded)")
@@ -117,5 +119,5 @@ def render_protocol_summary(data: dict) -> str:
                  f"time in sum on a quiet 2-core machine: {total / 3600:.1f} h in sum, {verdict}")
     return "\n".join(lines) + "\n\n" + "\n".join(table) + (
         f"\n\n*Generated from `docs/data/{data['_name']}.json` and the records it names ({data['machine']}, "
-        f"{data['date']}): each record's runs (`runs`: one per invocation of the run, its phases' wall time and "
-        "the load at its start and end) summed.*")
+        f"{data['date']}): each record's runs (`runs`: one per invocation of the run, its phases' wall time, its "
+        "worker processes and the load at its start and end) summed.*")

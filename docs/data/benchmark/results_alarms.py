@@ -10,7 +10,8 @@ out = {
     "renderer": "torchrl_ood.benchmark.report:render_alarms",
     "tasks": tasks,
     "command": "torchrl-ood benchmark --tasks TASK --nominal-episodes 50 --episodes 100 --magnitudes 0 0.05 0.1 0.25 0.5 1 1.5 "
-               "--detectors monitor \"PEDM per-step\" \"PEDM + CUSUM\" --calibration-episodes N --workers 1 --out RUN "
+               "--detectors monitor \"PEDM per-step\" \"PEDM + CUSUM\" DEXTER+C --calibration-episodes N (DEXTER+C after the "
+               "DEXTER column is fitted) --workers 1 --out RUN "
                "(on the stored full-protocol run of the task), torchrl-ood benchmark --out RUN --visibility 5, "
                "then torchrl-ood benchmark --out RUN --export docs/data",
     "machine": "AMD EPYC, 2 cores, one run per core, 1 torch thread, nice 10; each record's runs carry their load",
@@ -23,8 +24,6 @@ out = {
     "provenance": {**{k: records[tasks[-1]]["provenance"][k] for k in ("machine", "versions")},
                    "load_average": [x for runs in alarm_runs.values() for r in runs
                                     for x in (*r["load_average_start"], *r["load_average_end"])]},
-    "timing": {t: [{k: r.get(k) for k in ("collect_s", "fit_score_s", "total_s", "load_average_start",
-                                          "load_average_end")} for r in runs] for t, runs in alarm_runs.items()},
 }
 (data / "results-alarms.json").write_text(json.dumps(out, indent=1) + "\n")
 print("tasks with alarm rows:", tasks)
