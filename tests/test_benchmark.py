@@ -1,4 +1,5 @@
 """The benchmark protocol end to end on a tiny configuration: outputs, resumability, pool / Ray = in-process."""
+import datetime
 import json
 import shutil
 
@@ -71,6 +72,8 @@ def test_rerun_recomputes_nothing(tiny_run):
     before = {p: p.stat().st_mtime_ns for p in files if p.name != "config.json"}
     summary = run_benchmark(tiny(), out, progress=False)
     assert summary["cells_computed"] == 0 and summary["timing"]["collect_jobs"] == 0
+    started = datetime.datetime.fromisoformat(RunStore(out).runs()[-1]["started_utc"])  # each run dates itself
+    assert started.tzinfo is not None and abs(datetime.datetime.now(datetime.timezone.utc) - started).days == 0
     assert {p: p.stat().st_mtime_ns for p in before} == before
 
 

@@ -18,6 +18,7 @@ Example:
 """
 from __future__ import annotations
 
+import datetime
 import json
 import os
 import time
@@ -103,7 +104,7 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, workers: int = 1, ra
     store.write_json("config.json", json.loads(config.to_json()))
     config_json = config.to_json()
     made_with = provenance()
-    started = time.perf_counter()
+    started, started_utc = time.perf_counter(), datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     collect = [(config_json, str(store.root), task, condition) for task in config.tasks
                for condition in conditions(config, task) if not store.has_episodes(task, condition)]
     run_jobs(collect_job, collect, workers, ray_address, desc="collect episodes", progress=progress)
@@ -112,7 +113,7 @@ def run_benchmark(config: BenchmarkConfig, out: str | Path, workers: int = 1, ra
     results = run_jobs(fit_score_job, fits, workers, ray_address, desc="fit + score", progress=progress)
     scored = time.perf_counter()
     reports = write_reports(store.root)
-    timing = {"collect_s": collected - started, "fit_score_s": scored - collected,
+    timing = {"started_utc": started_utc, "collect_s": collected - started, "fit_score_s": scored - collected,
               "report_s": time.perf_counter() - scored, "total_s": time.perf_counter() - started,
               "collect_jobs": len(collect), "fit_jobs": len(fits), "workers": workers, "ray_address": ray_address,
               "machine": made_with["machine"], "versions": made_with["versions"],

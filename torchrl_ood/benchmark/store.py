@@ -11,7 +11,8 @@ Episodes and models are checksummed safetensors files; the ``CONDITION.pt`` epis
     OUT/models/TASK/FIT_KEY.safetensors           fitted detectors
     OUT/cells/TASK/DETECTOR/CELL.json             metrics of one (task, cell, detector), with the config
     OUT/artifacts/NAME.json                       data behind a plot (Fig. 1)
-    OUT/timing.jsonl                              one line per invocation: wall time per phase, load, machine
+    OUT/timing.jsonl                              one line per invocation: its start (UTC), wall time per phase,
+                                                  load, machine
 
 Example:
     >>> import tempfile
@@ -60,7 +61,8 @@ class RunStore:
         return json.loads(path.read_text()) if path.exists() else None
 
     def runs(self) -> list[dict]:
-        """One record per invocation of the run (``timing.jsonl``): phases' wall times, load, machine, versions."""
+        """One record per invocation of the run (``timing.jsonl``): its start (``started_utc``, from the runs that
+        record it), phases' wall times, load, machine, versions."""
         path = self.root / "timing.jsonl"
         return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
 
