@@ -17,8 +17,9 @@ def _row(configuration, sub_envs, added, ratio):
             "ratio": ratio, "added ms per step": added, "mean ms per step": 0.7 + added}
 
 
-def _online(added_1x16, added_paper, ratio_8):
+def _online(added_1x16, added_paper, ratio_8, floors=(0.05, 0.07)):
     rows = [_row("plain", 1, 0.0, 1.0), _row("plain", 8, 0.0, 1.0),
+            _row(speed.FLOOR3, 1, floors[0], 1.1), _row(speed.FLOOR4, 1, floors[1], 1.1),
             _row(f"{speed.MONITOR}, base 1x16", 1, added_1x16, 1.1),
             _row(f"{speed.MONITOR}, base 5x4x200, K=200", 1, added_paper, 1.4),
             _row(f"{speed.MONITOR}, base 5x4x200, K=200", 8, 0.1, ratio_8)]
@@ -41,6 +42,17 @@ def test_aims_follow_the_printed_rule():
     assert aims["PEDM 5x4x200, K=200 [numpy], 8 sub-envs: ratio to the plain batched rollout"]  # 1.15 <= 1.15
     over = {a["figure"]: a["met"] for a in speed._aims(SCORING, TRAINING, _online(0.061, 0.26, 1.16))}
     assert not any(met for figure, met in over.items() if "added ms" in figure or "sub-envs" in figure)
+
+
+def test_per_step_aims_name_the_floor_of_their_entries():
+    """Catches: an aim read against the wrong floor (the monitor writes a fourth entry, its attribution) or a
+    target below the floor of its entries not said so (mutation seen to fail it: ``floor`` always FLOOR3)."""
+    aims = {a["figure"]: a for a in speed._aims(SCORING, TRAINING, _online(0.1, 0.3, 1.2, floors=(0.05, 0.07)))}
+    assert aims["PEDM 1x16 [numpy]: added ms per step"]["floor"] == 0.05
+    assert aims[f"{speed.MONITOR}, base 1x16: added ms per step"]["floor"] == 0.07
+    assert aims["batched scoring transitions/s"]["floor"] is None
+    assert speed._floor_text(aims[f"{speed.MONITOR}, base 1x16: added ms per step"]) == "+0.070 (target below it)"
+    assert speed._floor_text(aims["PEDM 5x4x200, K=200 [numpy]: added ms per step"]) == "+0.050"
 
 
 def test_render_shows_every_row_and_aim():
@@ -70,7 +82,7 @@ def test_online_rows_and_registered_detector_on_a_tiny_run():
                               detectors={"ResidualDetector": speed.fit_registered("ResidualDetector")})
     names = {(r["configuration"], r["sub-envs"]) for r in rows}
     assert ("minimal TorchRL transform (floor)", 1) in names and ("ResidualDetector", 1) in names
-    assert (speed.FLOOR3, 1) in names
+    assert (speed.FLOOR3, 1) in names and (speed.FLOOR4, 1) in names
     assert {(f"PEDM 5x4x200, K=200 [{b}]", 2) for b in speed.BACKENDS} <= names
     assert {(f"{speed.MONITOR}, base {size}", 1) for size in ("1x16", "5x4x200, K=200")} <= names
     assert (f"{speed.MONITOR}, base 5x4x200, K=200", 2) in names

@@ -4,10 +4,11 @@ reference measured in the same run, each aim beside its target (met / NOT met), 
 1. batched scoring throughput (N = 4096 HalfCheetah-sized transitions, B = 5, 4 × 200 hidden, K = 200), also as a
    share of this CPU's fp32 matmul rate, and against a naive scorer that draws fresh normals per transition;
 2. the online cost per step: ``env.rollout(1000)`` on HalfCheetah-v5 with the same policy (the shipped TD3 actor
-   when there is one) plain, with a minimal TorchRL transform writing one entry and one writing OODTransform's
-   three (the floors), with ``OODTransform`` of a 1 × 16 and of the paper-size PEDM (each per-step backend), of
-   ``fit_monitor``'s detector (ResidualDetector) on a 1 × 16 and on the paper-size base, of every detector named
-   in ``detectors``, and on a SerialEnv of 8 sub-envs (one batched monitor against the plain batched rollout);
+   when there is one) plain, with a minimal TorchRL transform writing one entry, one writing OODTransform's
+   three and one writing those and an attribution entry (the floors: each per-step aim is shown beside the floor
+   of the entries its transform writes), with ``OODTransform`` of a 1 × 16 and of the paper-size PEDM (each
+   per-step backend), of ``fit_monitor``'s detector (ResidualDetector) on a 1 × 16 and on the paper-size base,
+   of every detector named in ``detectors``, and on a SerialEnv of 8 sub-envs (one batched monitor against the plain batched rollout);
    thread CPU time of every step, which other processes on a shared machine disturb less than wall time (the
    added cost: the median of the paired per-step differences);
 3. ensemble training steps/s at batch 256 per member, batched ``[B, in, out]`` weights vs a Python loop over B
@@ -129,24 +130,30 @@ def _actor():
 class FloorTransform(Transform):
     """TorchRL's per-step floor: a transform whose ``_step`` writes the entries ``keys``, each from one tensor
     operation and nothing else: the first a float32 slice of the observation, the others bool comparisons of it
-    (``("floor", "flag", "error")``: the entries ``OODTransform`` writes, without a detector).
+    (``("floor", "flag", "error")``: the entries ``OODTransform`` writes, without a detector), then the entries
+    ``vector_keys``, each a float32 copy of the whole observation (the shape of ``ood_attribution``).
 
     Example:
         >>> from torchrl_ood.apps.bench_detector import FloorTransform
         >>> from torchrl_ood.envs import make_env
-        >>> td = make_env("halfcheetah", seed=0).append_transform(FloorTransform(("floor", "flag"))).rollout(2)
-        >>> td["next", "floor"].shape, td["next", "flag"].dtype
-        (torch.Size([2, 1]), torch.bool)
+        >>> env = make_env("halfcheetah", seed=0).append_transform(FloorTransform(("floor", "flag"), ("shares",)))
+        >>> td = env.rollout(2)
+        >>> td["next", "floor"].shape, td["next", "flag"].dtype, td["next", "shares"].shape
+        (torch.Size([2, 1]), torch.bool, torch.Size([2, 17]))
     """
 
-    def __init__(self, keys=("floor",)):
-        super().__init__(in_keys=["observation"], out_keys=list(keys))
+    def __init__(self, keys=("floor",), vector_keys=()):
+        super().__init__(in_keys=["observation"], out_keys=[*keys, *vector_keys])
+        self.flag_keys, self.vector_keys = list(keys[1:]), list(vector_keys)
 
     def _write(self, tensordict):
-        value = tensordict.get("observation")[..., :1]
+        observation = tensordict.get("observation")
+        value = observation[..., :1]
         tensordict.set(self.out_keys[0], value)
-        for key in self.out_keys[1:]:
+        for key in self.flag_keys:
             tensordict.set(key, value > 0)
+        for key in self.vector_keys:
+            tensordict.set(key, observation.clone())
         return tensordict
 
     def _step(self, tensordict, next_tensordict):
@@ -159,8 +166,10 @@ class FloorTransform(Transform):
         spec = observation_spec["observation"]
         shape = (*spec.shape[:-1], 1)
         observation_spec[self.out_keys[0]] = Unbounded(shape=shape, dtype=spec.dtype, device=spec.device)
-        for key in self.out_keys[1:]:
+        for key in self.flag_keys:
             observation_spec[key] = Categorical(2, shape=shape, dtype=torch.bool, device=spec.device)
+        for key in self.vector_keys:
+            observation_spec[key] = Unbounded(shape=spec.shape, dtype=spec.dtype, device=spec.device)
         return observation_spec
 
 
@@ -197,6 +206,7 @@ def _timed_rollouts(envs: dict, actor, steps: int, reps: int) -> dict[str, np.nd
 
 PAPER, SMALL = "5x4x200, K=200", "1x16"
 FLOOR3 = "minimal TorchRL transform, OODTransform's three entries (floor)"
+FLOOR4 = "minimal TorchRL transform, the three and an attribution entry (floor)"
 MONITOR = "fit_monitor's detector (ResidualDetector)"
 
 
@@ -219,7 +229,8 @@ def bench_online(steps: int = 1000, reps: int = 10, sub_envs: int = 8, sub_env_s
         model.threshold_ = 1.0
     monitors = {size: _monitor_detector(hidden) for size, hidden in ((SMALL, (16,)), (PAPER, HIDDEN))}
     single = {"plain": None, "minimal TorchRL transform (floor)": FloorTransform(),
-              FLOOR3: FloorTransform(("floor", "flag", "error"))}
+              FLOOR3: FloorTransform(("floor", "flag", "error")),
+              FLOOR4: FloorTransform(("floor", "flag", "error"), ("attribution",))}
     for size, model in pedm.items():
         single |= {f"PEDM {size} [{backend}]": OODTransform(model, step_backend=backend) for backend in BACKENDS}
     single |= {f"{MONITOR}, base {size}": OODTransform(m) for size, m in monitors.items()}
@@ -303,26 +314,33 @@ def bench_training(batch: int = 256, steps: int = 30, reps: int = 5) -> dict:
 
 
 def _aims(scoring: dict, training: dict, online: list[dict]) -> list[dict]:
-    """Each figure with its target (the issue that set it) and whether the printed figure meets it."""
-    def online_row(configuration: str, sub_envs: int) -> dict:
-        return next(r for r in online if r["configuration"] == configuration and r["sub-envs"] == sub_envs)
+    """Each figure with its target (the issue that set it) and whether the printed figure meets it; a per-step
+    aim also with ``floor``: the same run's added cost of the floor transform writing the same entries (PEDM:
+    :data:`FLOOR3`, fit_monitor's detector, which also writes its attribution: :data:`FLOOR4`), the least any
+    transform writing them adds (None where the run has no such row)."""
+    def online_row(configuration: str, sub_envs: int) -> dict | None:
+        return next((r for r in online if r["configuration"] == configuration and r["sub-envs"] == sub_envs), None)
+
+    def floor(name: str) -> float | None:
+        row = online_row(FLOOR4 if name.startswith(MONITOR) else FLOOR3, 1)
+        return None if row is None else row["added ms per step"]
 
     figures = [("batched scoring: share of the fp32 matmul rate", scoring["share of matmul rate"], ">=", 0.50,
-                "issues 19, 28")]
+                "issues 19, 28", None)]
     for name, target in ((f"{MONITOR}, base {PAPER}", 0.25), (f"{MONITOR}, base {SMALL}", 0.06),
                          *((f"PEDM {PAPER} [{b}]", 0.20) for b in BACKENDS), *((f"PEDM {SMALL} [{b}]", 0.06)
                                                                               for b in BACKENDS)):
         figures.append((f"{name}: added ms per step", online_row(name, 1)["added ms per step"], "<=", target,
-                        "issue 28"))
+                        "issue 28", floor(name)))
     for name in (f"{MONITOR}, base {PAPER}", *(f"PEDM {PAPER} [{b}]" for b in BACKENDS)):
         sub_envs = next(r["sub-envs"] for r in online if r["sub-envs"] > 1)
         figures.append((f"{name}, {sub_envs} sub-envs: ratio to the plain batched rollout",
-                        online_row(name, sub_envs)["ratio"], "<=", 1.15, "issue 28"))
-    figures += [("batched scoring transitions/s", scoring["scoring transitions/s"], ">=", 60_000, "issue 2"),
-                ("ensemble training speed-up", training["training speed-up"], ">=", 1.4, "issue 2")]
+                        online_row(name, sub_envs)["ratio"], "<=", 1.15, "issue 28", None))
+    figures += [("batched scoring transitions/s", scoring["scoring transitions/s"], ">=", 60_000, "issue 2", None),
+                ("ensemble training speed-up", training["training speed-up"], ">=", 1.4, "issue 2", None)]
     return [{"figure": name, "value": value, "op": op, "target": target, "source": source,
-             "met": bool(value >= target if op == ">=" else value <= target)}
-            for name, value, op, target, source in figures]
+             "met": bool(value >= target if op == ">=" else value <= target), "floor": below}
+            for name, value, op, target, source, below in figures]
 
 
 def _machine(threads: int, online_threads: int, note: str) -> str:
@@ -390,10 +408,19 @@ def render(data: dict) -> str:
               f"batch 256 per member, both with `Adam(fused=True)`: batched {t['batched ensemble steps/s']:.1f} "
               f"steps/s, a loop over 5 separate MLPs {t['member loop steps/s']:.1f} steps/s "
               f"({t['training speed-up']:.2f} ×).", "",
-              "| aim | measured | target | |", "|---|---|---|---|"]
-    lines += [f"| {a['figure']} | {a['value']:.4g} | {a['op']} {a['target']:g} | "
+              "| aim | measured | target | floor of its entries (same run) | |", "|---|---|---|---|---|"]
+    lines += [f"| {a['figure']} | {a['value']:.4g} | {a['op']} {a['target']:g} | {_floor_text(a)} | "
               f"{'met' if a['met'] else '**NOT met**'} |" for a in data["aims"]]
     return "\n".join(lines) + "\n"
+
+
+def _floor_text(aim: dict) -> str:
+    """The aim's floor column: the floor's added ms, and whether the target lies below it (no transform writing
+    the same entries could meet it in that run)."""
+    below = aim.get("floor")
+    if below is None:
+        return "–"
+    return f"{below:+.3f}" + (" (target below it)" if aim["target"] < below else "")
 
 
 def _cli(args) -> int:
