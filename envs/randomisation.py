@@ -1,10 +1,12 @@
-"""The suite's domain randomisation: the semantic perturbations of a task, redrawn at every episode.
+"""The suite's domain randomisation: the semantic (and, on request, sensor) perturbations of a task, redrawn at
+every episode.
 
-For training robust policies (``torchrl-ood train-policy --randomise``). Each semantic scenario of the task
-(mass, action factor / offset / noise, force) is perturbed in an episode with probability ``probability``; its
-magnitude ``m`` (in units of the task's *severe* scenario: ``m = 1`` is the severe fault, ``m = 0`` nominal) is
-drawn uniformly from :data:`MAGNITUDES`, never within 15 % of ``|m| = 1`` (:data:`HELD_OUT`): the severe test
-magnitudes, and their mirror images, stay out of training. Ranges, as values (cartpole, severe mass 1.5):
+For training robust policies (``torchrl-ood train-policy --randomise``). Each randomised scenario of the task
+(by default the semantic ones: mass, action factor / offset / noise, force) is perturbed in an episode with
+probability ``probability``; its magnitude ``m`` (in units of the task's *severe* scenario: ``m = 1`` is the
+severe fault, ``m = 0`` nominal) is drawn uniformly from :data:`MAGNITUDES`, never within 15 % of ``|m| = 1``
+(:data:`HELD_OUT`): the severe test magnitudes, and their mirror images, stay out of training. Ranges, as values
+(cartpole, severe mass 1.5):
 
 ================  ==============  =============================================================
 scenario          m range          drawn values on cartpole (InvertedPendulum-v5; severe in brackets)
@@ -15,6 +17,12 @@ action_offset     [-1.5, 1.5]      offset of size 0 .. 0.17 or 0.23 .. 0.3, eith
 action_noise      [0, 1.5]         noise std 0 .. 0.17 or 0.23 .. 0.3 (0.2)
 force             [-1.5, 1.5]      force on the pole along x of size 0 .. 8.5 or 11.5 .. 15 N (-10 N)
 ================  ==============  =============================================================
+
+The sensor scenarios (tasks with the sensor benchmark: cartpole, halfcheetah, hopper, ...) scale the severe fault by
+its schedule's magnitude on a random third of the observation dims, redrawn per episode: ``sensor_noise`` (noise of
+mean ``m`` mean and std ``m`` std), ``sensor_calibration`` (factor ``1 + m (f - 1)``) and ``sensor_drift`` (``m t /
+c``) with ``m`` in [0, 1.5], ``sensor_shutdown`` (the reading ``(1 - m) x``) with ``m`` in [0, 1]: training never
+sees a dead sensor, only readings attenuated by up to 85 %.
 
 The perturbations act from the first step of the episode. They wrap the nominal env under one empty layer, as
 :func:`make_env` does for a scenario, so a policy, a replay buffer or a monitor above see the policy's own action.
@@ -32,7 +40,7 @@ import numpy as np
 import torch
 from torchrl.envs import Compose, EnvBase, TransformedEnv
 
-from torchrl_ood.envs.scenarios import SEMANTIC_SCENARIOS, get_scenario
+from torchrl_ood.envs.scenarios import SEMANTIC_SCENARIOS, SENSOR_SCENARIOS, get_scenario
 from torchrl_ood.envs.make import make_nominal
 from torchrl_ood.envs.tasks import get_task
 from torchrl_ood.transforms import (
@@ -52,12 +60,16 @@ __all__ = ["MAGNITUDES", "HELD_OUT", "randomisation", "make_randomised_env"]
 HELD_OUT = (0.85, 1.15)
 #: Range of the magnitude ``m`` per scenario, in units of the task's severe scenario.
 MAGNITUDES = {"body_mass": (-0.85, 1.5), "action_factor": (-0.85, 1.5), "action_offset": (-1.5, 1.5),
-              "action_noise": (0.0, 1.5), "force": (-1.5, 1.5)}
+              "action_noise": (0.0, 1.5), "force": (-1.5, 1.5), "sensor_noise": (0.0, 1.5),
+              "sensor_shutdown": (0.0, 1.0), "sensor_calibration": (0.0, 1.5), "sensor_drift": (0.0, 1.5)}
 
 
 def _parameter(task: str, scenario: str, seed: int) -> RandomParameter:
-    severe = get_scenario(task, scenario, "severe").parameters
     magnitudes = MagnitudeRange(*MAGNITUDES[scenario], held_out=HELD_OUT)
+    if scenario in SENSOR_SCENARIOS:  # the severe fault, always on, scaled by its schedule's magnitude m
+        transform = get_scenario(task, scenario, "severe").build(seed=seed + 1 + SENSOR_SCENARIOS.index(scenario))
+        return RandomParameter(transform, "magnitude", 0.0, 1.0, magnitudes, scenario)
+    severe = get_scenario(task, scenario, "severe").parameters
     if scenario == "body_mass":
         return RandomParameter(BodyMassFactor(1.0), "factor", 1.0, float(severe["factor"]), magnitudes, scenario)
     if scenario == "action_factor":
@@ -75,9 +87,10 @@ def _parameter(task: str, scenario: str, seed: int) -> RandomParameter:
 
 def randomisation(task: str, scenarios=SEMANTIC_SCENARIOS, probability: float = 0.5,
                   seed: int = 0) -> DomainRandomisation:
-    """The :class:`~torchrl_ood.transforms.DomainRandomisation` of ``task`` over ``scenarios`` (semantic ones).
+    """The :class:`~torchrl_ood.transforms.DomainRandomisation` of ``task`` over ``scenarios`` (semantic or sensor
+    ones).
 
-    Raises ``ValueError`` for a scenario that is not one of the task's semantic scenarios.
+    Raises ``ValueError`` for a scenario that is not one of the task's semantic or sensor scenarios.
 
     Example:
         >>> randomisation("dm-cartpole", ["body_mass", "force"]).magnitudes
@@ -85,10 +98,10 @@ def randomisation(task: str, scenarios=SEMANTIC_SCENARIOS, probability: float = 
     """
     get_task(task)
     scenarios = list(scenarios)
-    bad = [s for s in scenarios if s not in SEMANTIC_SCENARIOS]
+    bad = [s for s in scenarios if s not in MAGNITUDES]
     if bad or not scenarios:
-        raise ValueError(f"can randomise only semantic scenarios ({', '.join(SEMANTIC_SCENARIOS)}), got "
-                         f"{bad or 'none'}")
+        raise ValueError(f"can randomise only the suite's semantic and sensor scenarios ({', '.join(MAGNITUDES)}), "
+                         f"got {bad or 'none'}")
     for s in scenarios:
         get_scenario(task, s, "severe")  # the task must have it
     return DomainRandomisation(*[_parameter(task, s, seed) for s in scenarios], probability=probability, seed=seed)

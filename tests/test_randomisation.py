@@ -7,6 +7,7 @@ import torch
 from torchrl_ood.apps.train_policy import _cmd_train, _randomised_scenarios, register_cli
 from torchrl_ood.envs import make_env
 from torchrl_ood.envs.randomisation import HELD_OUT, MAGNITUDES, make_randomised_env, randomisation
+from torchrl_ood.envs.scenarios import SEMANTIC_SCENARIOS
 from torchrl_ood.trainers.config import TD3Config
 from torchrl_ood.transforms import MagnitudeRange, mujoco_physics
 
@@ -40,11 +41,40 @@ def test_every_episode_draws_from_the_stated_ranges_outside_the_held_out_band():
         assert float(params["action_offset"].transform.offset) == pytest.approx(0.2 * m["action_offset"], abs=1e-6)
         assert float(params["action_noise"].transform.std) == pytest.approx(0.2 * m["action_noise"], abs=1e-6)
         assert params["force"].transform.force[0] == pytest.approx(-10.0 * m["force"])
-    for name, (low, high) in MAGNITUDES.items():
+    for name in SEMANTIC_SCENARIOS:
+        low, high = MAGNITUDES[name]
         values = [d[name] for d in draws]
         assert len(set(values)) == len(values), name
         assert all(low <= v <= high for v in values), name
         assert not any(HELD_OUT[0] < abs(v) < HELD_OUT[1] for v in values), name
+
+
+def test_sensor_faults_are_scaled_per_episode_by_their_drawn_magnitude():
+    """Sensor scenarios on request: each episode draws m outside the held-out band (shutdown never beyond 0.85, a
+    dead sensor stays out of training) and the observation reads the severe fault scaled by m: the shut dims
+    (1 - m) x, the others x, against a nominal twin env stepped with the same actions. Catches: the drawn m not
+    reaching the transform (mutation seen to fail it: the magnitude setter not writing the schedule's)."""
+    env = make_randomised_env("cartpole", ["sensor_shutdown", "sensor_noise"], probability=1.0, seed=4)
+    transform = env.base_env.transform
+    shutdown = next(p.transform for p in transform.parameters if p.name == "sensor_shutdown")
+    ms = []
+    noise = next(p for p in transform.parameters if p.name == "sensor_noise")
+    for episode in range(6):
+        env.set_seed(10 + episode)
+        twin = make_env("cartpole", seed=10 + episode)
+        td, twin_td = env.reset(), twin.reset()
+        m = dict(transform.magnitudes)
+        ms.append(m)
+        assert shutdown.magnitude == m["sensor_shutdown"] and 0.0 <= m["sensor_shutdown"] <= HELD_OUT[0]
+        noise.apply(0.0)  # the noise off for this step, so that the shutdown alone is compared
+        action = torch.zeros(1)
+        seen = env.step(td.set("action", action))["next", "observation"]
+        true = twin.step(twin_td.set("action", action))["next", "observation"]
+        dead = shutdown.affected_dims
+        torch.testing.assert_close(seen[dead], (1 - m["sensor_shutdown"]) * true[dead])
+        torch.testing.assert_close(seen[~dead], true[~dead])
+    assert len({d["sensor_shutdown"] for d in ms}) == 6
+    assert all(not HELD_OUT[0] < d["sensor_noise"] < HELD_OUT[1] and d["sensor_noise"] <= 1.5 for d in ms)
 
 
 def test_probability_leaves_scenarios_nominal_in_some_episodes():
@@ -82,8 +112,10 @@ def test_a_seed_replays_the_draws():
 
 
 def test_bad_scenarios_and_ranges_fail_clearly():
-    with pytest.raises(ValueError, match="only semantic scenarios"):
-        randomisation("cartpole", ["sensor_noise"])
+    with pytest.raises(ValueError, match="only the suite's semantic and sensor scenarios"):
+        randomisation("cartpole", ["wind"])
+    with pytest.raises(ValueError, match="valid scenarios"):  # dm-cartpole has no sensor benchmark
+        randomisation("dm-cartpole", ["sensor_noise"])
     with pytest.raises(ValueError, match="valid scenarios"):
         randomisation("walker2d", ["force"])
     with pytest.raises(ValueError, match="covers all"):
@@ -102,7 +134,7 @@ def test_trainer_option_round_trips_and_builds_the_randomised_env():
     parser = argparse.ArgumentParser()
     register_cli(parser.add_subparsers(dest="command"))
     args = parser.parse_args(["train-policy", "--task", "cartpole", "--randomise"])
-    assert _randomised_scenarios(args.randomise) == tuple(MAGNITUDES)
+    assert _randomised_scenarios(args.randomise) == SEMANTIC_SCENARIOS
     assert _randomised_scenarios(None) is None
     cfg = TD3Config.for_task("cartpole", randomise=_randomised_scenarios(args.randomise))
     assert TD3Config.from_dict(cfg.to_dict()) == cfg

@@ -16,7 +16,7 @@ from typing import Any
 
 from torchrl_ood.envs import get_task, make_env
 from torchrl_ood.envs.randomisation import make_randomised_env
-from torchrl_ood.envs.scenarios import SEMANTIC_SCENARIOS
+from torchrl_ood.envs.scenarios import SEMANTIC_SCENARIOS, SENSOR_SCENARIOS
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 
@@ -185,9 +185,10 @@ class TD3Config:
             raise ValueError(f"logger must be 'csv', 'tensorboard' or 'none', got {self.logger!r}")
         if self.max_minutes is not None and self.max_minutes <= 0:
             raise ValueError(f"max_minutes must be > 0, got {self.max_minutes}")
-        bad = [s for s in self.randomise if s not in SEMANTIC_SCENARIOS]
+        valid = SEMANTIC_SCENARIOS + SENSOR_SCENARIOS
+        bad = [s for s in self.randomise if s not in valid]
         if bad:
-            raise ValueError(f"randomise: unknown scenarios {bad}; valid: {', '.join(SEMANTIC_SCENARIOS)}")
+            raise ValueError(f"randomise: unknown scenarios {bad}; valid: {', '.join(valid)}")
         if not 0.0 < self.randomise_probability <= 1.0:
             raise ValueError(f"randomise_probability must be in (0, 1], got {self.randomise_probability}")
         if not 0.0 < self.handover_probability <= 1.0:

@@ -81,8 +81,9 @@ def register_cli(subparsers) -> None:
     p.add_argument("--ood-eval-onset", type=int, default=None,
                    help="fixed onset step (default: drawn within the policy's nominal episode length)")
     p.add_argument("--randomise", nargs="*", default=None, metavar="SCENARIO",
-                   help="domain randomisation: redraw these semantic scenarios (default with no names: all five) "
-                        "at every episode from the suite's ranges (torchrl_ood.envs.randomisation)")
+                   help="domain randomisation: redraw these scenarios (default with no names: the five semantic "
+                        "ones; the sensor ones on request) at every episode from the suite's ranges "
+                        "(torchrl_ood.envs.randomisation)")
     p.add_argument("--randomise-probability", type=float, default=None,
                    help="chance that a randomised scenario is perturbed in an episode (default 0.5)")
     p.add_argument("--init-actor", default=None, metavar="POLICY",

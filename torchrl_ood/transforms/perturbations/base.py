@@ -5,6 +5,7 @@ affects; reset writes ``False``. Several perturbations on one env OR their label
 """
 from __future__ import annotations
 
+import math
 import warnings
 
 import torch
@@ -94,7 +95,15 @@ class ScheduledPerturbation(Transform):
 
     @property
     def magnitude(self) -> float:
+        """The schedule's magnitude (0 nominal, 1 the perturbation as given); setting it sets the schedule's, as
+        a domain randomisation does per episode (a schedule shared with other transforms changes for them too)."""
         return self.schedule.magnitude
+
+    @magnitude.setter
+    def magnitude(self, value: float) -> None:
+        if not math.isfinite(value) or value < 0:
+            raise ValueError(f"magnitude must be a finite number >= 0, got {value}")
+        self.schedule.magnitude = float(value)
 
     # ---- per-sub-env state -------------------------------------------------------------------------------
     def _ensure_state(self, batch_size: torch.Size) -> None:
