@@ -208,7 +208,11 @@ def write_docs(policy_dir: Path = POLICY_DIR, out: Path = DOCS) -> None:
              "policy instead of starting from scratch: `--init-actor dm-cartpole --init-random-frames 0 "
              "--critic-warmup-updates 5000` starts the actor (and its target) from that policy and trains fresh "
              "critics alone for the first 5,000 gradient steps (how the fine-tuned robust fallbacks below were "
-             "made, with `--randomise`); ship it with `--variant robust`.", "",
+             "made, with `--randomise`); ship it with `--variant robust`. `--randomise` alone draws the five semantic "
+             "faults; naming scenarios draws those, the sensor faults included (`--randomise body_mass force "
+             "sensor_noise sensor_shutdown`; ranges in `torchrl_ood.envs.randomisation`). `--handover-from POLICY` "
+             "lets that policy start each training episode and hands over at a random step, so that a fallback "
+             "learns from the states a primary leaves it.", "",
              "| task | env | horizon | frames | wall time | eval return (10 ep.) | solved (threshold) | published TD3 "
              "| gap |",
              "|---|---|---|---|---|---|---|---|---|"]
