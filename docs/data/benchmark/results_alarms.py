@@ -11,10 +11,12 @@ out = {
     "tasks": tasks,
     "command": "torchrl-ood benchmark --tasks TASK --nominal-episodes 50 --episodes 100 --magnitudes 0 0.05 0.1 0.25 0.5 1 1.5 "
                "--detectors monitor \"PEDM per-step\" \"PEDM + CUSUM\" DEXTER+C --calibration-episodes N (DEXTER+C after the "
-               "DEXTER column is fitted) --workers 1 --out RUN "
+               "DEXTER column is fitted) --workers W --out RUN "
                "(on the stored full-protocol run of the task), torchrl-ood benchmark --out RUN --visibility 5, "
                "then torchrl-ood benchmark --out RUN --export docs/data",
-    "machine": "AMD EPYC, 2 cores, one run per core, 1 torch thread, nice 10; each record's runs carry their load",
+    "machine": "AMD EPYC, 2 cores, 1 torch thread, nice 10: W = 2 worker processes alone on the machine for the five "
+               "tasks rerun on 2026-12-21, one run per core (W = 1) for hopper and reacher3d; each record's runs carry "
+               "their load and workers",
     "date": "2026-12-21",
     "config": {"false_alarm_rate": 0.05, "visibility_episodes": 5,
                "calibration_episodes": {t: rec["config"]["calibration_episodes"] for t, rec in records.items()},

@@ -28,11 +28,12 @@ out = {
     "figures": figures,
     "paper": paper,
     "command": "torchrl-ood benchmark --tasks TASK --nominal-episodes 50 --episodes 100 --magnitudes 0 0.05 0.1 0.25 "
-               "0.5 1 1.5 --workers 1 --out RUN (the full protocol), torchrl-ood benchmark --out RUN --export "
+               "0.5 1 1.5 --workers W --out RUN (the full protocol), torchrl-ood benchmark --out RUN --export "
                "docs/data, python docs/data/benchmark/results_figures.py docs/data, then torchrl-ood docs-pages "
                "(draws docs/img/results-figN-TASK.svg)",
-    "machine": "the records': AMD EPYC, 2 cores, one run per core, 1 torch thread, nice 10 (each record's runs carry "
-               "their load); the SVGs drawn by matplotlib (its version in each SVG's metadata)",
+    "machine": "the records': AMD EPYC, 2 cores, 1 torch thread, nice 10, W worker processes (pusher and halfcheetah: "
+               "2, alone on the machine; reacher3d: 1, one run per core; each record's runs carry their load and "
+               "workers); the SVGs drawn by matplotlib (its version in each SVG's metadata)",
     "date": "2026-12-21",
     "config": {"records": [f"docs/data/benchmark/{t}.json" for t in records], "episodes_per_cell": 100,
                "nominal_episodes": 50, "fig1": {k: records["pusher"]["fig1"][k] for k in ("condition", "seed",
