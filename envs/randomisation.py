@@ -65,11 +65,11 @@ MAGNITUDES = {"body_mass": (-0.85, 1.5), "action_factor": (-0.85, 1.5), "action_
 
 
 def _parameter(task: str, scenario: str, seed: int) -> RandomParameter:
-    magnitudes = MagnitudeRange(*MAGNITUDES[scenario], held_out=HELD_OUT)
+    magnitudes, fault = MagnitudeRange(*MAGNITUDES[scenario], held_out=HELD_OUT), get_scenario(task, scenario, "severe")
     if scenario in SENSOR_SCENARIOS:  # the severe fault, always on, scaled by its schedule's magnitude m
-        transform = get_scenario(task, scenario, "severe").build(seed=seed + 1 + SENSOR_SCENARIOS.index(scenario))
+        transform = fault.build(seed=seed + 1 + SENSOR_SCENARIOS.index(scenario))
         return RandomParameter(transform, "magnitude", 0.0, 1.0, magnitudes, scenario)
-    severe = get_scenario(task, scenario, "severe").parameters
+    severe = fault.parameters
     if scenario == "body_mass":
         return RandomParameter(BodyMassFactor(1.0), "factor", 1.0, float(severe["factor"]), magnitudes, scenario)
     if scenario == "action_factor":

@@ -74,6 +74,8 @@ def test_sensor_faults_are_scaled_per_episode_by_their_drawn_magnitude():
         torch.testing.assert_close(seen[dead], (1 - m["sensor_shutdown"]) * true[dead])
         torch.testing.assert_close(seen[~dead], true[~dead])
     assert len({d["sensor_shutdown"] for d in ms}) == 6
+    with pytest.raises(ValueError, match="magnitude must be a finite number >= 0"):  # the schedule's own check
+        shutdown.magnitude = -0.1
     assert all(not HELD_OUT[0] < d["sensor_noise"] < HELD_OUT[1] and d["sensor_noise"] <= 1.5 for d in ms)
 
 

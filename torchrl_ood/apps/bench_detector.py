@@ -8,7 +8,8 @@ reference measured in the same run, each aim beside its target (met / NOT met), 
    three and one writing those and an attribution entry (the floors: each per-step aim is shown beside the floor
    of the entries its transform writes), with ``OODTransform`` of a 1 × 16 and of the paper-size PEDM (each
    per-step backend), of ``fit_monitor``'s detector (ResidualDetector) on a 1 × 16 and on the paper-size base,
-   of every detector named in ``detectors``, and on a SerialEnv of 8 sub-envs (one batched monitor against the plain batched rollout);
+   of every detector named in ``detectors``, and on a SerialEnv of 8 sub-envs (one batched monitor against the
+   plain batched rollout);
    thread CPU time of every step, which other processes on a shared machine disturb less than wall time (the
    added cost: the median of the paired per-step differences);
 3. ensemble training steps/s at batch 256 per member, batched ``[B, in, out]`` weights vs a Python loop over B
@@ -321,17 +322,16 @@ def _aims(scoring: dict, training: dict, online: list[dict]) -> list[dict]:
     def online_row(configuration: str, sub_envs: int) -> dict | None:
         return next((r for r in online if r["configuration"] == configuration and r["sub-envs"] == sub_envs), None)
 
-    def floor(name: str) -> float | None:
-        row = online_row(FLOOR4 if name.startswith(MONITOR) else FLOOR3, 1)
+    def added(configuration: str) -> float | None:
+        row = online_row(configuration, 1)
         return None if row is None else row["added ms per step"]
 
     figures = [("batched scoring: share of the fp32 matmul rate", scoring["share of matmul rate"], ">=", 0.50,
                 "issues 19, 28", None)]
-    for name, target in ((f"{MONITOR}, base {PAPER}", 0.25), (f"{MONITOR}, base {SMALL}", 0.06),
-                         *((f"PEDM {PAPER} [{b}]", 0.20) for b in BACKENDS), *((f"PEDM {SMALL} [{b}]", 0.06)
-                                                                              for b in BACKENDS)):
-        figures.append((f"{name}: added ms per step", online_row(name, 1)["added ms per step"], "<=", target,
-                        "issue 28", floor(name)))
+    for name, target, floor in ((f"{MONITOR}, base {PAPER}", 0.25, FLOOR4), (f"{MONITOR}, base {SMALL}", 0.06, FLOOR4),
+                                *((f"PEDM {PAPER} [{b}]", 0.20, FLOOR3) for b in BACKENDS),
+                                *((f"PEDM {SMALL} [{b}]", 0.06, FLOOR3) for b in BACKENDS)):
+        figures.append((f"{name}: added ms per step", added(name), "<=", target, "issue 28", added(floor)))
     for name in (f"{MONITOR}, base {PAPER}", *(f"PEDM {PAPER} [{b}]" for b in BACKENDS)):
         sub_envs = next(r["sub-envs"] for r in online if r["sub-envs"] > 1)
         figures.append((f"{name}, {sub_envs} sub-envs: ratio to the plain batched rollout",

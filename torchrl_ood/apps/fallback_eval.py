@@ -315,7 +315,7 @@ def _policies(task: str, cfg: dict) -> dict[str, str]:
     hashes = {task: policy_sha256(task)}
     path = robust_path(task, cfg)
     if path is not None:
-        hashes[robust_stem(task) if cfg.get("robust") is None else path.stem] = policy_sha256(path=path)
+        hashes[path.stem if cfg.get("robust") else robust_stem(task)] = policy_sha256(path=path)
     return hashes
 
 

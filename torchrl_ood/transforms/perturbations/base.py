@@ -5,7 +5,6 @@ affects; reset writes ``False``. Several perturbations on one env OR their label
 """
 from __future__ import annotations
 
-import math
 import warnings
 
 import torch
@@ -13,7 +12,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Categorical, Composite
 from torchrl.envs.transforms import Transform
 
-from torchrl_ood.transforms.perturbations.schedule import InjectionSchedule
+from torchrl_ood.transforms.perturbations.schedule import InjectionSchedule, checked_magnitude
 
 __all__ = ["ScheduledPerturbation"]
 
@@ -101,9 +100,7 @@ class ScheduledPerturbation(Transform):
 
     @magnitude.setter
     def magnitude(self, value: float) -> None:
-        if not math.isfinite(value) or value < 0:
-            raise ValueError(f"magnitude must be a finite number >= 0, got {value}")
-        self.schedule.magnitude = float(value)
+        self.schedule.magnitude = checked_magnitude(value)
 
     # ---- per-sub-env state -------------------------------------------------------------------------------
     def _ensure_state(self, batch_size: torch.Size) -> None:

@@ -65,12 +65,10 @@ class InjectionSchedule:
             raise ValueError(f"injection step must be >= 0, got {step}")
         if horizon is not None and not 0 <= low < horizon:
             raise ValueError(f"need 0 <= low < horizon, got low={low}, horizon={horizon}")
-        if not math.isfinite(magnitude) or magnitude < 0:
-            raise ValueError(f"magnitude must be a finite number >= 0, got {magnitude}")
         self.step = step
         self.low = low
         self.horizon = horizon
-        self.magnitude = float(magnitude)
+        self.magnitude = checked_magnitude(magnitude)
         if seed is not None and seed < 0:
             raise ValueError(f"seed must be >= 0, got {seed}")
         self.seed = resolve_seed(seed)
@@ -91,6 +89,18 @@ class InjectionSchedule:
     def always(cls) -> InjectionSchedule:
         """Active from the first transition of every episode (the default of every perturbation)."""
         return cls(step=0)
+
+
+def checked_magnitude(magnitude: float) -> float:
+    """``magnitude`` as a float, or ``ValueError`` unless it is finite and >= 0 (a schedule's magnitude).
+
+    Example:
+        >>> checked_magnitude(1)
+        1.0
+    """
+    if not math.isfinite(magnitude) or magnitude < 0:
+        raise ValueError(f"magnitude must be a finite number >= 0, got {magnitude}")
+    return float(magnitude)
 
 
 def scaled_factor(factor: float, magnitude: float) -> float:
