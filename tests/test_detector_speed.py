@@ -17,9 +17,10 @@ def _row(configuration, sub_envs, added, ratio):
             "ratio": ratio, "added ms per step": added, "mean ms per step": 0.7 + added}
 
 
-def _online(added_1x16, added_paper, ratio_8, floors=(0.05, 0.07)):
+def _online(added_1x16, added_paper, ratio_8, floors=(0.05, 0.07, 0.15, 0.17)):
     rows = [_row("plain", 1, 0.0, 1.0), _row("plain", 8, 0.0, 1.0),
             _row(speed.FLOOR3, 1, floors[0], 1.1), _row(speed.FLOOR4, 1, floors[1], 1.1),
+            _row(speed.FLOOR3_WEIGHTS, 1, floors[2], 1.2), _row(speed.FLOOR4_WEIGHTS, 1, floors[3], 1.2),
             _row(f"{speed.MONITOR}, base 1x16", 1, added_1x16, 1.1),
             _row(f"{speed.MONITOR}, base 5x4x200, K=200", 1, added_paper, 1.4),
             _row(f"{speed.MONITOR}, base 5x4x200, K=200", 8, 0.1, ratio_8)]
@@ -45,14 +46,20 @@ def test_aims_follow_the_printed_rule():
 
 
 def test_per_step_aims_name_the_floor_of_their_entries():
-    """Catches: an aim read against the wrong floor (the monitor writes a fourth entry, its attribution) or a
-    target below the floor of its entries not said so (mutation seen to fail it: ``floor`` always FLOOR3)."""
-    aims = {a["figure"]: a for a in speed._aims(SCORING, TRAINING, _online(0.1, 0.3, 1.2, floors=(0.05, 0.07)))}
+    """Catches: an aim read against the wrong floor (the monitor writes a fourth entry, its attribution; a
+    paper-size model's floor also reads its weights) or a target below its floor not said so (mutations seen to
+    fail it: ``floor`` always FLOOR3; the paper-size aims against FLOOR3 / FLOOR4)."""
+    floors = (0.05, 0.07, 0.15, 0.27)
+    aims = {a["figure"]: a for a in speed._aims(SCORING, TRAINING, _online(0.1, 0.3, 1.2, floors=floors))}
     assert aims["PEDM 1x16 [numpy]: added ms per step"]["floor"] == 0.05
     assert aims[f"{speed.MONITOR}, base 1x16: added ms per step"]["floor"] == 0.07
+    assert aims["PEDM 5x4x200, K=200 [numpy]: added ms per step"]["floor"] == 0.15
+    assert aims[f"{speed.MONITOR}, base 5x4x200, K=200: added ms per step"]["floor"] == 0.27
     assert aims["batched scoring transitions/s"]["floor"] is None
     assert speed._floor_text(aims[f"{speed.MONITOR}, base 1x16: added ms per step"]) == "+0.070 (target below it)"
-    assert speed._floor_text(aims["PEDM 5x4x200, K=200 [numpy]: added ms per step"]) == "+0.050"
+    assert speed._floor_text(aims[f"{speed.MONITOR}, base 5x4x200, K=200: added ms per step"]) == \
+        "+0.270 (target below it)"
+    assert speed._floor_text(aims["PEDM 5x4x200, K=200 [numpy]: added ms per step"]) == "+0.150"
 
 
 def test_render_shows_every_row_and_aim():
@@ -76,13 +83,14 @@ def test_committed_record_is_complete_and_consistent():
 
 
 def test_online_rows_and_registered_detector_on_a_tiny_run():
-    """Catches: a missing floor (one entry, three entries) / backend / sub-env row, or ``--detector NAME`` failing for a detector built on a
-    base (ResidualDetector)."""
+    """Catches: a missing floor (one entry, three, four, each with the weights) / backend / sub-env row, or
+    ``--detector NAME`` failing for a detector built on a base (ResidualDetector)."""
     rows = speed.bench_online(steps=5, reps=1, sub_envs=2, sub_env_steps=3,
                               detectors={"ResidualDetector": speed.fit_registered("ResidualDetector")})
     names = {(r["configuration"], r["sub-envs"]) for r in rows}
     assert ("minimal TorchRL transform (floor)", 1) in names and ("ResidualDetector", 1) in names
     assert (speed.FLOOR3, 1) in names and (speed.FLOOR4, 1) in names
+    assert (speed.FLOOR3_WEIGHTS, 1) in names and (speed.FLOOR4_WEIGHTS, 1) in names
     assert {(f"PEDM 5x4x200, K=200 [{b}]", 2) for b in speed.BACKENDS} <= names
     assert {(f"{speed.MONITOR}, base {size}", 1) for size in ("1x16", "5x4x200, K=200")} <= names
     assert (f"{speed.MONITOR}, base 5x4x200, K=200", 2) in names

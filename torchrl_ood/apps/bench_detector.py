@@ -5,11 +5,12 @@ reference measured in the same run, each aim beside its target (met / NOT met), 
    share of this CPU's fp32 matmul rate, and against a naive scorer that draws fresh normals per transition;
 2. the online cost per step: ``env.rollout(1000)`` on HalfCheetah-v5 with the same policy (the shipped TD3 actor
    when there is one) plain, with a minimal TorchRL transform writing one entry, one writing OODTransform's
-   three and one writing those and an attribution entry (the floors: each per-step aim is shown beside the floor
-   of the entries its transform writes), with ``OODTransform`` of a 1 × 16 and of the paper-size PEDM (each
-   per-step backend), of ``fit_monitor``'s detector (ResidualDetector) on a 1 × 16 and on the paper-size base,
-   of every detector named in ``detectors``, and on a SerialEnv of 8 sub-envs (one batched monitor against the
-   plain batched rollout);
+   three and one writing those and an attribution entry, and each of the last two also reading the paper-size
+   model's weights once per step (the floors: each per-step aim is shown beside the floor of the entries its
+   transform writes and, for the paper-size model, of its weights' traffic), with ``OODTransform`` of a 1 × 16
+   and of the paper-size PEDM (each per-step backend), of ``fit_monitor``'s detector (ResidualDetector) on a
+   1 × 16 and on the paper-size base, of every detector named in ``detectors``, and on a SerialEnv of 8 sub-envs
+   (one batched monitor against the plain batched rollout);
    thread CPU time of every step, which other processes on a shared machine disturb less than wall time (the
    added cost: the median of the paired per-step differences);
 3. ensemble training steps/s at batch 256 per member, batched ``[B, in, out]`` weights vs a Python loop over B
@@ -132,20 +133,24 @@ class FloorTransform(Transform):
     """TorchRL's per-step floor: a transform whose ``_step`` writes the entries ``keys``, each from one tensor
     operation and nothing else: the first a float32 slice of the observation, the others bool comparisons of it
     (``("floor", "flag", "error")``: the entries ``OODTransform`` writes, without a detector), then the entries
-    ``vector_keys``, each a float32 copy of the whole observation (the shape of ``ood_attribution``).
+    ``vector_keys``, each a float32 copy of the whole observation (the shape of ``ood_attribution``). With
+    ``weights`` (a float32 array, e.g. a model's parameters) each step also reads every element once (its maximum,
+    one SIMD pass): the least a scorer that multiplies every weight per step pays for bringing them to the core.
 
     Example:
+        >>> import numpy as np
         >>> from torchrl_ood.apps.bench_detector import FloorTransform
         >>> from torchrl_ood.envs import make_env
-        >>> env = make_env("halfcheetah", seed=0).append_transform(FloorTransform(("floor", "flag"), ("shares",)))
-        >>> td = env.rollout(2)
-        >>> td["next", "floor"].shape, td["next", "flag"].dtype, td["next", "shares"].shape
-        (torch.Size([2, 1]), torch.bool, torch.Size([2, 17]))
+        >>> floor = FloorTransform(("floor", "flag"), ("shares",), weights=np.ones(1000, np.float32))
+        >>> td = make_env("halfcheetah", seed=0).append_transform(floor).rollout(2)
+        >>> td["next", "floor"].shape, td["next", "flag"].dtype, td["next", "shares"].shape, floor.weights_read
+        (torch.Size([2, 1]), torch.bool, torch.Size([2, 17]), 1.0)
     """
 
-    def __init__(self, keys=("floor",), vector_keys=()):
+    def __init__(self, keys=("floor",), vector_keys=(), weights: np.ndarray | None = None):
         super().__init__(in_keys=["observation"], out_keys=[*keys, *vector_keys])
-        self.flag_keys, self.vector_keys = list(keys[1:]), list(vector_keys)
+        self.flag_keys, self.vector_keys, self.weights = list(keys[1:]), list(vector_keys), weights
+        self.weights_read = None
 
     def _write(self, tensordict):
         observation = tensordict.get("observation")
@@ -155,6 +160,8 @@ class FloorTransform(Transform):
             tensordict.set(key, value > 0)
         for key in self.vector_keys:
             tensordict.set(key, observation.clone())
+        if self.weights is not None:
+            self.weights_read = float(self.weights.max())
         return tensordict
 
     def _step(self, tensordict, next_tensordict):
@@ -208,6 +215,8 @@ def _timed_rollouts(envs: dict, actor, steps: int, reps: int) -> dict[str, np.nd
 PAPER, SMALL = "5x4x200, K=200", "1x16"
 FLOOR3 = "minimal TorchRL transform, OODTransform's three entries (floor)"
 FLOOR4 = "minimal TorchRL transform, the three and an attribution entry (floor)"
+_WEIGHTS = ", the 5x4x200 ensemble's weights read once (floor)"
+FLOOR3_WEIGHTS, FLOOR4_WEIGHTS = FLOOR3.replace(" (floor)", _WEIGHTS), FLOOR4.replace(" (floor)", _WEIGHTS)
 MONITOR = "fit_monitor's detector (ResidualDetector)"
 
 
@@ -229,9 +238,12 @@ def bench_online(steps: int = 1000, reps: int = 10, sub_envs: int = 8, sub_env_s
     for model in pedm.values():
         model.threshold_ = 1.0
     monitors = {size: _monitor_detector(hidden) for size, hidden in ((SMALL, (16,)), (PAPER, HIDDEN))}
+    weights = torch.cat([p.detach().reshape(-1) for p in pedm[PAPER].net.parameters()]).float().numpy()
     single = {"plain": None, "minimal TorchRL transform (floor)": FloorTransform(),
               FLOOR3: FloorTransform(("floor", "flag", "error")),
-              FLOOR4: FloorTransform(("floor", "flag", "error"), ("attribution",))}
+              FLOOR4: FloorTransform(("floor", "flag", "error"), ("attribution",)),
+              FLOOR3_WEIGHTS: FloorTransform(("floor", "flag", "error"), weights=weights.copy()),
+              FLOOR4_WEIGHTS: FloorTransform(("floor", "flag", "error"), ("attribution",), weights=weights.copy())}
     for size, model in pedm.items():
         single |= {f"PEDM {size} [{backend}]": OODTransform(model, step_backend=backend) for backend in BACKENDS}
     single |= {f"{MONITOR}, base {size}": OODTransform(m) for size, m in monitors.items()}
@@ -317,8 +329,10 @@ def bench_training(batch: int = 256, steps: int = 30, reps: int = 5) -> dict:
 def _aims(scoring: dict, training: dict, online: list[dict]) -> list[dict]:
     """Each figure with its target (the issue that set it) and whether the printed figure meets it; a per-step
     aim also with ``floor``: the same run's added cost of the floor transform writing the same entries (PEDM:
-    :data:`FLOOR3`, fit_monitor's detector, which also writes its attribution: :data:`FLOOR4`), the least any
-    transform writing them adds (None where the run has no such row)."""
+    :data:`FLOOR3`, fit_monitor's detector, which also writes its attribution: :data:`FLOOR4`), for a paper-size
+    model the one that also reads its weights once (:data:`FLOOR3_WEIGHTS`, :data:`FLOOR4_WEIGHTS`): the least
+    any transform writing those entries, or scoring with those weights, adds (None where the run has no such
+    row)."""
     def online_row(configuration: str, sub_envs: int) -> dict | None:
         return next((r for r in online if r["configuration"] == configuration and r["sub-envs"] == sub_envs), None)
 
@@ -328,8 +342,9 @@ def _aims(scoring: dict, training: dict, online: list[dict]) -> list[dict]:
 
     figures = [("batched scoring: share of the fp32 matmul rate", scoring["share of matmul rate"], ">=", 0.50,
                 "issues 19, 28", None)]
-    for name, target, floor in ((f"{MONITOR}, base {PAPER}", 0.25, FLOOR4), (f"{MONITOR}, base {SMALL}", 0.06, FLOOR4),
-                                *((f"PEDM {PAPER} [{b}]", 0.20, FLOOR3) for b in BACKENDS),
+    for name, target, floor in ((f"{MONITOR}, base {PAPER}", 0.25, FLOOR4_WEIGHTS),
+                                (f"{MONITOR}, base {SMALL}", 0.06, FLOOR4),
+                                *((f"PEDM {PAPER} [{b}]", 0.20, FLOOR3_WEIGHTS) for b in BACKENDS),
                                 *((f"PEDM {SMALL} [{b}]", 0.06, FLOOR3) for b in BACKENDS)):
         figures.append((f"{name}: added ms per step", added(name), "<=", target, "issue 28", added(floor)))
     for name in (f"{MONITOR}, base {PAPER}", *(f"PEDM {PAPER} [{b}]" for b in BACKENDS)):
@@ -408,7 +423,7 @@ def render(data: dict) -> str:
               f"batch 256 per member, both with `Adam(fused=True)`: batched {t['batched ensemble steps/s']:.1f} "
               f"steps/s, a loop over 5 separate MLPs {t['member loop steps/s']:.1f} steps/s "
               f"({t['training speed-up']:.2f} ×).", "",
-              "| aim | measured | target | floor of its entries (same run) | |", "|---|---|---|---|---|"]
+              "| aim | measured | target | floor (same run) | |", "|---|---|---|---|---|"]
     lines += [f"| {a['figure']} | {a['value']:.4g} | {a['op']} {a['target']:g} | {_floor_text(a)} | "
               f"{'met' if a['met'] else '**NOT met**'} |" for a in data["aims"]]
     return "\n".join(lines) + "\n"
