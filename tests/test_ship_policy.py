@@ -8,7 +8,7 @@ from torchrl_ood.apps.ship_policy import ship, write_docs
 from torchrl_ood.envs import make_env
 from torchrl_ood.trainers import TD3Config
 from torchrl_ood.trainers.evaluation import export_actor
-from torchrl_ood.trainers.loader import policy_sha256
+from torchrl_ood.trainers.loader import POLICY_DIR, policy_sha256
 from torchrl_ood.trainers.networks import build_actor
 from torchrl_ood.trainers.td3 import train
 
@@ -41,3 +41,18 @@ def test_ship_fine_tuned_robust_variant(tmp_path):
     card_file.write_text(json.dumps({**json.loads(card_file.read_text()), "wall_time_loaded": True}))
     write_docs(policies, tmp_path / "policies.md")
     assert f"| {card['wall_time_min']} min (loaded) |" in (tmp_path / "policies.md").read_text()
+
+
+def test_policies_page_says_a_fallback_was_hand_over_trained(tmp_path):
+    """Catches: a hand-over-trained fallback's card shown as if trained under randomisation only (mutation seen to
+    fail it: the hand-over bullet dropped), or the bullet on a card without hand-over training."""
+    policies = tmp_path / "policies"
+    policies.mkdir()
+    card = json.loads((POLICY_DIR / "cartpole-robust.json").read_text())
+    (policies / "cartpole-robust.json").write_text(json.dumps(card))
+    write_docs(policies, tmp_path / "policies.md")
+    assert "Hand-over training" not in (tmp_path / "policies.md").read_text()
+    card["config"] |= {"handover_from": "cartpole", "handover_probability": 0.75}
+    (policies / "cartpole-robust.json").write_text(json.dumps(card))
+    write_docs(policies, tmp_path / "policies.md")
+    assert "Hand-over training: `cartpole` started 75% of the training episodes" in (tmp_path / "policies.md").read_text()

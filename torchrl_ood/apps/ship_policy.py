@@ -171,6 +171,10 @@ def _variant_lines(c: dict) -> list[str]:
         *([f"- Fine-tuned from `{c['fine_tuned_from']['policy']}` (its actor, fresh critics trained "
            f"alone for {c['fine_tuned_from']['critic_warmup_updates']:,} gradient steps first): frames and "
            "wall time below are the fine-tuning's."] if c.get("fine_tuned_from") else []),
+        *([f"- Hand-over training: `{c['config']['handover_from']}` started "
+           f"{c['config']['handover_probability']:.0%} of the training episodes and handed over to the "
+           "learner at a random step (`torchrl_ood.trainers.handover`), so that it learns from the states a "
+           "primary leaves it."] if c["config"].get("handover_from") else []),
     ]
 
 
