@@ -49,6 +49,7 @@ def test_policies_page_says_a_fallback_was_hand_over_trained(tmp_path):
     policies = tmp_path / "policies"
     policies.mkdir()
     card = json.loads((POLICY_DIR / "cartpole-robust.json").read_text())
+    card["config"] |= {"handover_from": None, "handover_probability": 0.5}  # as TD3Config writes no hand-over
     (policies / "cartpole-robust.json").write_text(json.dumps(card))
     write_docs(policies, tmp_path / "policies.md")
     assert "Hand-over training" not in (tmp_path / "policies.md").read_text()
