@@ -67,9 +67,11 @@ def test_render_shows_every_row_and_aim():
     online = _online(0.3, 0.6, 1.5)
     data = {"date": "d", "command": "c", "machine": "m", "online": online, "scoring": SCORING, "training": TRAINING,
             "config": {"task": "HalfCheetah-v5", "policy": "p", "clock (online)": "thread CPU time", "repetitions": 5},
-            "aims": speed._aims(SCORING, TRAINING, online)}
+            "aims": speed._aims(SCORING, TRAINING, online),
+            "scorers": {"evicted MB": 64.0, "repetitions": 3, "rows": [{"call": "c1", "warm us": 1.0, "cold us": 2.0}]}}
     text = speed.render(data)
     assert all(f"| {r['configuration']} | {r['sub-envs']} |" in text for r in online)
+    assert "| c1 | 1.0 | 2.0 |" in text
     assert text.count("**NOT met**") == sum(not a["met"] for a in data["aims"]) > 0
 
 
@@ -114,3 +116,15 @@ def test_online_rows_pair_the_steps(monkeypatch):
     assert floor["mean ms per step"] == pytest.approx(5200.0)
     batched = next(r for r in rows if r["sub-envs"] == 2 and r["configuration"] != "plain")
     assert batched["added ms per step"] == pytest.approx(500.0)
+
+
+def test_cold_scorer_rows_time_every_default_scorer():
+    """Catches: a default scorer missing from the warm / cold table, or an eviction read under 64 MB (the record
+    says how much it read)."""
+    cold = speed.bench_cold_scorers(reps=3)
+    rows = {r["call"]: r for r in cold["rows"]}
+    assert {f"PEDM {size} [numpy]" for size in ("1x16", "5x4x200, K=200")} <= set(rows)
+    assert {f"{speed.MONITOR}, base {size}" for size in ("1x16", "5x4x200, K=200")} <= set(rows)
+    assert "one SIMD read of the 5x4x200 ensemble's weights (reference)" in rows
+    assert all(r["warm us"] > 0 and r["cold us"] > 0 for r in rows.values())
+    assert cold["evicted MB"] >= 64

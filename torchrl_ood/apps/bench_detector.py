@@ -10,7 +10,8 @@ reference measured in the same run, each aim beside its target (met / NOT met), 
    transform writes and, for the paper-size model, of its weights' traffic), with ``OODTransform`` of a 1 × 16
    and of the paper-size PEDM (each per-step backend), of ``fit_monitor``'s detector (ResidualDetector) on a
    1 × 16 and on the paper-size base, of every detector named in ``detectors``, and on a SerialEnv of 8 sub-envs
-   (one batched monitor against the plain batched rollout);
+   (one batched monitor against the plain batched rollout); then each default CPU step scorer alone, warm and
+   with the caches evicted before each call (:func:`bench_cold_scorers`);
    thread CPU time of every step, which other processes on a shared machine disturb less than wall time (the
    added cost: the median of the paired per-step differences);
 3. ensemble training steps/s at batch 256 per member, batched ``[B, in, out]`` weights vs a Python loop over B
@@ -271,6 +272,47 @@ def bench_online(steps: int = 1000, reps: int = 10, sub_envs: int = 8, sub_env_s
     return rows
 
 
+def _eviction_bytes() -> int:
+    """Twice this CPU's largest cache (sysfs), at least 64 MB: reading that much evicts what the caches held."""
+    units = {"K": 2**10, "M": 2**20, "G": 2**30}
+    sizes = [int(t[:-1]) * units[t[-1]] if t[-1] in units else int(t) for t in
+             (f.read_text().strip() for f in Path("/sys/devices/system/cpu/cpu0/cache").glob("index*/size"))]
+    return max(64 * 2**20, 2 * max(sizes, default=0))
+
+
+def bench_cold_scorers(reps: int = 200) -> dict:
+    """Thread CPU µs of one call of each default CPU step scorer (``step_scorer(torch.Size([]), "numpy")``: PEDM and
+    fit_monitor's detector, each model size) on one transition: warm (back-to-back calls) and cold (each call
+    right after a read of :func:`_eviction_bytes`, which evicts the caches as the env's step and the policy do in
+    part in a rollout); the first row is the reference, one SIMD read of the paper-size ensemble's float32
+    weights."""
+    pedm = {size: _random_detector(hidden=hidden) for size, hidden in ((PAPER, HIDDEN), (SMALL, (16,)))}
+    weights = torch.cat([p.detach().reshape(-1) for p in pedm[PAPER].net.parameters()]).numpy()
+    calls = {"one SIMD read of the 5x4x200 ensemble's weights (reference)": functools.partial(np.max, weights)}
+    s, a = torch.randn(OBS), torch.randn(ACT)
+    for size, model in pedm.items():
+        for name, detector in ((f"PEDM {size} [numpy]", model),
+                               (f"{MONITOR}, base {size}", _monitor_detector(HIDDEN if size == PAPER else (16,)))):
+            calls[name] = functools.partial(detector.step_scorer(torch.Size([]), backend="numpy"), s, a, s + 0.01)
+    evict = np.ones(_eviction_bytes() // 8)
+    rows = []
+    for name, call in calls.items():
+        call()
+        warm, cold = [], []
+        for _ in range(reps):
+            start = time.thread_time()
+            call()
+            warm.append(time.thread_time() - start)
+        for _ in range(reps):
+            evict.max()
+            start = time.thread_time()
+            call()
+            cold.append(time.thread_time() - start)
+        rows.append({"call": name, "warm us": float(np.median(warm)) * 1e6, "cold us": float(np.median(cold)) * 1e6})
+    return {"evicted MB": evict.nbytes / 2**20, "repetitions": reps, "rows": rows}
+
+
+
 class _MemberMLP(nn.Module):
     """One Gaussian MLP member as a plain nn.Sequential: the per-member loop reference."""
 
@@ -377,6 +419,7 @@ def run(threads: int = 2, online_threads: int = 1, reps: int = 10, detectors=(),
         scoring, training = bench_scoring(), bench_training()
         torch.set_num_threads(online_threads)
         online = bench_online(reps=reps, detectors=extra)
+        scorers = bench_cold_scorers()
     stolen = "not measured" if steal.share is None else f"{steal.share:.1%}"
     actor_name = _actor()[1]
     data = {"command": " ".join(["torchrl-ood", "bench-detector", *sys.argv[2:]]) if sys.argv[1:2] == ["bench-detector"]
@@ -395,7 +438,7 @@ def run(threads: int = 2, online_threads: int = 1, reps: int = 10, detectors=(),
             "seeds": {"environments": 0, "detector fit": 0, "noise bank": 1}, "provenance": provenance(),
             "policies": {"halfcheetah": policy_sha256("halfcheetah")} if actor_name == "shipped TD3 actor" else {},
             "renderer": "torchrl_ood.apps.bench_detector:render",
-            "scoring": scoring, "training": training, "online": online,
+            "scoring": scoring, "training": training, "online": online, "scorers": scorers,
             "aims": _aims(scoring, training, online)}
     print(render(data))
     if out:
@@ -415,6 +458,13 @@ def render(data: dict) -> str:
              "|---|---|---|---|---|---|"]
     lines += [f"| {r['configuration']} | {r['sub-envs']} | {r['ms per step']:.3f} | {r['ratio']:.2f} | "
               f"{r['added ms per step']:+.3f} | {r['mean ms per step']:.3f} |" for r in data["online"]]
+    cold = data["scorers"]
+    lines += ["", "The default CPU step scorers alone, one call on one transition (thread CPU µs, median of "
+              f"{cold['repetitions']}): warm, back to back; cold, each call right after a read of "
+              f"{cold['evicted MB']:.0f} MB (twice the CPU's largest cache, at least 64 MB) that evicts the caches, "
+              "as the env's step and the policy do in part between two calls in a rollout.", "",
+              "| call | warm µs | cold µs |", "|---|---|---|"]
+    lines += [f"| {r['call']} | {r['warm us']:.1f} | {r['cold us']:.1f} |" for r in cold["rows"]]
     s, t = data["scoring"], data["training"]
     lines += ["", f"Batched scoring (N = 4096, 5 × 4 × 200, K = 200): {s['scoring transitions/s'] / 1e3:.1f}k "
               f"transitions/s, {s['share of matmul rate']:.1%} of this CPU's fp32 matmul rate measured in the same run "
