@@ -221,6 +221,11 @@ FLOOR3_WEIGHTS, FLOOR4_WEIGHTS = FLOOR3.replace(" (floor)", _WEIGHTS), FLOOR4.re
 MONITOR = "fit_monitor's detector (ResidualDetector)"
 
 
+def _weights(detector: PEDM) -> np.ndarray:
+    """Every parameter of the PEDM's ensemble as one float32 array (what its step scorer multiplies per step)."""
+    return torch.cat([p.detach().reshape(-1) for p in detector.net.parameters()]).float().numpy()
+
+
 def _monitor_detector(hidden) -> OODDetector:
     """``fit_monitor``'s detector class on a PEDM base of ``hidden`` (random data, timing only), built through the
     registry like any ``--detector``, so that the row measures whatever ResidualDetector is at run time."""
@@ -239,7 +244,7 @@ def bench_online(steps: int = 1000, reps: int = 10, sub_envs: int = 8, sub_env_s
     for model in pedm.values():
         model.threshold_ = 1.0
     monitors = {size: _monitor_detector(hidden) for size, hidden in ((SMALL, (16,)), (PAPER, HIDDEN))}
-    weights = torch.cat([p.detach().reshape(-1) for p in pedm[PAPER].net.parameters()]).float().numpy()
+    weights = _weights(pedm[PAPER])
     single = {"plain": None, "minimal TorchRL transform (floor)": FloorTransform(),
               FLOOR3: FloorTransform(("floor", "flag", "error")),
               FLOOR4: FloorTransform(("floor", "flag", "error"), ("attribution",)),
@@ -287,7 +292,7 @@ def bench_cold_scorers(reps: int = 200) -> dict:
     part in a rollout); the first row is the reference, one SIMD read of the paper-size ensemble's float32
     weights."""
     pedm = {size: _random_detector(hidden=hidden) for size, hidden in ((PAPER, HIDDEN), (SMALL, (16,)))}
-    weights = torch.cat([p.detach().reshape(-1) for p in pedm[PAPER].net.parameters()]).numpy()
+    weights = _weights(pedm[PAPER])
     calls = {"one SIMD read of the 5x4x200 ensemble's weights (reference)": functools.partial(np.max, weights)}
     s, a = torch.randn(OBS), torch.randn(ACT)
     for size, model in pedm.items():
