@@ -181,16 +181,22 @@ def _monitor_detector(hidden) -> OODDetector:
     return detector
 
 
+def _models() -> tuple[dict[str, PEDM], dict[str, OODDetector]]:
+    """The timed models by size (:data:`SMALL`, :data:`PAPER`): PEDM and fit_monitor's detector on a PEDM base of
+    that size, each with threshold 1 (random data, timing only)."""
+    pedm = {SMALL: _random_detector(hidden=(16,)), PAPER: _random_detector()}
+    for model in pedm.values():
+        model.threshold_ = 1.0
+    return pedm, {size: _monitor_detector(hidden) for size, hidden in ((SMALL, (16,)), (PAPER, HIDDEN))}
+
+
 def bench_online(steps: int = 1000, reps: int = 10, sub_envs: int = 8, sub_env_steps: int = 250,
                  detectors: dict[str, OODDetector] | None = None) -> list[dict]:
     """Rows of the online table: ``env.rollout`` of HalfCheetah-v5 plain, with the floor transform, with
     OODTransform of PEDM (each size and backend), of fit_monitor's detector (each base size) and of
     ``detectors``, and ``sub_envs`` sub-envs in a SerialEnv (one batched monitor) plain and monitored."""
     actor, _ = _actor()
-    pedm = {SMALL: _random_detector(hidden=(16,)), PAPER: _random_detector()}
-    for model in pedm.values():
-        model.threshold_ = 1.0
-    monitors = {size: _monitor_detector(hidden) for size, hidden in ((SMALL, (16,)), (PAPER, HIDDEN))}
+    pedm, monitors = _models()
     weights = _weights(pedm[PAPER])
     single = {"plain": None, "minimal TorchRL transform (floor)": FloorTransform(),
               FLOOR3: FloorTransform(("floor", "flag", "error")),
@@ -238,13 +244,12 @@ def bench_cold_scorers(reps: int = 200) -> dict:
     right after a read of :func:`_eviction_bytes`, which evicts the caches as the env's step and the policy do in
     part in a rollout); the first row is the reference, one SIMD read of the paper-size ensemble's float32
     weights."""
-    pedm = {size: _random_detector(hidden=hidden) for size, hidden in ((PAPER, HIDDEN), (SMALL, (16,)))}
-    weights = _weights(pedm[PAPER])
-    calls = {"one SIMD read of the 5x4x200 ensemble's weights (reference)": functools.partial(np.max, weights)}
+    pedm, monitors = _models()
+    calls = {"one SIMD read of the 5x4x200 ensemble's weights (reference)": functools.partial(np.max,
+                                                                                              _weights(pedm[PAPER]))}
     s, a = torch.randn(OBS), torch.randn(ACT)
-    for size, model in pedm.items():
-        for name, detector in ((f"PEDM {size} [numpy]", model),
-                               (f"{MONITOR}, base {size}", _monitor_detector(HIDDEN if size == PAPER else (16,)))):
+    for size in (PAPER, SMALL):
+        for name, detector in ((f"PEDM {size} [numpy]", pedm[size]), (f"{MONITOR}, base {size}", monitors[size])):
             calls[name] = functools.partial(detector.step_scorer(torch.Size([]), backend="numpy"), s, a, s + 0.01)
     evict = np.ones(_eviction_bytes() // 8)
     rows = []
@@ -262,7 +267,6 @@ def bench_cold_scorers(reps: int = 200) -> dict:
             cold.append(time.thread_time() - start)
         rows.append({"call": name, "warm us": float(np.median(warm)) * 1e6, "cold us": float(np.median(cold)) * 1e6})
     return {"evicted MB": evict.nbytes / 2**20, "repetitions": reps, "rows": rows}
-
 
 
 class _MemberMLP(nn.Module):
