@@ -17,8 +17,9 @@ def _row(configuration, sub_envs, added, ratio):
             "ratio": ratio, "added ms per step": added, "mean ms per step": 0.7 + added}
 
 
-def _online(added_1x16, added_paper, ratio_8, floors=(0.05, 0.07, 0.15, 0.17)):
+def _online(added_1x16, added_paper, ratio_8, floors=(0.05, 0.07, 0.15, 0.17), floors_8=(1.02, 1.04)):
     rows = [_row("plain", 1, 0.0, 1.0), _row("plain", 8, 0.0, 1.0),
+            _row(speed.FLOOR3, 8, 0.05, floors_8[0]), _row(speed.FLOOR4, 8, 0.09, floors_8[1]),
             _row(speed.FLOOR3, 1, floors[0], 1.1), _row(speed.FLOOR4, 1, floors[1], 1.1),
             _row(speed.FLOOR3_WEIGHTS, 1, floors[2], 1.2), _row(speed.FLOOR4_WEIGHTS, 1, floors[3], 1.2),
             _row(f"{speed.MONITOR}, base 1x16", 1, added_1x16, 1.1),
@@ -47,10 +48,16 @@ def test_aims_follow_the_printed_rule():
 
 def test_per_step_aims_name_the_floor_of_their_entries():
     """Catches: an aim read against the wrong floor (the monitor writes a fourth entry, its attribution; a
-    paper-size model's floor also reads its weights) or a target below its floor not said so (mutations seen to
-    fail it: ``floor`` always FLOOR3; the paper-size aims against FLOOR3 / FLOOR4)."""
+    paper-size model's floor also reads its weights; a sub-env ratio against the floor on those sub-envs) or a
+    target below its floor not said so (mutations seen to fail it: ``floor`` always FLOOR3; the paper-size aims
+    against FLOOR3 / FLOOR4; the sub-env ratios without a floor, or the monitor's against FLOOR3)."""
     floors = (0.05, 0.07, 0.15, 0.27)
-    aims = {a["figure"]: a for a in speed._aims(SCORING, TRAINING, _online(0.1, 0.3, 1.2, floors=floors))}
+    online = _online(0.1, 0.3, 1.2, floors=floors, floors_8=(1.05, 1.2))
+    aims = {a["figure"]: a for a in speed._aims(SCORING, TRAINING, online)}
+    ratio = ", 8 sub-envs: ratio to the plain batched rollout"
+    assert aims[f"PEDM 5x4x200, K=200 [numpy]{ratio}"]["floor"] == 1.05
+    assert speed._floor_text(aims[f"PEDM 5x4x200, K=200 [numpy]{ratio}"]) == "1.05 ×"
+    assert speed._floor_text(aims[f"{speed.MONITOR}, base 5x4x200, K=200{ratio}"]) == "1.20 × (target below it)"
     assert aims["PEDM 1x16 [numpy]: added ms per step"]["floor"] == 0.05
     assert aims[f"{speed.MONITOR}, base 1x16: added ms per step"]["floor"] == 0.07
     assert aims["PEDM 5x4x200, K=200 [numpy]: added ms per step"]["floor"] == 0.15
@@ -94,6 +101,7 @@ def test_online_rows_and_registered_detector_on_a_tiny_run():
     assert (speed.FLOOR3, 1) in names and (speed.FLOOR4, 1) in names
     assert (speed.FLOOR3_WEIGHTS, 1) in names and (speed.FLOOR4_WEIGHTS, 1) in names
     assert {(f"PEDM 5x4x200, K=200 [{b}]", 2) for b in speed.BACKENDS} <= names
+    assert (speed.FLOOR3, 2) in names and (speed.FLOOR4, 2) in names
     assert {(f"{speed.MONITOR}, base {size}", 1) for size in ("1x16", "5x4x200, K=200")} <= names
     assert (f"{speed.MONITOR}, base 5x4x200, K=200", 2) in names
     assert all(r["ratio"] == 1.0 for r in rows if r["configuration"] == "plain")

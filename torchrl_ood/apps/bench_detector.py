@@ -207,7 +207,9 @@ def bench_online(steps: int = 1000, reps: int = 10, sub_envs: int = 8, sub_env_s
         single |= {f"PEDM {size} [{backend}]": OODTransform(model, step_backend=backend) for backend in BACKENDS}
     single |= {f"{MONITOR}, base {size}": OODTransform(m) for size, m in monitors.items()}
     single |= {name: OODTransform(detector) for name, detector in (detectors or {}).items()}
-    batched = {"plain": None, **{f"PEDM {PAPER} [{b}]": OODTransform(pedm[PAPER], step_backend=b) for b in BACKENDS},
+    batched = {"plain": None, FLOOR3: FloorTransform(("floor", "flag", "error")),
+               FLOOR4: FloorTransform(("floor", "flag", "error"), ("attribution",)),
+               **{f"PEDM {PAPER} [{b}]": OODTransform(pedm[PAPER], step_backend=b) for b in BACKENDS},
                f"{MONITOR}, base {PAPER}": OODTransform(monitors[PAPER])}
     rows = []
     for n, cases, n_steps in ((1, single, steps), (sub_envs, batched, sub_env_steps)):
@@ -328,9 +330,9 @@ def _aims(scoring: dict, training: dict, online: list[dict]) -> list[dict]:
     """Each figure with its target (the issue that set it) and whether the printed figure meets it; a per-step
     aim also with ``floor``: the same run's added cost of the floor transform writing the same entries (PEDM:
     :data:`FLOOR3`, fit_monitor's detector, which also writes its attribution: :data:`FLOOR4`), for a paper-size
-    model the one that also reads its weights once (:data:`FLOOR3_WEIGHTS`, :data:`FLOOR4_WEIGHTS`): the least
-    any transform writing those entries, or scoring with those weights, adds (None where the run has no such
-    row)."""
+    model the one that also reads its weights once (:data:`FLOOR3_WEIGHTS`, :data:`FLOOR4_WEIGHTS`), for a
+    sub-env ratio that floor transform's ratio on the same sub-envs: the least any transform writing those
+    entries, or scoring with those weights, adds (None where the run has no such row)."""
     def online_row(configuration: str, sub_envs: int) -> dict | None:
         return next((r for r in online if r["configuration"] == configuration and r["sub-envs"] == sub_envs), None)
 
@@ -345,10 +347,11 @@ def _aims(scoring: dict, training: dict, online: list[dict]) -> list[dict]:
                                 *((f"PEDM {PAPER} [{b}]", 0.20, FLOOR3_WEIGHTS) for b in BACKENDS),
                                 *((f"PEDM {SMALL} [{b}]", 0.06, FLOOR3) for b in BACKENDS)):
         figures.append((f"{name}: added ms per step", added(name), "<=", target, "issue 28", added(floor)))
-    for name in (f"{MONITOR}, base {PAPER}", *(f"PEDM {PAPER} [{b}]" for b in BACKENDS)):
-        sub_envs = next(r["sub-envs"] for r in online if r["sub-envs"] > 1)
+    sub_envs = next(r["sub-envs"] for r in online if r["sub-envs"] > 1)
+    for name, floor in ((f"{MONITOR}, base {PAPER}", FLOOR4), *((f"PEDM {PAPER} [{b}]", FLOOR3) for b in BACKENDS)):
+        below = online_row(floor, sub_envs)
         figures.append((f"{name}, {sub_envs} sub-envs: ratio to the plain batched rollout",
-                        online_row(name, sub_envs)["ratio"], "<=", 1.15, "issue 28", None))
+                        online_row(name, sub_envs)["ratio"], "<=", 1.15, "issue 28", below and below["ratio"]))
     figures += [("batched scoring transitions/s", scoring["scoring transitions/s"], ">=", 60_000, "issue 2", None),
                 ("ensemble training speed-up", training["training speed-up"], ">=", 1.4, "issue 2", None)]
     return [{"figure": name, "value": value, "op": op, "target": target, "source": source,
@@ -441,7 +444,8 @@ def _floor_text(aim: dict) -> str:
     below = aim.get("floor")
     if below is None:
         return "–"
-    return f"{below:+.3f}" + (" (target below it)" if aim["target"] < below else "")
+    text = f"{below:.2f} ×" if "ratio" in aim["figure"] else f"{below:+.3f}"
+    return text + (" (target below it)" if aim["target"] < below else "")
 
 
 def _cli(args) -> int:
