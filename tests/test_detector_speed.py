@@ -56,17 +56,16 @@ def test_per_step_aims_name_the_floor_of_their_entries():
     aims = {a["figure"]: a for a in speed._aims(SCORING, TRAINING, online)}
     ratio = ", 8 sub-envs: ratio to the plain batched rollout"
     assert aims[f"PEDM 5x4x200, K=200 [numpy]{ratio}"]["floor"] == 1.05
-    assert speed._floor_text(aims[f"PEDM 5x4x200, K=200 [numpy]{ratio}"]) == "1.05 ×"
-    assert speed._floor_text(aims[f"{speed.MONITOR}, base 5x4x200, K=200{ratio}"]) == "1.20 × (target below it)"
+    assert speed._floor_text(aims[f"PEDM 5x4x200, K=200 [numpy]{ratio}"]) == "1.05"
+    assert speed._floor_text(aims[f"{speed.MONITOR}, base 5x4x200, K=200{ratio}"]) == "1.2 (target below it)"
     assert aims["PEDM 1x16 [numpy]: added ms per step"]["floor"] == 0.05
     assert aims[f"{speed.MONITOR}, base 1x16: added ms per step"]["floor"] == 0.07
     assert aims["PEDM 5x4x200, K=200 [numpy]: added ms per step"]["floor"] == 0.15
     assert aims[f"{speed.MONITOR}, base 5x4x200, K=200: added ms per step"]["floor"] == 0.27
     assert aims["batched scoring transitions/s"]["floor"] is None
-    assert speed._floor_text(aims[f"{speed.MONITOR}, base 1x16: added ms per step"]) == "+0.070 (target below it)"
-    assert speed._floor_text(aims[f"{speed.MONITOR}, base 5x4x200, K=200: added ms per step"]) == \
-        "+0.270 (target below it)"
-    assert speed._floor_text(aims["PEDM 5x4x200, K=200 [numpy]: added ms per step"]) == "+0.150"
+    assert speed._floor_text(aims[f"{speed.MONITOR}, base 1x16: added ms per step"]) == "0.07 (target below it)"
+    assert speed._floor_text(aims[f"{speed.MONITOR}, base 5x4x200, K=200: added ms per step"]) == "0.27 (target below it)"
+    assert speed._floor_text(aims["PEDM 5x4x200, K=200 [numpy]: added ms per step"]) == "0.15"
 
 
 def test_render_shows_every_row_and_aim():
@@ -107,6 +106,21 @@ def test_online_rows_and_registered_detector_on_a_tiny_run():
     assert all(r["ratio"] == 1.0 for r in rows if r["configuration"] == "plain")
     with pytest.raises(ValueError, match="unknown detector 'Nope'"):
         speed.fit_registered("Nope")
+
+
+def test_entry_floors_write_what_their_detectors_write():
+    """Catches: the four-entry floor without its attribution entry (which would understate the monitor's floor),
+    the three-entry one with it, or the weights' floors sharing one array (reading it warm from the other's step).
+    Mutation seen to fail: the attribution entry dropped from ``_entry_floors``."""
+    weights = np.ones(8, np.float32)
+    floors = {**speed._entry_floors(), **speed._entry_floors(weights)}
+    assert set(floors) == {speed.FLOOR3, speed.FLOOR4, speed.FLOOR3_WEIGHTS, speed.FLOOR4_WEIGHTS}
+    for three, four in ((speed.FLOOR3, speed.FLOOR4), (speed.FLOOR3_WEIGHTS, speed.FLOOR4_WEIGHTS)):
+        assert list(floors[three].out_keys) == ["floor", "flag", "error"]
+        assert list(floors[four].out_keys) == ["floor", "flag", "error", "attribution"]
+    assert floors[speed.FLOOR3].weights is None
+    read = [floors[name].weights for name in (speed.FLOOR3_WEIGHTS, speed.FLOOR4_WEIGHTS)]
+    assert read[0] is not read[1] and read[0] is not weights and np.array_equal(read[1], weights)
 
 
 def test_online_rows_pair_the_steps(monkeypatch):

@@ -190,6 +190,16 @@ def _models() -> tuple[dict[str, PEDM], dict[str, OODDetector]]:
     return pedm, {size: _monitor_detector(hidden) for size, hidden in ((SMALL, (16,)), (PAPER, HIDDEN))}
 
 
+def _entry_floors(weights: np.ndarray | None = None) -> dict[str, FloorTransform]:
+    """The floor transforms writing OODTransform's three entries and those and an attribution entry
+    (:data:`FLOOR3`, :data:`FLOOR4`); with ``weights``, the ones that also read them once per step, each its own
+    copy (:data:`FLOOR3_WEIGHTS`, :data:`FLOOR4_WEIGHTS`)."""
+    names = (FLOOR3, FLOOR4) if weights is None else (FLOOR3_WEIGHTS, FLOOR4_WEIGHTS)
+    entries = ("floor", "flag", "error")
+    return {name: FloorTransform(entries, vectors, weights=None if weights is None else weights.copy())
+            for name, vectors in zip(names, ((), ("attribution",)))}
+
+
 def bench_online(steps: int = 1000, reps: int = 10, sub_envs: int = 8, sub_env_steps: int = 250,
                  detectors: dict[str, OODDetector] | None = None) -> list[dict]:
     """Rows of the online table: ``env.rollout`` of HalfCheetah-v5 plain, with the floor transform, with
@@ -198,18 +208,13 @@ def bench_online(steps: int = 1000, reps: int = 10, sub_envs: int = 8, sub_env_s
     actor, _ = _actor()
     pedm, monitors = _models()
     weights = _weights(pedm[PAPER])
-    single = {"plain": None, "minimal TorchRL transform (floor)": FloorTransform(),
-              FLOOR3: FloorTransform(("floor", "flag", "error")),
-              FLOOR4: FloorTransform(("floor", "flag", "error"), ("attribution",)),
-              FLOOR3_WEIGHTS: FloorTransform(("floor", "flag", "error"), weights=weights.copy()),
-              FLOOR4_WEIGHTS: FloorTransform(("floor", "flag", "error"), ("attribution",), weights=weights.copy())}
+    single = {"plain": None, "minimal TorchRL transform (floor)": FloorTransform(), **_entry_floors(),
+              **_entry_floors(weights)}
     for size, model in pedm.items():
         single |= {f"PEDM {size} [{backend}]": OODTransform(model, step_backend=backend) for backend in BACKENDS}
     single |= {f"{MONITOR}, base {size}": OODTransform(m) for size, m in monitors.items()}
     single |= {name: OODTransform(detector) for name, detector in (detectors or {}).items()}
-    batched = {"plain": None, FLOOR3: FloorTransform(("floor", "flag", "error")),
-               FLOOR4: FloorTransform(("floor", "flag", "error"), ("attribution",)),
-               **{f"PEDM {PAPER} [{b}]": OODTransform(pedm[PAPER], step_backend=b) for b in BACKENDS},
+    batched = {"plain": None, **_entry_floors(), **{f"PEDM {PAPER} [{b}]": OODTransform(pedm[PAPER], step_backend=b) for b in BACKENDS},
                f"{MONITOR}, base {PAPER}": OODTransform(monitors[PAPER])}
     rows = []
     for n, cases, n_steps in ((1, single, steps), (sub_envs, batched, sub_env_steps)):
@@ -439,13 +444,12 @@ def render(data: dict) -> str:
 
 
 def _floor_text(aim: dict) -> str:
-    """The aim's floor column: the floor's added ms, and whether the target lies below it (no transform writing
-    the same entries could meet it in that run)."""
+    """The aim's floor column: the floor in the aim's own unit (added ms, or a ratio), and whether the target lies
+    below it (no transform writing the same entries could meet it in that run)."""
     below = aim.get("floor")
     if below is None:
         return "–"
-    text = f"{below:.2f} ×" if "ratio" in aim["figure"] else f"{below:+.3f}"
-    return text + (" (target below it)" if aim["target"] < below else "")
+    return f"{below:.4g}" + (" (target below it)" if aim["target"] < below else "")
 
 
 def _cli(args) -> int:

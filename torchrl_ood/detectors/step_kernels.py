@@ -9,9 +9,9 @@ traffic). Those loops read the weights row by row, one sequential stream: over t
 products under two float64 rows (thread CPU time, 1 thread, the 2-core AMD EPYC otherwise idle, three runs) they
 took 178–325 µs warm and 206–387 µs right after a 64 MB read. Variants 1.3 to 2.3 times as fast warm in the
 same runs (each output a dot product over transposed weights, or two or four weight rows per pass) took 344–647 µs
-cold, slower than these loops in every run; software prefetch did not change that, and through ``OODTransform`` in a rollout the transposed one added +0.710 and +1.342 ms per
-step where these loops added +0.703 and +1.393 (two paired runs). The SiLU runs on :func:`silu` /
-:func:`silu32`, whose exponential vectorises (numba's ``math.exp`` is a
+cold, slower than these loops in every run; software prefetch did not change that, and through ``OODTransform``
+in a rollout the transposed one added +0.710 and +1.342 ms per step where these loops added +0.703 and +1.393 (two
+paired runs). The SiLU runs on :func:`silu` / :func:`silu32`, whose exponential vectorises (numba's ``math.exp`` is a
 scalar libm call, eight times slower than numpy's on a layer of 1000 units); everything else is loops over the
 sub-envs. The EWMA state is float32 and rounds as the batched path's ``keep * state + weights * z`` (no
 floating-point contraction there).
