@@ -11,10 +11,13 @@ took 178–325 µs warm and 206–387 µs right after a 64 MB read. Variants 1.3
 same runs (each output a dot product over transposed weights, or two or four weight rows per pass) took 344–647 µs
 cold, slower than these loops in every run; software prefetch did not change that, and through ``OODTransform``
 in a rollout the transposed one added +0.710 and +1.342 ms per step where these loops added +0.703 and +1.393 (two
-paired runs). The SiLU runs on :func:`silu` / :func:`silu32`, whose exponential vectorises (numba's ``math.exp`` is a
-scalar libm call, eight times slower than numpy's on a layer of 1000 units); everything else is loops over the
-sub-envs. The EWMA state is float32 and rounds as the batched path's ``keep * state + weights * z`` (no
-floating-point contraction there).
+paired runs). With 8 sub-envs BLAS stays: every product of the paper-size models as these loops over float32
+weights, through ``OODTransform`` on a ``SerialEnv`` of 8 HalfCheetah-v5 (two paired runs, the pair's order swapped,
+the other core held idle), added +1.524 and +1.791 ms per step for PEDM where BLAS added +1.476 and +1.825, and for
+the ResidualDetector +3.259 and +3.281 ms where its float64 BLAS added +2.992 and +3.210: no faster. The SiLU runs
+on :func:`silu` / :func:`silu32`, whose exponential vectorises (numba's ``math.exp`` is a scalar libm call, eight
+times slower than numpy's on a layer of 1000 units); everything else is loops over the sub-envs. The EWMA state is
+float32 and rounds as the batched path's ``keep * state + weights * z`` (no floating-point contraction there).
 
 This module imports numba; the step scorers import it when they are built, ``import torchrl_ood`` does not. The
 first build on a machine compiles the kernels and caches them beside this file (or in numba's user cache where
