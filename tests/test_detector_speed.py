@@ -17,9 +17,11 @@ def _row(configuration, sub_envs, added, ratio):
             "ratio": ratio, "added ms per step": added, "mean ms per step": 0.7 + added}
 
 
-def _online(added_1x16, added_paper, ratio_8, floors=(0.05, 0.07, 0.15, 0.17), floors_8=(1.02, 1.04)):
+def _online(added_1x16, added_paper, ratio_8, floors=(0.05, 0.07, 0.15, 0.17), floors_8=(1.02, 1.04, 1.06, 1.08)):
     rows = [_row("plain", 1, 0.0, 1.0), _row("plain", 8, 0.0, 1.0),
             _row(speed.FLOOR3, 8, 0.05, floors_8[0]), _row(speed.FLOOR4, 8, 0.09, floors_8[1]),
+            _row(speed.FLOOR3_WEIGHTS, 8, 0.2, floors_8[2]), _row(speed.FLOOR4_WEIGHTS, 8, 0.25, 1.09),
+            _row(speed.FLOOR3_WEIGHTS64, 8, 0.3, 1.1), _row(speed.FLOOR4_WEIGHTS64, 8, 0.35, floors_8[3]),
             _row(speed.FLOOR3, 1, floors[0], 1.1), _row(speed.FLOOR4, 1, floors[1], 1.1),
             _row(speed.FLOOR3_WEIGHTS, 1, floors[2], 1.2), _row(speed.FLOOR4_WEIGHTS, 1, floors[3], 1.2),
             _row(f"{speed.MONITOR}, base 1x16", 1, added_1x16, 1.1),
@@ -48,11 +50,13 @@ def test_aims_follow_the_printed_rule():
 
 def test_per_step_aims_name_the_floor_of_their_entries():
     """Catches: an aim read against the wrong floor (the monitor writes a fourth entry, its attribution; a
-    paper-size model's floor also reads its weights; a sub-env ratio against the floor on those sub-envs) or a
-    target below its floor not said so (mutations seen to fail it: ``floor`` always FLOOR3; the paper-size aims
-    against FLOOR3 / FLOOR4; the sub-env ratios without a floor, or the monitor's against FLOOR3)."""
+    paper-size model's floor also reads its weights; a sub-env ratio against the floor on those sub-envs, with
+    the weights in the dtype its scorer reads there) or a target below its floor not said so (mutations seen to
+    fail it: ``floor`` always FLOOR3; the paper-size aims against FLOOR3 / FLOOR4; the sub-env ratios without a
+    floor, or the monitor's against FLOOR3; the sub-env ratios against the entries' floors without the weights,
+    or the monitor's against the float32 weights' FLOOR4_WEIGHTS)."""
     floors = (0.05, 0.07, 0.15, 0.27)
-    online = _online(0.1, 0.3, 1.2, floors=floors, floors_8=(1.05, 1.2))
+    online = _online(0.1, 0.3, 1.2, floors=floors, floors_8=(1.01, 1.03, 1.05, 1.2))
     aims = {a["figure"]: a for a in speed._aims(SCORING, TRAINING, online)}
     ratio = ", 8 sub-envs: ratio to the plain batched rollout"
     assert aims[f"PEDM 5x4x200, K=200 [numpy]{ratio}"]["floor"] == 1.05
@@ -100,7 +104,8 @@ def test_online_rows_and_registered_detector_on_a_tiny_run():
     assert (speed.FLOOR3, 1) in names and (speed.FLOOR4, 1) in names
     assert (speed.FLOOR3_WEIGHTS, 1) in names and (speed.FLOOR4_WEIGHTS, 1) in names
     assert {(f"PEDM 5x4x200, K=200 [{b}]", 2) for b in speed.BACKENDS} <= names
-    assert (speed.FLOOR3, 2) in names and (speed.FLOOR4, 2) in names
+    assert {(floor, 2) for floor in (speed.FLOOR3, speed.FLOOR4, speed.FLOOR3_WEIGHTS, speed.FLOOR4_WEIGHTS,
+                                     speed.FLOOR3_WEIGHTS64, speed.FLOOR4_WEIGHTS64)} <= names
     assert {(f"{speed.MONITOR}, base {size}", 1) for size in ("1x16", "5x4x200, K=200")} <= names
     assert (f"{speed.MONITOR}, base 5x4x200, K=200", 2) in names
     assert all(r["ratio"] == 1.0 for r in rows if r["configuration"] == "plain")
@@ -111,11 +116,15 @@ def test_online_rows_and_registered_detector_on_a_tiny_run():
 def test_entry_floors_write_what_their_detectors_write():
     """Catches: the four-entry floor without its attribution entry (which would understate the monitor's floor),
     the three-entry one with it, or the weights' floors sharing one array (reading it warm from the other's step).
-    Mutation seen to fail: the attribution entry dropped from ``_entry_floors``."""
+    Mutations seen to fail: the attribution entry dropped from ``_entry_floors``; float64 weights named as
+    float32 ones."""
     weights = np.ones(8, np.float32)
-    floors = {**speed._entry_floors(), **speed._entry_floors(weights)}
-    assert set(floors) == {speed.FLOOR3, speed.FLOOR4, speed.FLOOR3_WEIGHTS, speed.FLOOR4_WEIGHTS}
-    for three, four in ((speed.FLOOR3, speed.FLOOR4), (speed.FLOOR3_WEIGHTS, speed.FLOOR4_WEIGHTS)):
+    floors = {**speed._entry_floors(), **speed._entry_floors(weights), **speed._entry_floors(weights.astype(np.float64))}
+    assert set(floors) == {speed.FLOOR3, speed.FLOOR4, speed.FLOOR3_WEIGHTS, speed.FLOOR4_WEIGHTS,
+                           speed.FLOOR3_WEIGHTS64, speed.FLOOR4_WEIGHTS64}
+    assert floors[speed.FLOOR4_WEIGHTS64].weights.dtype == np.float64
+    for three, four in ((speed.FLOOR3, speed.FLOOR4), (speed.FLOOR3_WEIGHTS, speed.FLOOR4_WEIGHTS),
+                        (speed.FLOOR3_WEIGHTS64, speed.FLOOR4_WEIGHTS64)):
         assert list(floors[three].out_keys) == ["floor", "flag", "error"]
         assert list(floors[four].out_keys) == ["floor", "flag", "error", "attribution"]
     assert floors[speed.FLOOR3].weights is None

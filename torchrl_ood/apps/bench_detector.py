@@ -163,8 +163,10 @@ def _timed_rollouts(envs: dict, actor, steps: int, reps: int) -> dict[str, np.nd
 PAPER, SMALL = "5x4x200, K=200", "1x16"
 FLOOR3 = "minimal TorchRL transform, OODTransform's three entries (floor)"
 FLOOR4 = "minimal TorchRL transform, the three and an attribution entry (floor)"
-_WEIGHTS = ", the 5x4x200 ensemble's weights read once (floor)"
-FLOOR3_WEIGHTS, FLOOR4_WEIGHTS = FLOOR3.replace(" (floor)", _WEIGHTS), FLOOR4.replace(" (floor)", _WEIGHTS)
+_WEIGHTS = {np.float32: ", the 5x4x200 ensemble's weights read once (floor)",
+            np.float64: ", the 5x4x200 ensemble's weights read once in float64 (floor)"}
+FLOOR3_WEIGHTS, FLOOR4_WEIGHTS = (floor.replace(" (floor)", _WEIGHTS[np.float32]) for floor in (FLOOR3, FLOOR4))
+FLOOR3_WEIGHTS64, FLOOR4_WEIGHTS64 = (floor.replace(" (floor)", _WEIGHTS[np.float64]) for floor in (FLOOR3, FLOOR4))
 MONITOR = "fit_monitor's detector (ResidualDetector)"
 
 
@@ -192,9 +194,11 @@ def _models() -> tuple[dict[str, PEDM], dict[str, OODDetector]]:
 
 def _entry_floors(weights: np.ndarray | None = None) -> dict[str, FloorTransform]:
     """The floor transforms writing OODTransform's three entries and those and an attribution entry
-    (:data:`FLOOR3`, :data:`FLOOR4`); with ``weights``, the ones that also read them once per step, each its own
-    copy (:data:`FLOOR3_WEIGHTS`, :data:`FLOOR4_WEIGHTS`)."""
-    names = (FLOOR3, FLOOR4) if weights is None else (FLOOR3_WEIGHTS, FLOOR4_WEIGHTS)
+    (:data:`FLOOR3`, :data:`FLOOR4`); with float32 or float64 ``weights``, the ones that also read them once per
+    step, each its own copy (:data:`FLOOR3_WEIGHTS`, :data:`FLOOR4_WEIGHTS` or :data:`FLOOR3_WEIGHTS64`,
+    :data:`FLOOR4_WEIGHTS64`)."""
+    names = (FLOOR3, FLOOR4) if weights is None else \
+        tuple(floor.replace(" (floor)", _WEIGHTS[weights.dtype.type]) for floor in (FLOOR3, FLOOR4))
     entries = ("floor", "flag", "error")
     return {name: FloorTransform(entries, vectors, weights=None if weights is None else weights.copy())
             for name, vectors in zip(names, ((), ("attribution",)))}
@@ -214,7 +218,8 @@ def bench_online(steps: int = 1000, reps: int = 10, sub_envs: int = 8, sub_env_s
         single |= {f"PEDM {size} [{backend}]": OODTransform(model, step_backend=backend) for backend in BACKENDS}
     single |= {f"{MONITOR}, base {size}": OODTransform(m) for size, m in monitors.items()}
     single |= {name: OODTransform(detector) for name, detector in (detectors or {}).items()}
-    batched = {"plain": None, **_entry_floors(), **{f"PEDM {PAPER} [{b}]": OODTransform(pedm[PAPER], step_backend=b) for b in BACKENDS},
+    batched = {"plain": None, **_entry_floors(), **_entry_floors(weights), **_entry_floors(weights.astype(np.float64)),
+               **{f"PEDM {PAPER} [{b}]": OODTransform(pedm[PAPER], step_backend=b) for b in BACKENDS},
                f"{MONITOR}, base {PAPER}": OODTransform(monitors[PAPER])}
     rows = []
     for n, cases, n_steps in ((1, single, steps), (sub_envs, batched, sub_env_steps)):
@@ -336,8 +341,9 @@ def _aims(scoring: dict, training: dict, online: list[dict]) -> list[dict]:
     aim also with ``floor``: the same run's added cost of the floor transform writing the same entries (PEDM:
     :data:`FLOOR3`, fit_monitor's detector, which also writes its attribution: :data:`FLOOR4`), for a paper-size
     model the one that also reads its weights once (:data:`FLOOR3_WEIGHTS`, :data:`FLOOR4_WEIGHTS`), for a
-    sub-env ratio that floor transform's ratio on the same sub-envs: the least any transform writing those
-    entries, or scoring with those weights, adds (None where the run has no such row)."""
+    sub-env ratio that floor transform's ratio on the same sub-envs, with the weights in the dtype that scorer
+    reads there (PEDM float32, fit_monitor's detector float64: :data:`FLOOR4_WEIGHTS64`): the least any transform
+    writing those entries, or scoring with those weights, adds (None where the run has no such row)."""
     def online_row(configuration: str, sub_envs: int) -> dict | None:
         return next((r for r in online if r["configuration"] == configuration and r["sub-envs"] == sub_envs), None)
 
@@ -353,7 +359,8 @@ def _aims(scoring: dict, training: dict, online: list[dict]) -> list[dict]:
                                 *((f"PEDM {SMALL} [{b}]", 0.06, FLOOR3) for b in BACKENDS)):
         figures.append((f"{name}: added ms per step", added(name), "<=", target, "issue 28", added(floor)))
     sub_envs = next(r["sub-envs"] for r in online if r["sub-envs"] > 1)
-    for name, floor in ((f"{MONITOR}, base {PAPER}", FLOOR4), *((f"PEDM {PAPER} [{b}]", FLOOR3) for b in BACKENDS)):
+    for name, floor in ((f"{MONITOR}, base {PAPER}", FLOOR4_WEIGHTS64),
+                        *((f"PEDM {PAPER} [{b}]", FLOOR3_WEIGHTS) for b in BACKENDS)):
         below = online_row(floor, sub_envs)
         figures.append((f"{name}, {sub_envs} sub-envs: ratio to the plain batched rollout",
                         online_row(name, sub_envs)["ratio"], "<=", 1.15, "issue 28", below and below["ratio"]))
