@@ -68,7 +68,8 @@ def test_per_step_aims_name_the_floor_of_their_entries():
     assert aims[f"{speed.MONITOR}, base 5x4x200, K=200: added ms per step"]["floor"] == 0.27
     assert aims["batched scoring transitions/s"]["floor"] is None
     assert speed._floor_text(aims[f"{speed.MONITOR}, base 1x16: added ms per step"]) == "0.07 (target below it)"
-    assert speed._floor_text(aims[f"{speed.MONITOR}, base 5x4x200, K=200: added ms per step"]) == "0.27 (target below it)"
+    assert speed._floor_text(aims[f"{speed.MONITOR}, base 5x4x200, K=200: added ms per step"]) == \
+        "0.27 (target below it)"
     assert speed._floor_text(aims["PEDM 5x4x200, K=200 [numpy]: added ms per step"]) == "0.15"
 
 
@@ -119,7 +120,8 @@ def test_entry_floors_write_what_their_detectors_write():
     Mutations seen to fail: the attribution entry dropped from ``_entry_floors``; float64 weights named as
     float32 ones."""
     weights = np.ones(8, np.float32)
-    floors = {**speed._entry_floors(), **speed._entry_floors(weights), **speed._entry_floors(weights.astype(np.float64))}
+    floors = {**speed._entry_floors(), **speed._entry_floors(weights),
+              **speed._entry_floors(weights.astype(np.float64))}
     assert set(floors) == {speed.FLOOR3, speed.FLOOR4, speed.FLOOR3_WEIGHTS, speed.FLOOR4_WEIGHTS,
                            speed.FLOOR3_WEIGHTS64, speed.FLOOR4_WEIGHTS64}
     assert floors[speed.FLOOR4_WEIGHTS64].weights.dtype == np.float64

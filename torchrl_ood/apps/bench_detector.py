@@ -163,10 +163,13 @@ def _timed_rollouts(envs: dict, actor, steps: int, reps: int) -> dict[str, np.nd
 PAPER, SMALL = "5x4x200, K=200", "1x16"
 FLOOR3 = "minimal TorchRL transform, OODTransform's three entries (floor)"
 FLOOR4 = "minimal TorchRL transform, the three and an attribution entry (floor)"
-_WEIGHTS = {np.float32: ", the 5x4x200 ensemble's weights read once (floor)",
-            np.float64: ", the 5x4x200 ensemble's weights read once in float64 (floor)"}
-FLOOR3_WEIGHTS, FLOOR4_WEIGHTS = (floor.replace(" (floor)", _WEIGHTS[np.float32]) for floor in (FLOOR3, FLOOR4))
-FLOOR3_WEIGHTS64, FLOOR4_WEIGHTS64 = (floor.replace(" (floor)", _WEIGHTS[np.float64]) for floor in (FLOOR3, FLOOR4))
+_READ = ", the 5x4x200 ensemble's weights read once"
+FLOOR3_WEIGHTS, FLOOR4_WEIGHTS = (floor.replace(" (floor)", f"{_READ} (floor)") for floor in (FLOOR3, FLOOR4))
+FLOOR3_WEIGHTS64, FLOOR4_WEIGHTS64 = (floor.replace(" (floor)", f"{_READ} in float64 (floor)")
+                                      for floor in (FLOOR3, FLOOR4))
+#: the (three-entry, four-entry) floors' names by the dtype of the weights they read (None: no weights)
+_FLOORS = {None: (FLOOR3, FLOOR4), np.float32: (FLOOR3_WEIGHTS, FLOOR4_WEIGHTS),
+           np.float64: (FLOOR3_WEIGHTS64, FLOOR4_WEIGHTS64)}
 MONITOR = "fit_monitor's detector (ResidualDetector)"
 
 
@@ -197,8 +200,7 @@ def _entry_floors(weights: np.ndarray | None = None) -> dict[str, FloorTransform
     (:data:`FLOOR3`, :data:`FLOOR4`); with float32 or float64 ``weights``, the ones that also read them once per
     step, each its own copy (:data:`FLOOR3_WEIGHTS`, :data:`FLOOR4_WEIGHTS` or :data:`FLOOR3_WEIGHTS64`,
     :data:`FLOOR4_WEIGHTS64`)."""
-    names = (FLOOR3, FLOOR4) if weights is None else \
-        tuple(floor.replace(" (floor)", _WEIGHTS[weights.dtype.type]) for floor in (FLOOR3, FLOOR4))
+    names = _FLOORS[None if weights is None else weights.dtype.type]
     entries = ("floor", "flag", "error")
     return {name: FloorTransform(entries, vectors, weights=None if weights is None else weights.copy())
             for name, vectors in zip(names, ((), ("attribution",)))}

@@ -23,7 +23,7 @@ class FloorTransform(Transform):
     operation and nothing else: the first a float32 slice of the observation, the others bool comparisons of it
     (``("floor", "flag", "error")``: the entries ``OODTransform`` writes, without a detector), then the entries
     ``vector_keys``, each a float32 copy of the whole observation (the shape of ``ood_attribution``). With
-    ``weights`` (a float32 array, e.g. a model's parameters) each step also reads every element once (its maximum,
+    ``weights`` (a float array, e.g. a model's parameters) each step also reads every element once (its maximum,
     one SIMD pass): the least a scorer that multiplies every weight per step pays for bringing them to the core.
 
     Example:
