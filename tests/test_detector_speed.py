@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from torchrl_ood.apps import bench_detector as speed
+from torchrl_ood.apps import performance_page as page
 
 SCORING = {"scoring transitions/s": 59_900.0, "share of matmul rate": 0.5, "fp32 matmul GFLOP/s": 200.0,
            "naive scorer transitions/s": 5_000.0, "speed-up vs naive": 12.0}
@@ -60,17 +61,17 @@ def test_per_step_aims_name_the_floor_of_their_entries():
     aims = {a["figure"]: a for a in speed._aims(SCORING, TRAINING, online)}
     ratio = ", 8 sub-envs: ratio to the plain batched rollout"
     assert aims[f"PEDM 5x4x200, K=200 [numpy]{ratio}"]["floor"] == 1.05
-    assert speed._floor_text(aims[f"PEDM 5x4x200, K=200 [numpy]{ratio}"]) == "1.05"
-    assert speed._floor_text(aims[f"{speed.MONITOR}, base 5x4x200, K=200{ratio}"]) == "1.2 (target below it)"
+    assert page._floor_text(aims[f"PEDM 5x4x200, K=200 [numpy]{ratio}"]) == "1.05"
+    assert page._floor_text(aims[f"{speed.MONITOR}, base 5x4x200, K=200{ratio}"]) == "1.2 (target below it)"
     assert aims["PEDM 1x16 [numpy]: added ms per step"]["floor"] == 0.05
     assert aims[f"{speed.MONITOR}, base 1x16: added ms per step"]["floor"] == 0.07
     assert aims["PEDM 5x4x200, K=200 [numpy]: added ms per step"]["floor"] == 0.15
     assert aims[f"{speed.MONITOR}, base 5x4x200, K=200: added ms per step"]["floor"] == 0.27
     assert aims["batched scoring transitions/s"]["floor"] is None
-    assert speed._floor_text(aims[f"{speed.MONITOR}, base 1x16: added ms per step"]) == "0.07 (target below it)"
-    assert speed._floor_text(aims[f"{speed.MONITOR}, base 5x4x200, K=200: added ms per step"]) == \
+    assert page._floor_text(aims[f"{speed.MONITOR}, base 1x16: added ms per step"]) == "0.07 (target below it)"
+    assert page._floor_text(aims[f"{speed.MONITOR}, base 5x4x200, K=200: added ms per step"]) == \
         "0.27 (target below it)"
-    assert speed._floor_text(aims["PEDM 5x4x200, K=200 [numpy]: added ms per step"]) == "0.15"
+    assert page._floor_text(aims["PEDM 5x4x200, K=200 [numpy]: added ms per step"]) == "0.15"
 
 
 def test_render_shows_every_row_and_aim():
@@ -80,7 +81,7 @@ def test_render_shows_every_row_and_aim():
             "config": {"task": "HalfCheetah-v5", "policy": "p", "clock (online)": "thread CPU time", "repetitions": 5},
             "aims": speed._aims(SCORING, TRAINING, online),
             "scorers": {"evicted MB": 64.0, "repetitions": 3, "rows": [{"call": "c1", "warm us": 1.0, "cold us": 2.0}]}}
-    text = speed.render(data)
+    text = page.render(data)
     assert all(f"| {r['configuration']} | {r['sub-envs']} |" in text for r in online)
     assert "| c1 | 1.0 | 2.0 |" in text
     assert text.count("**NOT met**") == sum(not a["met"] for a in data["aims"]) > 0
@@ -161,3 +162,45 @@ def test_cold_scorer_rows_time_every_default_scorer():
     assert "one SIMD read of the 5x4x200 ensemble's weights (reference)" in rows
     assert all(r["warm us"] > 0 and r["cold us"] > 0 for r in rows.values())
     assert cold["evicted MB"] >= 64
+
+
+def test_scorer_budgets_leave_the_target_minus_the_floor_in_ms():
+    """Catches: a ratio aim's budget left as a ratio instead of ms of the plain batched step, the added cost read
+    from another row, or a warm scorer given to a sub-env aim (mutations seen to fail it: the ratio's budget not
+    scaled by the plain step; the single env's plain step used for the sub-envs)."""
+    online = _online(0.1, 0.3, 1.2, floors=(0.05, 0.07, 0.15, 0.27), floors_8=(1.01, 1.03, 1.05, 1.2))
+    online = [r | {"ms per step": 4.0} if (r["configuration"], r["sub-envs"]) == ("plain", 8) else r for r in online]
+    scorers = {"rows": [{"call": f"{speed.MONITOR}, base 1x16", "warm us": 20.0, "cold us": 50.0}]}
+    data = {"online": online, "scorers": scorers, "aims": speed._aims(SCORING, TRAINING, online)}
+    budgets = {b["figure"]: b for b in page.scorer_budgets(data)}
+    small = budgets[f"{speed.MONITOR}, base 1x16: added ms per step"]
+    assert small["left ms"] == pytest.approx(0.06 - 0.07) and small["added ms"] == pytest.approx(0.1)
+    assert small["warm ms"] == pytest.approx(0.02)
+    batched = budgets["PEDM 5x4x200, K=200 [numpy], 8 sub-envs: ratio to the plain batched rollout"]
+    assert batched["left ms"] == pytest.approx((1.15 - 1.05) * 4.0) and batched["added ms"] == pytest.approx(0.1)
+    assert batched["warm ms"] is None
+    assert "batched scoring transitions/s" not in budgets
+    assert f"| {small['figure']} | -0.010 | 0.100 | 0.020 |" in page.render(
+        {**data, "date": "d", "command": "c", "machine": "m", "scoring": SCORING, "training": TRAINING,
+         "config": {"task": "t", "policy": "p", "clock (online)": "c", "repetitions": 1},
+         "scorers": {**scorers, "evicted MB": 64.0, "repetitions": 1}})
+
+
+def test_runs_table_reads_each_record_and_marks_missing_rows(tmp_path):
+    """Catches: a cell taken from another sub-env count or section, or a record without a row shown as a number
+    (mutation seen to fail it: the online row matched on its configuration only)."""
+    old = {"date": "old", "online": [_row("plain", 1, 0.0, 1.0), _row("plain", 8, 0.0, 1.0)],
+           "scoring": {"share of matmul rate": 0.25}}
+    new = {"date": "new", "online": [_row("plain", 8, 2.5, 1.0), _row("plain", 1, 0.0, 1.0),
+                                     _row(speed.FLOOR3, 8, 0.2, 1.25)], "scoring": {"share of matmul rate": 0.5}}
+    for name, record in (("a.json", old), ("b.json", new)):
+        (tmp_path / name).write_text(json.dumps(record))
+    rows = [{"row": "floor 8", "configuration": speed.FLOOR3, "sub-envs": 8, "field": "ratio", "format": ".2f",
+             "target": "1.15"},
+            {"row": "plain 1", "configuration": "plain", "sub-envs": 1, "field": "ms per step", "format": ".3f"},
+            {"row": "share", "section": "scoring", "field": "share of matmul rate", "format": ".0%"}]
+    text = page.render_runs({"_data_dir": str(tmp_path), "config": {"records": ["a.json", "b.json"], "rows": rows}})
+    assert "| row | old | new | target |" in text
+    assert "| floor 8 | — | 1.25 | 1.15 |" in text
+    assert "| plain 1 | 0.500 | 0.500 | — |" in text
+    assert "| share | 25% | 50% | — |" in text

@@ -23,7 +23,8 @@ state in every configuration, and a configuration's added cost is the median ove
 minus the plain rollout's. Whole-rollout times were too noisy for the aims: on a shared 2-core machine one rollout's
 thread CPU time varied by 2 x between repetitions, which moved a row's median or minimum by 0.1–0.2 ms between
 runs. The compared configurations alternate within each repetition. The record
-(``--out docs/data/performance.json``) generates the figures of the Detector speed page (:func:`render`).
+(``--out docs/data/performance.json``) generates the figures of the Detector speed page
+(:func:`torchrl_ood.apps.performance_page.render`).
 
 Example:
     >>> from torchrl_ood.apps.bench_detector import FLOOR3_WEIGHTS
@@ -51,6 +52,7 @@ from torch.nn import functional as F
 from torchrl.envs import SerialEnv
 
 from torchrl_ood.apps.floor_transform import FloorTransform
+from torchrl_ood.apps.performance_page import render
 from torchrl_ood.data import Transitions
 from torchrl_ood.detectors.base import OODDetector, init_param_names
 from torchrl_ood.detectors.ensemble import GaussianEnsemble
@@ -345,7 +347,8 @@ def _aims(scoring: dict, training: dict, online: list[dict]) -> list[dict]:
     model the one that also reads its weights once (:data:`FLOOR3_WEIGHTS`, :data:`FLOOR4_WEIGHTS`), for a
     sub-env ratio that floor transform's ratio on the same sub-envs, with the weights in the dtype that scorer
     reads there (PEDM float32, fit_monitor's detector float64: :data:`FLOOR4_WEIGHTS64`): the least any transform
-    writing those entries, or scoring with those weights, adds (None where the run has no such row)."""
+    writing those entries, or scoring with those weights, adds (None where the run has no such row); a per-step
+    aim also names its ``configuration`` and ``sub-envs`` (the online row it reads; None for the others)."""
     def online_row(configuration: str, sub_envs: int) -> dict | None:
         return next((r for r in online if r["configuration"] == configuration and r["sub-envs"] == sub_envs), None)
 
@@ -354,23 +357,26 @@ def _aims(scoring: dict, training: dict, online: list[dict]) -> list[dict]:
         return None if row is None else row["added ms per step"]
 
     figures = [("batched scoring: share of the fp32 matmul rate", scoring["share of matmul rate"], ">=", 0.50,
-                "issues 19, 28", None)]
+                "issues 19, 28", None, None, None)]
     for name, target, floor in ((f"{MONITOR}, base {PAPER}", 0.25, FLOOR4_WEIGHTS),
                                 (f"{MONITOR}, base {SMALL}", 0.06, FLOOR4),
                                 *((f"PEDM {PAPER} [{b}]", 0.20, FLOOR3_WEIGHTS) for b in BACKENDS),
                                 *((f"PEDM {SMALL} [{b}]", 0.06, FLOOR3) for b in BACKENDS)):
-        figures.append((f"{name}: added ms per step", added(name), "<=", target, "issue 28", added(floor)))
+        figures.append((f"{name}: added ms per step", added(name), "<=", target, "issue 28", added(floor), name, 1))
     sub_envs = next(r["sub-envs"] for r in online if r["sub-envs"] > 1)
     for name, floor in ((f"{MONITOR}, base {PAPER}", FLOOR4_WEIGHTS64),
                         *((f"PEDM {PAPER} [{b}]", FLOOR3_WEIGHTS) for b in BACKENDS)):
         below = online_row(floor, sub_envs)
         figures.append((f"{name}, {sub_envs} sub-envs: ratio to the plain batched rollout",
-                        online_row(name, sub_envs)["ratio"], "<=", 1.15, "issue 28", below and below["ratio"]))
-    figures += [("batched scoring transitions/s", scoring["scoring transitions/s"], ">=", 60_000, "issue 2", None),
-                ("ensemble training speed-up", training["training speed-up"], ">=", 1.4, "issue 2", None)]
+                        online_row(name, sub_envs)["ratio"], "<=", 1.15, "issue 28", below and below["ratio"], name,
+                        sub_envs))
+    figures += [("batched scoring transitions/s", scoring["scoring transitions/s"], ">=", 60_000, "issue 2", None,
+                 None, None),
+                ("ensemble training speed-up", training["training speed-up"], ">=", 1.4, "issue 2", None, None, None)]
     return [{"figure": name, "value": value, "op": op, "target": target, "source": source,
-             "met": bool(value >= target if op == ">=" else value <= target), "floor": below}
-            for name, value, op, target, source, below in figures]
+             "met": bool(value >= target if op == ">=" else value <= target), "floor": below,
+             "configuration": configuration, "sub-envs": n}
+            for name, value, op, target, source, below, configuration, n in figures]
 
 
 def _machine(threads: int, online_threads: int, note: str) -> str:
@@ -410,7 +416,7 @@ def run(threads: int = 2, online_threads: int = 1, reps: int = 10, detectors=(),
                        "(ResidualDetector) on each as its base", "detectors": list(detectors)},
             "seeds": {"environments": 0, "detector fit": 0, "noise bank": 1}, "provenance": provenance(),
             "policies": {"halfcheetah": policy_sha256("halfcheetah")} if actor_name == "shipped TD3 actor" else {},
-            "renderer": "torchrl_ood.apps.bench_detector:render",
+            "renderer": "torchrl_ood.apps.performance_page:render",
             "scoring": scoring, "training": training, "online": online, "scorers": scorers,
             "aims": _aims(scoring, training, online)}
     print(render(data))
@@ -418,47 +424,6 @@ def run(threads: int = 2, online_threads: int = 1, reps: int = 10, detectors=(),
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         Path(out).write_text(json.dumps(data, indent=1) + "\n")
     return data
-
-
-def render(data: dict) -> str:
-    """The performance page's generated block: the online table, the aims and the scoring / training figures."""
-    lines = [f"Run of {data['date']}: `{data['command']}`. Machine: {data['machine']}. Online: "
-             f"`env.rollout` of {data['config']['task']} with the {data['config']['policy']}, "
-             f"{data['config']['clock (online)']} of every step of {data['config']['repetitions']} repetitions, the "
-             "configurations alternating within each repetition: the median step, the median of the paired "
-             "per-step differences to the plain rollout (added) and the mean step.",
-             "", "| configuration | sub-envs | ms per step | ratio to plain | added ms per step | mean ms per step |",
-             "|---|---|---|---|---|---|"]
-    lines += [f"| {r['configuration']} | {r['sub-envs']} | {r['ms per step']:.3f} | {r['ratio']:.2f} | "
-              f"{r['added ms per step']:+.3f} | {r['mean ms per step']:.3f} |" for r in data["online"]]
-    cold = data["scorers"]
-    lines += ["", "The default CPU step scorers alone, one call on one transition (thread CPU µs, median of "
-              f"{cold['repetitions']}): warm, back to back; cold, each call right after a read of "
-              f"{cold['evicted MB']:.0f} MB (twice the CPU's largest cache, at least 64 MB) that evicts the caches, "
-              "as the env's step and the policy do in part between two calls in a rollout.", "",
-              "| call | warm µs | cold µs |", "|---|---|---|"]
-    lines += [f"| {r['call']} | {r['warm us']:.1f} | {r['cold us']:.1f} |" for r in cold["rows"]]
-    s, t = data["scoring"], data["training"]
-    lines += ["", f"Batched scoring (N = 4096, 5 × 4 × 200, K = 200): {s['scoring transitions/s'] / 1e3:.1f}k "
-              f"transitions/s, {s['share of matmul rate']:.1%} of this CPU's fp32 matmul rate measured in the same run "
-              f"({s['fp32 matmul GFLOP/s']:.0f} GFLOP/s); a naive scorer drawing fresh normals per transition "
-              f"{s['naive scorer transitions/s'] / 1e3:.1f}k/s ({s['speed-up vs naive']:.1f} ×). Ensemble training, "
-              f"batch 256 per member, both with `Adam(fused=True)`: batched {t['batched ensemble steps/s']:.1f} "
-              f"steps/s, a loop over 5 separate MLPs {t['member loop steps/s']:.1f} steps/s "
-              f"({t['training speed-up']:.2f} ×).", "",
-              "| aim | measured | target | floor (same run) | |", "|---|---|---|---|---|"]
-    lines += [f"| {a['figure']} | {a['value']:.4g} | {a['op']} {a['target']:g} | {_floor_text(a)} | "
-              f"{'met' if a['met'] else '**NOT met**'} |" for a in data["aims"]]
-    return "\n".join(lines) + "\n"
-
-
-def _floor_text(aim: dict) -> str:
-    """The aim's floor column: the floor in the aim's own unit (added ms, or a ratio), and whether the target lies
-    below it (no transform writing the same entries could meet it in that run)."""
-    below = aim.get("floor")
-    if below is None:
-        return "–"
-    return f"{below:.4g}" + (" (target below it)" if aim["target"] < below else "")
 
 
 def _cli(args) -> int:
