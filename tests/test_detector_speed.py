@@ -204,3 +204,14 @@ def test_runs_table_reads_each_record_and_marks_missing_rows(tmp_path):
     assert "| floor 8 | — | 1.25 | 1.15 |" in text
     assert "| plain 1 | 0.500 | 0.500 | — |" in text
     assert "| share | 25% | 50% | — |" in text
+
+
+def test_runs_index_names_committed_records_of_its_machine():
+    """Catches: the runs block listing a record that is not committed, or records of another machine or other
+    library versions than its provenance says (it compares them side by side as one machine's runs)."""
+    data_dir = Path(__file__).resolve().parents[1] / "docs" / "data"
+    index = json.loads((data_dir / "performance-runs.json").read_text())
+    assert index["config"]["records"][-1] == "performance.json"
+    for name in index["config"]["records"]:
+        made = json.loads((data_dir / name).read_text())["provenance"]
+        assert (made["machine"], made["versions"]) == (index["provenance"]["machine"], index["provenance"]["versions"])
